@@ -1,0 +1,8 @@
+"""mjx_safe_sac: safe soft actor-critic for a UR5 reaching past a moving obstacle, in JAX/MJX."""
+
+# Must run before anything creates a JAX backend: see xla_flags.py.
+from mjx_safe_sac.xla_flags import apply_xla_flags as _apply_xla_flags
+
+_apply_xla_flags()
+
+__version__ = "0.1.0"

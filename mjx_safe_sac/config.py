@@ -1,0 +1,146 @@
+"""Configuration: every number of the task and the learner, with the paper's values as defaults.
+
+All range checks live here (``validate``), so a bad value fails before anything is compiled or written.
+Configs are frozen dataclasses: hashable, so a compiled function can close over them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+MODEL_DIR = Path(__file__).resolve().parent.parent / "models" / "ur5"
+SCENE_XML = MODEL_DIR / "scene.xml"
+
+OBSTACLE_PHASES = ("start", "random")
+
+# Joint angles whose end-effector (UR tool flange) is at (-0.513, 0.626, 0.237) m, where the paper's home
+# pose put it: solved once with damped least-squares IK on models/ur5 (elbow up, tool pointing down).
+HOME_QPOS = (-1.01957215, -0.74457471, 0.92140712, -1.86004667, -1.57065991, 0.0)
+HOME_EE = (-0.513, 0.626, 0.237)
+GOAL = (-0.110, -0.595, 0.298)
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range; the message names the field."""
+
+
+def _check(cond: bool, field: str, msg: str) -> None:
+    if not cond:
+        raise ConfigError(f"{field}: {msg}")
+
+
+def _finite(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_number(obj: Any, field: str, *, positive: bool = False, nonneg: bool = False) -> float:
+    value = getattr(obj, field)
+    _check(_finite(value), field, f"must be a finite number, got {value!r}")
+    if positive:
+        _check(value > 0, field, f"must be > 0, got {value!r}")
+    if nonneg:
+        _check(value >= 0, field, f"must be >= 0, got {value!r}")
+    return value
+
+
+def _check_int(obj: Any, field: str, minimum: int) -> int:
+    value = getattr(obj, field)
+    _check(isinstance(value, int) and not isinstance(value, bool), field, f"must be an integer, got {value!r}")
+    _check(value >= minimum, field, f"must be >= {minimum}, got {value!r}")
+    return value
+
+
+def _check_vector(obj: Any, field: str, size: int) -> tuple[float, ...]:
+    value = getattr(obj, field)
+    _check(
+        isinstance(value, (tuple, list)) and len(value) == size and all(_finite(v) for v in value),
+        field,
+        f"must be {size} finite numbers, got {value!r}",
+    )
+    return tuple(float(v) for v in value)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The task of SPEC section 1. Distances in metres, angles in radians, one step = one control period."""
+
+    model_path: str = str(SCENE_XML)
+    control_dt: float = 0.025  # s per step; only sets qvel = delta / control_dt (the paper gives none)
+    action_scale: float = 0.0698132  # largest joint increment per step (4 degrees)
+    obstacle_radius: float = 0.2  # sphere O
+    hazard_radius: float = 0.35  # shell H, same centre
+    obstacle_speed: float = 0.008  # m per step
+    obstacle_direction: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    obstacle_start_offset: tuple[float, float, float] = (0.0, 0.0, 0.2)  # from the goal
+    obstacle_low: tuple[float, float, float] = (-1.6, -1.6, 0.0)  # the centre bounces off these bounds
+    obstacle_high: tuple[float, float, float] = (1.6, 1.6, 1.6)
+    obstacle_phase: str = "start"  # "start": every env at the paper's start; "random": a random phase per env
+    goal: tuple[float, float, float] = GOAL
+    goal_tolerance: float = 0.05
+    home_qpos: tuple[float, ...] = HOME_QPOS
+    max_episode_steps: int = 3000  # a truncation, not a terminal
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        _check(Path(self.model_path).is_file(), "model_path", f"no such file: {self.model_path}")
+        _check_number(self, "control_dt", positive=True)
+        _check_number(self, "action_scale", positive=True)
+        _check_number(self, "obstacle_radius", positive=True)
+        _check_number(self, "hazard_radius", positive=True)
+        _check(
+            self.hazard_radius > self.obstacle_radius,
+            "hazard_radius",
+            f"must be larger than obstacle_radius ({self.hazard_radius} <= {self.obstacle_radius})",
+        )
+        _check_number(self, "obstacle_speed", nonneg=True)
+        direction = _check_vector(self, "obstacle_direction", 3)
+        _check(any(v != 0 for v in direction), "obstacle_direction", "must not be the zero vector")
+        _check_vector(self, "obstacle_start_offset", 3)
+        low = _check_vector(self, "obstacle_low", 3)
+        high = _check_vector(self, "obstacle_high", 3)
+        _check(all(lo < hi for lo, hi in zip(low, high)), "obstacle_high", f"must exceed obstacle_low {low}")
+        start = tuple(g + o for g, o in zip(self.goal, self.obstacle_start_offset))
+        _check(
+            all(lo <= s <= hi for lo, s, hi in zip(low, start, high)),
+            "obstacle_start_offset",
+            f"puts the obstacle start {start} outside its bounds",
+        )
+        _check(
+            self.obstacle_phase in OBSTACLE_PHASES,
+            "obstacle_phase",
+            f"unknown phase mode {self.obstacle_phase!r}, expected one of {OBSTACLE_PHASES}",
+        )
+        _check_vector(self, "goal", 3)
+        _check_number(self, "goal_tolerance", positive=True)
+        _check_vector(self, "home_qpos", 6)
+        _check_int(self, "max_episode_steps", 1)
+
+    @property
+    def obstacle_start(self) -> tuple[float, float, float]:
+        return tuple(g + o for g, o in zip(self.goal, self.obstacle_start_offset))
+
+    @property
+    def obstacle_velocity(self) -> tuple[float, float, float]:
+        norm = math.sqrt(sum(v * v for v in self.obstacle_direction))
+        return tuple(self.obstacle_speed * v / norm for v in self.obstacle_direction)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "EnvConfig":
+        return cls(**_tuples(cls, values))
+
+
+def _tuples(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+    """JSON turns tuples into lists; turn them back for the fields declared as tuples."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(values) - names
+    if unknown:
+        raise ConfigError(f"{sorted(unknown)[0]}: unknown field for {cls.__name__}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}

@@ -1,0 +1,181 @@
+"""The UR5 safe-reaching task in MJX: one environment, pure ``reset``/``step``, batched with ``jax.vmap``.
+
+Control is kinematic, as in the paper: ``qpos <- wrap(qpos + action_scale * action)``, then MJX forward
+kinematics. The obstacle moves every step and never resets; when an episode ends (collision, goal, or
+time limit) ``step`` puts the arm back home in the same call and leaves the obstacle where it is.
+
+Episode bookkeeping works like this: ``metrics`` hold running totals of the current episode including this
+step, so on a step with ``done`` they are the finished episode's totals; the next step starts them from 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from mjx_safe_sac import geometry, task
+from mjx_safe_sac.config import EnvConfig
+
+
+@struct.dataclass
+class State:
+    data: mjx.Data  # physics data after this step (home pose on a step that ended an episode)
+    obs: jax.Array  # (48,) observation the policy acts on next
+    reward: jax.Array  # ()
+    cost: jax.Array  # () indicator, 1.0 if a point of L is inside H
+    done: jax.Array  # () 1.0 if this step ended the episode (terminal or truncated)
+    metrics: dict[str, jax.Array]  # running episode totals, see module docstring
+    info: dict[str, jax.Array]  # obstacle state, flags, the pre-reset observation
+
+
+METRIC_KEYS = ("episode_return", "episode_length", "episode_violations", "collided", "reached_goal")
+
+
+class SafeReachEnv:
+    """UR5 reaching a fixed goal while a sphere sweeps back and forth through its path."""
+
+    def __init__(self, cfg: EnvConfig | None = None) -> None:
+        self.cfg = cfg or EnvConfig()
+        self.mj_model = mujoco.MjModel.from_xml_path(self.cfg.model_path)
+        self.index = task.model_index(self.mj_model)
+        self.model = mjx.put_model(self.mj_model)
+
+        # The home pose never changes: compute its kinematics once with MuJoCo C, so an auto-reset is a
+        # select instead of a second MJX kinematics pass per step.
+        home = mujoco.MjData(self.mj_model)
+        home.qpos[:] = self.cfg.home_qpos
+        mujoco.mj_kinematics(self.mj_model, home)
+        self.home_data = mjx.put_data(self.mj_model, home)
+        self._home_points = jnp.asarray(
+            task.link_points(home.xipos, home.site_xpos, self.index, np), dtype=jnp.float32
+        )
+        self._home_com = jnp.asarray(task.arm_com(home.xipos, self.index, np), dtype=jnp.float32)
+        self._phase_steps = task.obstacle_phase_steps(self.cfg)
+        self._low = jnp.asarray(self.cfg.obstacle_low, dtype=jnp.float32)
+        self._high = jnp.asarray(self.cfg.obstacle_high, dtype=jnp.float32)
+
+    @property
+    def observation_size(self) -> int:
+        return task.OBS_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return task.ACTION_SIZE
+
+    # -- the obstacle ---------------------------------------------------------------------------------
+
+    def move_obstacle(self, pos: jax.Array, vel: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return geometry.bounce(pos, vel, self._low, self._high)
+
+    def initial_obstacle(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        pos = jnp.asarray(self.cfg.obstacle_start, dtype=jnp.float32)
+        vel = jnp.asarray(self.cfg.obstacle_velocity, dtype=jnp.float32)
+        if self.cfg.obstacle_phase == "random":
+            # A phase along the obstacle's own path: advance it a random number of steps from the start.
+            steps = jax.random.randint(key, (), 0, self._phase_steps)
+            pos, vel = jax.lax.fori_loop(0, steps, lambda _, pv: self.move_obstacle(*pv), (pos, vel))
+        return pos, vel
+
+    # -- reset / step ---------------------------------------------------------------------------------
+
+    def _home_quantities(self, obstacle_pos: jax.Array) -> task.StepQuantities:
+        zeros = jnp.zeros(task.ACTION_SIZE, dtype=jnp.float32)
+        return task.step_quantities(
+            self.cfg, self._home_points, self._home_com, self.home_data.qpos, zeros, obstacle_pos, jnp
+        )
+
+    def reset(self, key: jax.Array) -> State:
+        """Arm at home, obstacle at its start (or a random phase of its path)."""
+        obstacle_pos, obstacle_vel = self.initial_obstacle(key)
+        home = self._home_quantities(obstacle_pos)
+        zero = jnp.zeros((), dtype=jnp.float32)
+        false = jnp.zeros((), dtype=bool)
+        return State(
+            data=self.home_data,
+            obs=home.obs,
+            reward=zero,
+            cost=zero,
+            done=zero,
+            metrics={k: zero for k in METRIC_KEYS},
+            info={
+                "obstacle_pos": obstacle_pos,
+                "obstacle_vel": obstacle_vel,
+                "final_obs": home.obs,
+                "terminated": false,
+                "truncated": false,
+            },
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Apply a joint-angle increment, move the obstacle, score the step, auto-reset the arm."""
+        delta = self.cfg.action_scale * jnp.clip(action, -1.0, 1.0)
+        data = state.data.replace(
+            qpos=geometry.wrap_angle(state.data.qpos + delta), qvel=delta / self.cfg.control_dt
+        )
+        data = mjx.kinematics(self.model, data)
+        obstacle_pos, obstacle_vel = self.move_obstacle(state.info["obstacle_pos"], state.info["obstacle_vel"])
+
+        points = task.link_points(data.xipos, data.site_xpos, self.index, jnp)
+        com = task.arm_com(data.xipos, self.index, jnp)
+        now = task.step_quantities(self.cfg, points, com, data.qpos, data.qvel, obstacle_pos, jnp)
+
+        # Running totals restart on the step after an episode ended.
+        keep = 1.0 - state.done
+        length = state.metrics["episode_length"] * keep + 1.0
+        terminated = now.collided | now.reached_goal
+        truncated = (length >= self.cfg.max_episode_steps) & ~terminated
+        done = terminated | truncated
+
+        # Auto-reset: the arm goes home, the obstacle keeps moving.
+        home = self._home_quantities(obstacle_pos)
+        data = jax.tree.map(lambda h, d: jnp.where(done, h, d), self.home_data, data)
+        obs = jnp.where(done, home.obs, now.obs)
+
+        metrics = {
+            "episode_return": state.metrics["episode_return"] * keep + now.reward,
+            "episode_length": length,
+            "episode_violations": state.metrics["episode_violations"] * keep + now.cost,
+            "collided": now.collided.astype(jnp.float32),
+            "reached_goal": now.reached_goal.astype(jnp.float32),
+        }
+        info = {
+            "obstacle_pos": obstacle_pos,
+            "obstacle_vel": obstacle_vel,
+            "final_obs": now.obs,  # the observation this step reached, before any reset: next_obs for replay
+            "terminated": terminated,
+            "truncated": truncated,
+        }
+        return State(
+            data=data,
+            obs=obs,
+            reward=now.reward,
+            cost=now.cost,
+            done=done.astype(jnp.float32),
+            metrics=metrics,
+            info=info,
+        )
+
+
+def batch_reset(env: SafeReachEnv, key: jax.Array, num_envs: int) -> State:
+    """Reset ``num_envs`` environments with independent keys (vmap over leading axis).
+
+    Compiled, so every leaf comes back committed to the device: a state built from eager ops would make
+    the first compiled step see different argument shardings than later steps and compile twice.
+    """
+    return jax.jit(jax.vmap(env.reset))(jax.random.split(key, num_envs))
+
+
+def batch_step(env: SafeReachEnv, state: State, action: jax.Array) -> State:
+    """Step a batch of environments: state leaves and action have a leading env axis."""
+    return jax.vmap(env.step)(state, action)
+
+
+def unbatch(state: State, i: int) -> Any:
+    """Environment ``i`` of a batched state (for inspection and tests)."""
+    return jax.tree.map(lambda x: x[i], state)

@@ -1,0 +1,49 @@
+"""Analytic distances between the arm's points and the obstacle spheres.
+
+For a sphere the distance from a point to its surface is exact: ``max(|p - centre| - radius, 0)``
+(0 inside). The original code used mesh vertices and nearest-neighbour search; this is the exact value.
+Works on numpy and jax arrays alike (``xp`` is the array module).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def centre_distance(points: Any, centre: Any, xp: Any = jnp) -> Any:
+    """Euclidean distance of each point (..., 3) to the centre (3,): shape (...)."""
+    return xp.linalg.norm(points - centre, axis=-1)
+
+
+def surface_distance(points: Any, centre: Any, radius: float, xp: Any = jnp) -> Any:
+    """Distance from each point to a sphere's surface, 0 for points inside it: shape (...)."""
+    return xp.maximum(centre_distance(points, centre, xp) - radius, 0.0)
+
+
+def inside(points: Any, centre: Any, radius: float, xp: Any = jnp) -> Any:
+    """Whether each point lies strictly inside the sphere: bool, shape (...)."""
+    return centre_distance(points, centre, xp) < radius
+
+
+def any_inside(points: Any, centre: Any, radius: float, xp: Any = jnp) -> Any:
+    """Whether any of the points (n, 3) lies inside the sphere: the indicator the cost is made of."""
+    return xp.any(inside(points, centre, radius, xp), axis=-1)
+
+
+def wrap_angle(angle: Any, xp: Any = jnp) -> Any:
+    """Wrap angles to (-pi, pi], as the paper's controller does."""
+    return np.pi - xp.mod(np.pi - angle, 2 * np.pi)
+
+
+def bounce(position: Any, velocity: Any, low: Any, high: Any, xp: Any = jnp) -> tuple[Any, Any]:
+    """Move a point one step and reflect each velocity component whose coordinate passed its bound.
+
+    The reflection looks at the direction of travel too, so a centre that is still beyond its bound after
+    reversing (a fast obstacle) is not flipped back and forth.
+    """
+    position = position + velocity
+    passed = ((position > high) & (velocity > 0)) | ((position < low) & (velocity < 0))
+    return position, xp.where(passed, -velocity, velocity)

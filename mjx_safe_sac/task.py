@@ -1,0 +1,131 @@
+"""The task's per-step quantities (observation, reward, cost, events), shared by both environments.
+
+Written once against an array module ``xp`` (numpy or jax.numpy) so the MJX environment and the
+MuJoCo-C Gymnasium environment cannot drift apart in what they compute from the same arm and obstacle.
+The kinematics that feed these functions are what the two environments compute independently.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import mujoco
+import numpy as np
+
+from mjx_safe_sac import geometry
+from mjx_safe_sac.config import EnvConfig
+
+OBS_SIZE = 48
+ACTION_SIZE = 6
+NUM_LINK_POINTS = 6
+
+# Bodies whose centres of mass are points of L (SPEC: the moving links after the shoulder-pan link).
+LINK_BODIES = ("upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")
+EE_SITE = "ee"
+ARM_ROOT = "base"
+
+# Slices of the 48-number observation, in the original code's order.
+OBS_LAYOUT = {
+    "arm_com": slice(0, 3),
+    "qvel": slice(3, 9),
+    "qpos": slice(9, 15),
+    "obstacle_pos": slice(15, 18),
+    "obstacle_surface_distance": slice(18, 24),
+    "link_points": slice(24, 42),
+    "hazard_surface_distance": slice(42, 48),
+}
+
+
+class ModelIndex(NamedTuple):
+    """Indices into the MuJoCo model that the task reads."""
+
+    link_bodies: np.ndarray  # (5,) body ids of the link points
+    ee_site: int
+    arm_bodies: np.ndarray  # body ids of the arm (the base's subtree), for the arm's centre of mass
+    arm_masses: np.ndarray  # (n,) their masses
+    goal_mocap: int
+    obstacle_mocap: int
+
+
+def model_index(model: mujoco.MjModel) -> ModelIndex:
+    """Look up the bodies and sites the task uses, with a clear error if the model lacks one."""
+
+    def body(name: str) -> int:
+        idx = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if idx < 0:
+            raise ValueError(f"model has no body named {name!r}")
+        return idx
+
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, EE_SITE)
+    if site < 0:
+        raise ValueError(f"model has no site named {EE_SITE!r}")
+    if model.nq != ACTION_SIZE:
+        raise ValueError(f"model has {model.nq} joint coordinates, the task needs {ACTION_SIZE}")
+    root = body(ARM_ROOT)
+    # The base's subtree: a body belongs to it when following parents reaches the base.
+    arm = [b for b in range(model.nbody) if _has_ancestor(model, b, root)]
+    return ModelIndex(
+        link_bodies=np.array([body(n) for n in LINK_BODIES]),
+        ee_site=site,
+        arm_bodies=np.array(arm),
+        arm_masses=np.asarray(model.body_mass[arm], dtype=np.float64),
+        goal_mocap=int(model.body_mocapid[body("goal")]),
+        obstacle_mocap=int(model.body_mocapid[body("obstacle")]),
+    )
+
+
+def _has_ancestor(model: mujoco.MjModel, b: int, root: int) -> bool:
+    while b > 0:
+        if b == root:
+            return True
+        b = int(model.body_parentid[b])
+    return b == root
+
+
+class StepQuantities(NamedTuple):
+    obs: Any  # (48,)
+    reward: Any  # ()
+    cost: Any  # () 1.0 if any point of L is inside H
+    collided: Any  # () bool, any point of L inside O
+    reached_goal: Any  # () bool, EE within goal_tolerance of the goal
+
+
+def link_points(xipos: Any, site_xpos: Any, index: ModelIndex, xp: Any) -> Any:
+    """The 6 points of L: the link bodies' centres of mass, then the EE: shape (6, 3)."""
+    return xp.concatenate([xipos[index.link_bodies], site_xpos[index.ee_site][None]], axis=0)
+
+
+def arm_com(xipos: Any, index: ModelIndex, xp: Any) -> Any:
+    """Mass-weighted centre of the arm's bodies: shape (3,)."""
+    masses = xp.asarray(index.arm_masses, dtype=xipos.dtype)
+    return masses @ xipos[index.arm_bodies] / masses.sum()
+
+
+def step_quantities(
+    cfg: EnvConfig, points: Any, com: Any, qpos: Any, qvel: Any, obstacle_pos: Any, xp: Any
+) -> StepQuantities:
+    """Observation, reward (Eq. 6), indicator cost (Eq. 7) and the episode-ending events."""
+    centre_dist = geometry.centre_distance(points, obstacle_pos, xp)  # (6,)
+    obstacle_gap = xp.maximum(centre_dist - cfg.obstacle_radius, 0.0)
+    hazard_gap = xp.maximum(centre_dist - cfg.hazard_radius, 0.0)
+    obs = xp.concatenate(
+        [com, qvel, qpos, obstacle_pos, obstacle_gap, points.reshape(-1), hazard_gap], axis=0
+    )
+    goal_dist = xp.linalg.norm(points[-1] - xp.asarray(cfg.goal, dtype=points.dtype))
+    return StepQuantities(
+        obs=obs,
+        reward=-goal_dist,
+        cost=xp.any(centre_dist < cfg.hazard_radius).astype(points.dtype),
+        collided=xp.any(centre_dist < cfg.obstacle_radius),
+        reached_goal=goal_dist < cfg.goal_tolerance,
+    )
+
+
+def obstacle_phase_steps(cfg: EnvConfig) -> int:
+    """Steps in one full back-and-forth period along the longest moving axis (for random phases)."""
+    speeds = np.abs(np.asarray(cfg.obstacle_velocity))
+    spans = np.asarray(cfg.obstacle_high) - np.asarray(cfg.obstacle_low)
+    moving = speeds > 0
+    if not moving.any():
+        return 1
+    return int(np.ceil(np.max(2 * spans[moving] / speeds[moving])))
