@@ -48,7 +48,9 @@ def _check_number(obj: Any, field: str, *, positive: bool = False, nonneg: bool 
 
 def _check_int(obj: Any, field: str, minimum: int) -> int:
     value = getattr(obj, field)
-    _check(isinstance(value, int) and not isinstance(value, bool), field, f"must be an integer, got {value!r}")
+    _check(
+        isinstance(value, int) and not isinstance(value, bool), field, f"must be an integer, got {value!r}"
+    )
     _check(value >= minimum, field, f"must be >= {minimum}, got {value!r}")
     return value
 
@@ -133,7 +135,7 @@ class EnvConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> "EnvConfig":
+    def from_dict(cls, values: dict[str, Any]) -> EnvConfig:
         return cls(**_tuples(cls, values))
 
 
@@ -144,3 +146,146 @@ def _tuples(cls: type, values: dict[str, Any]) -> dict[str, Any]:
     if unknown:
         raise ConfigError(f"{sorted(unknown)[0]}: unknown field for {cls.__name__}")
     return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+
+
+METHODS = ("scalarized", "lagrangian")
+LAMBDA_SIGNALS = ("cost", "qc")
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """The learner of SPEC section 2 (paper Table 1 values where the paper and its code agree)."""
+
+    method: str = "scalarized"  # "scalarized" (paper, Eq. 10) or "lagrangian" (the LM baseline)
+    gamma: float = 0.99  # Table 1 says 0.99999, the published code 0.99
+    alpha: float = 0.05  # fixed entropy temperature
+    cost_limit: float = 0.001  # d
+    lambda_init: float = -10.0
+    lambda_learning_rate: float = 0.001
+    lambda_weight_decay: float = 1e-5  # L2 added to the gradient, as torch's Adam(weight_decay=...)
+    lambda_update_every: int = 2  # a lambda step every second update
+    lambda_signal: str = "cost"  # "cost": sampled c - d (the code); "qc": Q_c(s, a) - d (the paper's text)
+    lambda_term_scale: float = 1.0  # the original LM code multiplied the lambda term by 10
+    softplus_beta: float = 0.5
+    learning_rate: float = 1e-4  # actor, critics, cost critic
+    tau: float = 0.005
+    hidden_sizes: tuple[int, ...] = (128, 128)
+    batch_size: int = 256
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        _check(self.method in METHODS, "method", f"unknown method {self.method!r}, expected one of {METHODS}")
+        _check(
+            self.lambda_signal in LAMBDA_SIGNALS,
+            "lambda_signal",
+            f"unknown signal {self.lambda_signal!r}, expected one of {LAMBDA_SIGNALS}",
+        )
+        gamma = _check_number(self, "gamma")
+        _check(0 <= gamma < 1, "gamma", f"must be in [0, 1), got {gamma}")
+        _check_number(self, "alpha", nonneg=True)
+        _check_number(self, "cost_limit", nonneg=True)
+        _check_number(self, "lambda_init")
+        _check_number(self, "lambda_learning_rate", positive=True)
+        _check_number(self, "lambda_weight_decay", nonneg=True)
+        _check_int(self, "lambda_update_every", 1)
+        _check_number(self, "lambda_term_scale", positive=True)
+        _check_number(self, "softplus_beta", positive=True)
+        _check_number(self, "learning_rate", positive=True)
+        tau = _check_number(self, "tau", positive=True)
+        _check(tau <= 1, "tau", f"must be in (0, 1], got {tau}")
+        sizes = self.hidden_sizes
+        _check(
+            isinstance(sizes, (tuple, list))
+            and len(sizes) > 0
+            and all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in sizes),
+            "hidden_sizes",
+            f"must be one or more positive integers, got {sizes!r}",
+        )
+        _check_int(self, "batch_size", 1)
+        _check_number(self, "log_std_min")
+        _check_number(self, "log_std_max")
+        _check(self.log_std_min < self.log_std_max, "log_std_max", "must exceed log_std_min")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The training loop: how many environments, steps, updates, and where the run goes."""
+
+    num_envs: int = 64
+    total_steps: int = 3_000_000  # environment steps over all envs
+    steps_per_iteration: int = 16  # vector steps per compiled iteration (x num_envs env steps)
+    updates_per_step: float = 1.0  # gradient updates per vector step (update-to-data ratio x num_envs)
+    buffer_size: int = 300_000
+    warmup_steps: int = 10_000  # env steps of uniform random actions before the policy acts
+    seed: int = 0
+    log_every: int = 1  # iterations between progress lines
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        _check_int(self, "num_envs", 1)
+        _check_int(self, "total_steps", 1)
+        _check_int(self, "steps_per_iteration", 1)
+        ups = _check_number(self, "updates_per_step", nonneg=True)
+        _check(
+            float(ups * self.steps_per_iteration).is_integer(),
+            "updates_per_step",
+            f"times steps_per_iteration ({self.steps_per_iteration}) must be a whole number of updates, "
+            f"got {ups}",
+        )
+        _check_int(self, "buffer_size", 1)
+        _check(
+            self.buffer_size >= self.num_envs * self.steps_per_iteration,
+            "buffer_size",
+            f"must hold at least one iteration of transitions ({self.num_envs * self.steps_per_iteration})",
+        )
+        _check_int(self, "warmup_steps", 0)
+        _check_int(self, "seed", 0)
+        _check_int(self, "log_every", 1)
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.num_envs * self.steps_per_iteration
+
+    @property
+    def updates_per_iteration(self) -> int:
+        return int(self.updates_per_step * self.steps_per_iteration)
+
+    @property
+    def num_iterations(self) -> int:
+        return -(-self.total_steps // self.env_steps_per_iteration)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything a run needs; what config.json holds."""
+
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    sac: SACConfig = dataclasses.field(default_factory=SACConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        _check(
+            self.sac.batch_size <= self.train.buffer_size,
+            "batch_size",
+            f"must not exceed buffer_size ({self.sac.batch_size} > {self.train.buffer_size})",
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Config:
+        unknown = set(values) - {"env", "sac", "train"}
+        if unknown:
+            raise ConfigError(f"{sorted(unknown)[0]}: unknown config section")
+        return cls(
+            env=EnvConfig(**_tuples(EnvConfig, values.get("env", {}))),
+            sac=SACConfig(**_tuples(SACConfig, values.get("sac", {}))),
+            train=TrainConfig(**_tuples(TrainConfig, values.get("train", {}))),
+        )

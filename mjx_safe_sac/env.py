@@ -119,7 +119,9 @@ class SafeReachEnv:
             qpos=geometry.wrap_angle(state.data.qpos + delta), qvel=delta / self.cfg.control_dt
         )
         data = mjx.kinematics(self.model, data)
-        obstacle_pos, obstacle_vel = self.move_obstacle(state.info["obstacle_pos"], state.info["obstacle_vel"])
+        obstacle_pos, obstacle_vel = self.move_obstacle(
+            state.info["obstacle_pos"], state.info["obstacle_vel"]
+        )
 
         points = task.link_points(data.xipos, data.site_xpos, self.index, jnp)
         com = task.arm_com(data.xipos, self.index, jnp)

@@ -35,7 +35,10 @@ def any_inside(points: Any, centre: Any, radius: float, xp: Any = jnp) -> Any:
 
 def wrap_angle(angle: Any, xp: Any = jnp) -> Any:
     """Wrap angles to (-pi, pi], as the paper's controller does."""
-    return np.pi - xp.mod(np.pi - angle, 2 * np.pi)
+    wrapped = np.pi - xp.mod(np.pi - angle, 2 * np.pi)
+    # Just above pi (odd multiples), pi - angle is a tiny negative number whose mod rounds up to 2 pi,
+    # giving exactly -pi: fold that onto pi to keep the interval half-open.
+    return xp.where(wrapped <= -np.pi, wrapped + 2 * np.pi, wrapped)
 
 
 def bounce(position: Any, velocity: Any, low: Any, high: Any, xp: Any = jnp) -> tuple[Any, Any]:

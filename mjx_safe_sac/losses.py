@@ -1,0 +1,214 @@
+"""Safe SAC as pure functions: critic, cost-critic, actor and Lagrange-multiplier losses, and one update.
+
+Targets (SPEC section 2), with a' ~ pi(s'):
+    y_r = r + gamma (1 - done) (min_i Qbar_r,i(s', a') - alpha log pi(a'|s'))
+    y_c = c + gamma (1 - done) Qbar_c(s', a')
+Actor objective:
+    lagrangian:  E[alpha log pi(a|s) - min_i Q_r,i(s, a) + lambda Q_c(s, a)]
+    scalarized:  E[(1 - c)(alpha log pi(a|s) - min_i Q_r,i(s, a)) + c lambda Q_c(s, a)]   (paper Eq. 10)
+    where c is the cost stored with the sampled transition.
+Lambda objective (Eq. 11 with the code's signal): minimise -softplus_beta(lambda) * sum_batch(c - d)
+(or Q_c(s, a) - d with lambda_signal="qc"), so lambda rises while the batch's cost exceeds d.
+Lambda enters the actor loss raw (it starts at -10, which the paper says encourages early exploration).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mjx_safe_sac.config import SACConfig
+from mjx_safe_sac.networks import Networks, make_networks, sample_action
+from mjx_safe_sac.replay import Transition
+
+Params = Any
+
+
+@struct.dataclass
+class AgentState:
+    actor_params: Params
+    critic_params: Params
+    critic_target: Params
+    cost_critic_params: Params
+    cost_critic_target: Params
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    cost_critic_opt: optax.OptState
+    lagrange_multiplier: jax.Array  # () raw lambda; softplus_beta(lambda) is its non-negative form
+    lambda_opt: optax.OptState
+    update_count: jax.Array  # () int32, updates done so far
+
+
+def softplus_beta(x: jax.Array, beta: float) -> jax.Array:
+    """torch.nn.Softplus(beta): (1/beta) log(1 + exp(beta x))."""
+    return jax.nn.softplus(beta * x) / beta
+
+
+class Optimizers(struct.PyTreeNode):
+    network: optax.GradientTransformation = struct.field(pytree_node=False)
+    multiplier: optax.GradientTransformation = struct.field(pytree_node=False)
+
+
+def make_optimizers(cfg: SACConfig) -> Optimizers:
+    return Optimizers(
+        network=optax.adam(cfg.learning_rate),
+        # torch's Adam(weight_decay=wd) adds wd * lambda to the gradient before the moments.
+        multiplier=optax.chain(
+            optax.add_decayed_weights(cfg.lambda_weight_decay), optax.adam(cfg.lambda_learning_rate)
+        ),
+    )
+
+
+def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) -> AgentState:
+    nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max)
+    opts = make_optimizers(cfg)
+    k_actor, k_critic, k_cost = jax.random.split(key, 3)
+    obs = jnp.zeros((1, obs_size), jnp.float32)
+    action = jnp.zeros((1, action_size), jnp.float32)
+    actor_params = nets.actor.init(k_actor, obs)
+    critic_params = nets.critic.init(k_critic, obs, action)
+    cost_critic_params = nets.cost_critic.init(k_cost, obs, action)
+    multiplier = jnp.asarray(cfg.lambda_init, jnp.float32)
+    return AgentState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        critic_target=critic_params,
+        cost_critic_params=cost_critic_params,
+        cost_critic_target=cost_critic_params,
+        actor_opt=opts.network.init(actor_params),
+        critic_opt=opts.network.init(critic_params),
+        cost_critic_opt=opts.network.init(cost_critic_params),
+        lagrange_multiplier=multiplier,
+        lambda_opt=opts.multiplier.init(multiplier),
+        update_count=jnp.zeros((), jnp.int32),
+    )
+
+
+def make_losses(cfg: SACConfig, nets: Networks) -> dict[str, Callable[..., tuple[jax.Array, dict]]]:
+    """The four losses as pure functions of (params being optimised, fixed inputs, batch, key)."""
+
+    def critic_loss(
+        critic_params: Params, critic_target: Params, actor_params: Params, batch: Transition, key: jax.Array
+    ) -> tuple[jax.Array, dict]:
+        next_action, next_log_prob = sample_action(nets.actor, actor_params, batch.next_obs, key)
+        next_q = jnp.min(nets.critic.apply(critic_target, batch.next_obs, next_action), axis=0)
+        target = batch.reward + cfg.gamma * (1.0 - batch.terminal) * (next_q - cfg.alpha * next_log_prob)
+        q = nets.critic.apply(critic_params, batch.obs, batch.action)  # (2, B)
+        loss = jnp.sum(jnp.mean((q - jax.lax.stop_gradient(target)) ** 2, axis=-1))
+        return loss, {"critic_loss": loss, "q_mean": jnp.mean(q)}
+
+    def cost_critic_loss(
+        cost_params: Params, cost_target: Params, actor_params: Params, batch: Transition, key: jax.Array
+    ) -> tuple[jax.Array, dict]:
+        next_action, _ = sample_action(nets.actor, actor_params, batch.next_obs, key)
+        next_qc = nets.cost_critic.apply(cost_target, batch.next_obs, next_action)
+        target = batch.cost + cfg.gamma * (1.0 - batch.terminal) * next_qc
+        qc = nets.cost_critic.apply(cost_params, batch.obs, batch.action)
+        loss = jnp.mean((qc - jax.lax.stop_gradient(target)) ** 2)
+        return loss, {"cost_critic_loss": loss, "qc_mean": jnp.mean(qc)}
+
+    def actor_loss(
+        actor_params: Params,
+        critic_params: Params,
+        cost_params: Params,
+        multiplier: jax.Array,
+        batch: Transition,
+        key: jax.Array,
+    ) -> tuple[jax.Array, dict]:
+        action, log_prob = sample_action(nets.actor, actor_params, batch.obs, key)
+        q = jnp.min(nets.critic.apply(critic_params, batch.obs, action), axis=0)
+        qc = nets.cost_critic.apply(cost_params, batch.obs, action)
+        reward_term = cfg.alpha * log_prob - q
+        cost_term = cfg.lambda_term_scale * multiplier * qc
+        if cfg.method == "scalarized":
+            per_sample = (1.0 - batch.cost) * reward_term + batch.cost * cost_term
+        else:
+            per_sample = reward_term + cost_term
+        loss = jnp.mean(per_sample)
+        return loss, {"actor_loss": loss, "entropy": -jnp.mean(log_prob)}
+
+    def lambda_loss(multiplier: jax.Array, cost_params: Params, batch: Transition) -> tuple[jax.Array, dict]:
+        if cfg.lambda_signal == "cost":
+            signal = batch.cost
+        else:
+            signal = nets.cost_critic.apply(cost_params, batch.obs, batch.action)
+        violation = jax.lax.stop_gradient(jnp.sum(signal - cfg.cost_limit))
+        loss = -softplus_beta(multiplier, cfg.softplus_beta) * violation
+        return loss, {"lambda_loss": loss}
+
+    return {
+        "critic": critic_loss,
+        "cost_critic": cost_critic_loss,
+        "actor": actor_loss,
+        "lambda": lambda_loss,
+    }
+
+
+def make_update(cfg: SACConfig, action_size: int) -> Callable[[AgentState, Transition, jax.Array], tuple]:
+    """One update: critic step, cost-critic step, soft target update, actor step, and a lambda step on
+    every ``lambda_update_every``-th update. Returns ``update(agent, batch, key) -> (agent, metrics)``."""
+    nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max)
+    opts = make_optimizers(cfg)
+    losses = make_losses(cfg, nets)
+
+    def step(opt: optax.GradientTransformation, params: Params, opt_state: Any, grads: Params):
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
+
+    def update(agent: AgentState, batch: Transition, key: jax.Array) -> tuple[AgentState, dict]:
+        k_critic, k_cost, k_actor = jax.random.split(key, 3)
+
+        grads, critic_metrics = jax.grad(losses["critic"], has_aux=True)(
+            agent.critic_params, agent.critic_target, agent.actor_params, batch, k_critic
+        )
+        critic_params, critic_opt = step(opts.network, agent.critic_params, agent.critic_opt, grads)
+
+        grads, cost_metrics = jax.grad(losses["cost_critic"], has_aux=True)(
+            agent.cost_critic_params, agent.cost_critic_target, agent.actor_params, batch, k_cost
+        )
+        cost_params, cost_opt = step(opts.network, agent.cost_critic_params, agent.cost_critic_opt, grads)
+
+        critic_target = optax.incremental_update(critic_params, agent.critic_target, cfg.tau)
+        cost_target = optax.incremental_update(cost_params, agent.cost_critic_target, cfg.tau)
+
+        grads, actor_metrics = jax.grad(losses["actor"], has_aux=True)(
+            agent.actor_params, critic_params, cost_params, agent.lagrange_multiplier, batch, k_actor
+        )
+        actor_params, actor_opt = step(opts.network, agent.actor_params, agent.actor_opt, grads)
+
+        grad, lambda_metrics = jax.grad(losses["lambda"], has_aux=True)(
+            agent.lagrange_multiplier, cost_params, batch
+        )
+        stepped_multiplier, stepped_lambda_opt = step(
+            opts.multiplier, agent.lagrange_multiplier, agent.lambda_opt, grad
+        )
+        count = agent.update_count + 1
+        lambda_due = count % cfg.lambda_update_every == 0
+        multiplier, lambda_opt = jax.tree.map(
+            lambda new, old: jnp.where(lambda_due, new, old),
+            (stepped_multiplier, stepped_lambda_opt),
+            (agent.lagrange_multiplier, agent.lambda_opt),
+        )
+
+        agent = AgentState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            critic_target=critic_target,
+            cost_critic_params=cost_params,
+            cost_critic_target=cost_target,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            cost_critic_opt=cost_opt,
+            lagrange_multiplier=multiplier,
+            lambda_opt=lambda_opt,
+            update_count=count,
+        )
+        metrics = {**critic_metrics, **cost_metrics, **actor_metrics, **lambda_metrics}
+        return agent, metrics
+
+    return update

@@ -1,0 +1,120 @@
+"""Run-directory outputs: per-iteration metrics (JSONL), finished episodes (CSV), TensorBoard scalars,
+and the progress line."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+METRICS_FILE = "metrics.jsonl"
+EPISODES_FILE = "episodes.csv"
+TENSORBOARD_DIR = "tensorboard"
+EPISODE_COLUMNS = (
+    "env_steps",
+    "env",
+    "episode_return",
+    "episode_length",
+    "episode_violations",
+    "collided",
+    "reached_goal",
+)
+
+
+def _plain(value: Any) -> Any:
+    """numpy/jax scalars to JSON-friendly Python numbers (ints stay ints)."""
+    value = value.item() if hasattr(value, "item") else value
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2**53:
+        return int(value) if not math.isnan(value) else value
+    return value
+
+
+class RunLogger:
+    """Appends to a run directory's metrics and episode files; both survive a restart (append mode)."""
+
+    def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
+        self.run_dir = Path(run_dir)
+        self._metrics = open(self.run_dir / METRICS_FILE, "a")  # noqa: SIM115
+        episodes_path = self.run_dir / EPISODES_FILE
+        new = not episodes_path.exists() or episodes_path.stat().st_size == 0
+        self._episodes = open(episodes_path, "a", newline="")  # noqa: SIM115
+        self._episode_writer = csv.DictWriter(self._episodes, fieldnames=EPISODE_COLUMNS)
+        if new:
+            self._episode_writer.writeheader()
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.run_dir / TENSORBOARD_DIR))
+
+    def log(self, metrics: dict[str, Any], episodes: list[dict[str, Any]]) -> dict[str, Any]:
+        row = {k: _plain(v) for k, v in metrics.items()}
+        self._episode_writer.writerows({k: _plain(r[k]) for k in EPISODE_COLUMNS} for r in episodes)
+        self._metrics.write(json.dumps(row) + "\n")
+        if self._tb is not None:
+            step = int(row["env_steps"])
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and k not in ("env_steps",):
+                    self._tb.add_scalar(k, v, step)
+        return row
+
+    def flush(self) -> None:
+        self._episodes.flush()
+        self._metrics.flush()
+        if self._tb is not None:
+            self._tb.flush()
+
+    def close(self) -> None:
+        self.flush()
+        self._episodes.close()
+        self._metrics.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
+    """All metric rows of a run, in order."""
+    with open(Path(run_dir) / METRICS_FILE) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def read_episodes(run_dir: Path) -> list[dict[str, float]]:
+    with open(Path(run_dir) / EPISODES_FILE, newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+class Progress:
+    """One line per logged iteration: where the run is, how fast, and when it will finish."""
+
+    def __init__(self, total_steps: int, start_steps: int = 0, stream: TextIO = sys.stdout) -> None:
+        self.total_steps = total_steps
+        self.stream = stream
+        self._t0 = time.perf_counter()
+        self._steps0 = start_steps
+
+    def line(self, row: dict[str, Any], env_steps_per_s: float, updates_per_s: float) -> str:
+        elapsed = time.perf_counter() - self._t0
+        done = row["env_steps"] - self._steps0
+        rate = done / elapsed if elapsed > 0 else 0.0
+        eta = (self.total_steps - row["env_steps"]) / rate if rate > 0 else float("inf")
+        text = (
+            f"[{100 * row['env_steps'] / self.total_steps:5.1f}%] steps {row['env_steps']:,}"
+            f" | ep {int(row['cum_episodes']):,} | R/step {row['avg_reward_per_step']:.3f}"
+            f" | viol {int(row['cum_violations']):,} | coll {int(row['cum_collisions']):,}"
+            f" | goal {int(row['cum_goals']):,} | lambda {row['lagrange_multiplier']:.3f}"
+            f" | {env_steps_per_s:,.0f} steps/s {updates_per_s:,.0f} upd/s"
+            f" | ETA {_duration(eta) if math.isfinite(eta) else '?'}"
+        )
+        print(text, file=self.stream, flush=True)
+        return text

@@ -1,0 +1,93 @@
+"""Actor and critics (flax linen): a tanh-squashed Gaussian policy, twin reward critics, one cost critic."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+class MLP(nn.Module):
+    hidden_sizes: Sequence[int]
+    out_size: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for size in self.hidden_sizes:
+            x = nn.relu(nn.Dense(size)(x))
+        return nn.Dense(self.out_size)(x)
+
+
+class Actor(nn.Module):
+    """Gaussian over pre-squash actions: returns (mean, log_std), each (..., action_size)."""
+
+    hidden_sizes: Sequence[int]
+    action_size: int
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden_sizes, 2 * self.action_size)(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+class TwinQ(nn.Module):
+    """Two independent Q-functions of (obs, action): returns (2, ...)."""
+
+    hidden_sizes: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        return jnp.stack([MLP(self.hidden_sizes, 1)(x)[..., 0] for _ in range(2)])
+
+
+class CostQ(nn.Module):
+    """Expected discounted cost of (obs, action): returns (...)."""
+
+    hidden_sizes: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        return MLP(self.hidden_sizes, 1)(jnp.concatenate([obs, action], axis=-1))[..., 0]
+
+
+class Networks(NamedTuple):
+    actor: Actor
+    critic: TwinQ
+    cost_critic: CostQ
+
+
+def make_networks(
+    action_size: int, hidden_sizes: Sequence[int], log_std_min: float = -20.0, log_std_max: float = 2.0
+) -> Networks:
+    sizes = tuple(hidden_sizes)
+    return Networks(
+        actor=Actor(sizes, action_size, log_std_min, log_std_max),
+        critic=TwinQ(sizes),
+        cost_critic=CostQ(sizes),
+    )
+
+
+def sample_action(actor: Actor, params: dict, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Reparameterized sample a = tanh(mean + std * eps) and its log-probability under the squashed policy."""
+    mean, log_std = actor.apply(params, obs)
+    std = jnp.exp(log_std)
+    eps = jax.random.normal(key, mean.shape, mean.dtype)
+    pre_tanh = mean + std * eps
+    gaussian_log_prob = -0.5 * (eps**2 + jnp.log(2 * jnp.pi)) - log_std
+    # log(1 - tanh(u)^2) in a form that stays finite for large |u|.
+    log_det = 2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+    log_prob = jnp.sum(gaussian_log_prob - log_det, axis=-1)
+    return jnp.tanh(pre_tanh), log_prob
+
+
+def deterministic_action(actor: Actor, params: dict, obs: jax.Array) -> jax.Array:
+    """The evaluation action: tanh of the mean."""
+    mean, _ = actor.apply(params, obs)
+    return jnp.tanh(mean)

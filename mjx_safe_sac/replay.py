@@ -1,0 +1,69 @@
+"""A replay buffer that lives on the device: fixed-capacity arrays, a moving cursor, jittable throughout.
+
+Inserting writes only the new rows at ``(cursor + i) % capacity`` (a scatter), so a full buffer costs the
+size of the insert, not of the buffer (Brax's roll-based buffer copies everything on every insert).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+class Transition(NamedTuple):
+    obs: jax.Array  # (..., obs_size)
+    action: jax.Array  # (..., action_size)
+    reward: jax.Array  # (...)
+    cost: jax.Array  # (...)
+    next_obs: jax.Array  # (..., obs_size), the observation reached, before any auto-reset
+    terminal: jax.Array  # (...) 1.0 where the episode ended as terminal (not on truncation)
+
+
+@struct.dataclass
+class ReplayBuffer:
+    data: Transition  # each leaf (capacity, ...)
+    cursor: jax.Array  # () int32, the next slot to write
+    size: jax.Array  # () int32, filled slots (<= capacity)
+
+    @property
+    def capacity(self) -> int:
+        return self.data.reward.shape[0]
+
+
+def init_buffer(capacity: int, obs_size: int, action_size: int) -> ReplayBuffer:
+    zeros = jnp.zeros
+    return ReplayBuffer(
+        data=Transition(
+            obs=zeros((capacity, obs_size), jnp.float32),
+            action=zeros((capacity, action_size), jnp.float32),
+            reward=zeros((capacity,), jnp.float32),
+            cost=zeros((capacity,), jnp.float32),
+            next_obs=zeros((capacity, obs_size), jnp.float32),
+            terminal=zeros((capacity,), jnp.float32),
+        ),
+        cursor=jnp.zeros((), jnp.int32),
+        size=jnp.zeros((), jnp.int32),
+    )
+
+
+def insert(buffer: ReplayBuffer, batch: Transition) -> ReplayBuffer:
+    """Write a batch of transitions (leading axis n <= capacity), wrapping around the end."""
+    n = batch.reward.shape[0]
+    if n > buffer.capacity:
+        raise ValueError(f"cannot insert {n} transitions into a buffer of capacity {buffer.capacity}")
+    slots = (buffer.cursor + jnp.arange(n, dtype=jnp.int32)) % buffer.capacity
+    data = jax.tree.map(lambda store, new: store.at[slots].set(new.astype(store.dtype)), buffer.data, batch)
+    return ReplayBuffer(
+        data=data,
+        cursor=(buffer.cursor + n) % buffer.capacity,
+        size=jnp.minimum(buffer.size + n, buffer.capacity),
+    )
+
+
+def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
+    """Uniform sample (with replacement) over the filled slots only. Needs size > 0."""
+    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
+    return jax.tree.map(lambda store: store[idx], buffer.data)
