@@ -21,7 +21,7 @@
   <worldbody>
     <light name="key" pos="0 0 3" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>
     <geom name="floor" type="plane" size="2 2 0.05" material="grid" contype="0" conaffinity="0"/>
-    <camera name="overview" pos="2.1 1.9 1.6" xyaxes="-0.67 0.74 0 -0.33 -0.3 0.89"/>
+    <camera name="overview" pos="0.5 -2.5 2.8" xyaxes="0.980 0.200 0 -0.141 0.693 0.707" fovy="50"/>
 
     <body name="goal" mocap="true" pos="-0.110 -0.595 0.298">
       <geom name="goal_geom" type="sphere" size="0.03" rgba="0.1 0.8 0.2 1" contype="0" conaffinity="0"/>
