@@ -1,0 +1,195 @@
+"""Throughput of the compiled training iteration, the FLOPs of one update, and the ring buffer's insert cost.
+
+    python bench/train_throughput.py [--num-envs 64] [--iterations 20] [--json PATH]
+
+Prints, for the default config at the given env count: env-steps/s and gradient updates/s of the whole
+iteration (collect + insert + updates), the same with updates off (collect only) and with collection
+amortized away (updates only); the FLOPs of one update (XLA's own cost analysis of the compiled update,
+beside an analytic count of the dense layers) and the GFLOP/s that implies, next to this machine's
+measured float32 matmul rate; and the time of one buffer insert at 10% and 100% full.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
+from mjx_safe_sac import replay
+from mjx_safe_sac.config import Config, TrainConfig
+from mjx_safe_sac.losses import init_agent, make_update
+from mjx_safe_sac.train import make_trainer
+
+OBS, ACT = 48, 6
+
+
+def timed(fn, *args, repeats: int = 5) -> float:
+    """Median seconds of ``fn(*args)`` after two warm-up calls (compile, then a re-dispatch)."""
+    for _ in range(2):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def iteration_rate(cfg: Config, iterations: int) -> tuple[float, float]:
+    """(env-steps/s, updates/s) of the jitted iteration, with the buffer already past learning_starts."""
+    trainer = make_trainer(cfg)
+    iteration = jax.jit(trainer.iteration, donate_argnums=0)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    tc = cfg.train
+    warm = -(-max(tc.warmup_steps, cfg.sac.batch_size) // tc.env_steps_per_iteration) + 2
+    for _ in range(warm):
+        state, metrics, _ = iteration(state)
+    jax.block_until_ready(state)
+    assert tc.updates_per_iteration == 0 or bool(metrics["learning"])
+    t = time.perf_counter()
+    for _ in range(iterations):
+        state, metrics, _ = iteration(state)
+    jax.block_until_ready(state)
+    dt = time.perf_counter() - t
+    return iterations * tc.env_steps_per_iteration / dt, iterations * tc.updates_per_iteration / dt
+
+
+def dense_flops(cfg: Config) -> float:
+    """Analytic count: 2*in*out per sample per dense layer forward, x3 for forward + backward (weights and
+    inputs), over the networks each loss runs, at the batch size."""
+    sizes = cfg.sac.hidden_sizes
+
+    def mlp(n_in: int, n_out: int) -> int:
+        dims = [n_in, *sizes, n_out]
+        return sum(2 * a * b for a, b in zip(dims[:-1], dims[1:], strict=True))
+
+    actor, q = mlp(OBS, 2 * ACT), mlp(OBS + ACT, 1)
+    fwd_only, fwd_bwd = 1, 3
+    per_sample = (
+        # critic loss: actor(s') and 2 target Qs forward; 2 online Qs forward+backward
+        actor * fwd_only + 2 * q * fwd_only + 2 * q * fwd_bwd
+        # cost critic loss: actor(s') and target Qc forward; Qc forward+backward
+        + actor * fwd_only + q * fwd_only + q * fwd_bwd
+        # actor loss: actor, 2 Qs and Qc forward+backward (gradients flow through the critics to the action)
+        + actor * fwd_bwd + 3 * q * fwd_bwd
+    )  # fmt: skip
+    return float(per_sample * cfg.sac.batch_size)
+
+
+def update_flops(cfg: Config) -> float:
+    agent = init_agent(cfg.sac, OBS, ACT, jax.random.PRNGKey(0))
+    batch = replay.sample(replay.init_buffer(1024, OBS, ACT), jax.random.PRNGKey(1), cfg.sac.batch_size)
+    compiled = jax.jit(make_update(cfg.sac, ACT)).lower(agent, batch, jax.random.PRNGKey(2)).compile()
+    analysis = compiled.cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list) else analysis
+    return float(analysis.get("flops", float("nan")))
+
+
+def matmul_gflops(n: int = 1024) -> float:
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    return 2 * n**3 / timed(f, a, repeats=10) / 1e9
+
+
+def insert_times(capacity: int, insert_size: int) -> dict[str, float]:
+    """Seconds per insert of ``insert_size`` transitions into a buffer 10% full and 100% full."""
+    insert = jax.jit(replay.insert, donate_argnums=0)
+    rng = np.random.default_rng(0)
+    batch = replay.Transition(
+        obs=jnp.asarray(rng.normal(size=(insert_size, OBS)), jnp.float32),
+        action=jnp.asarray(rng.normal(size=(insert_size, ACT)), jnp.float32),
+        reward=jnp.zeros(insert_size),
+        cost=jnp.zeros(insert_size),
+        next_obs=jnp.asarray(rng.normal(size=(insert_size, OBS)), jnp.float32),
+        terminal=jnp.zeros(insert_size),
+    )
+    out = {}
+    for label, fill in (("10%", 0.1), ("100%", 1.0)):
+        buf = replay.init_buffer(capacity, OBS, ACT)
+        buf = buf.replace(
+            size=jnp.int32(int(capacity * fill)), cursor=jnp.int32(int(capacity * fill) % capacity)
+        )
+        for _ in range(3):  # warm-up (compile) with the donated buffer threaded through
+            buf = insert(buf, batch)
+        jax.block_until_ready(buf)
+        times = []
+        for _ in range(30):
+            t = time.perf_counter()
+            buf = insert(buf, batch)
+            jax.block_until_ready(buf)
+            times.append(time.perf_counter() - t)
+        out[label] = statistics.median(times)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--num-envs", type=int, default=64)
+    parser.add_argument("--iterations", type=int, default=20, help="timed iterations per configuration")
+    parser.add_argument("--json", type=str, default=None, help="also write the numbers here")
+    args = parser.parse_args()
+
+    base = Config(train=TrainConfig(num_envs=args.num_envs, warmup_steps=0))
+    tc = base.train
+    variants = {
+        "full iteration": base,
+        "collect only (no updates)": dataclasses.replace(
+            base, train=dataclasses.replace(tc, updates_per_step=0.0)
+        ),
+        "updates-dominated (1 update per env step)": dataclasses.replace(
+            base, train=dataclasses.replace(tc, steps_per_iteration=1, updates_per_step=float(args.num_envs))
+        ),
+    }
+    results: dict = {
+        "num_envs": args.num_envs,
+        "config": {k: getattr(tc, k) for k in ("steps_per_iteration", "updates_per_step", "buffer_size")},
+    }
+    print(
+        f"{args.num_envs} envs, batch {base.sac.batch_size}, hidden {base.sac.hidden_sizes}, buffer {tc.buffer_size:,}"
+    )
+    print(f"{'configuration':36s} {'env-steps/s':>12s} {'updates/s':>10s}")
+    for name, cfg in variants.items():
+        steps, updates = iteration_rate(cfg, args.iterations)
+        results[name] = {"env_steps_per_s": steps, "updates_per_s": updates}
+        print(f"{name:36s} {steps:12,.0f} {updates:10,.1f}")
+
+    xla = update_flops(base)
+    analytic = dense_flops(base)
+    peak = matmul_gflops()
+    ups = results["updates-dominated (1 update per env step)"]["updates_per_s"]
+    results.update(
+        update_flops_xla=xla,
+        update_flops_analytic=analytic,
+        matmul_gflops=peak,
+        update_gflops=xla * ups / 1e9,
+    )
+    print(
+        f"\nFLOPs of one update: {xla / 1e6:.1f} M (XLA cost analysis), {analytic / 1e6:.1f} M (dense layers, analytic)"
+    )
+    print(
+        f"updates-only rate {ups:.1f}/s -> {xla * ups / 1e9:.1f} GFLOP/s; 1024x1024 f32 matmul here: {peak:.1f} GFLOP/s"
+    )
+    print(f"ceiling at the matmul rate: {peak * 1e9 / xla:.0f} updates/s")
+
+    inserts = insert_times(tc.buffer_size, tc.env_steps_per_iteration)
+    results["insert_seconds"] = inserts
+    print(
+        f"\nring buffer insert of {tc.env_steps_per_iteration} transitions into {tc.buffer_size:,}: "
+        f"{inserts['10%'] * 1e3:.3f} ms at 10% full, {inserts['100%'] * 1e3:.3f} ms at 100% full"
+    )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
