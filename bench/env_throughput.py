@@ -1,0 +1,119 @@
+"""Environment throughput: the batched MJX step under jit beside the Gymnasium (MuJoCo C) env.
+
+The MJX number is the full step (kinematics, obstacle, costs, observation, auto-reset) with random
+actions, ``jax.jit`` of a ``lax.scan`` over ``jax.vmap(env.step)``: compiled once per env count, called
+twice to warm up, then the median of a few timed calls. The Gymnasium number is one env stepped from
+Python with random actions, resetting when an episode ends.
+
+    python bench/env_throughput.py [--envs 1 64 1024] [--steps 1000] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+import mjx_safe_sac  # noqa: F401  (sets the XLA:CPU flag before JAX starts)
+from mjx_safe_sac import task
+from mjx_safe_sac.env import SafeReachEnv, State, batch_reset
+
+
+def mjx_steps_per_second(env: SafeReachEnv, num_envs: int, steps: int, repeats: int) -> float:
+    """Env-steps/s of ``steps`` batched steps of ``num_envs`` envs, compiled once, after two warm-ups."""
+    step = jax.vmap(env.step)
+
+    @jax.jit
+    def rollout(state: State, key: jax.Array) -> tuple[State, jax.Array, jax.Array]:
+        def body(carry: tuple[State, jax.Array], _: None) -> tuple[tuple[State, jax.Array], jax.Array]:
+            state, key = carry
+            key, sub = jax.random.split(key)
+            action = jax.random.uniform(sub, (num_envs, task.ACTION_SIZE), minval=-1.0, maxval=1.0)
+            state = step(state, action)
+            return (state, key), state.cost.sum()
+
+        (state, key), costs = jax.lax.scan(body, (state, key), None, length=steps)
+        return state, key, costs.sum()
+
+    state = batch_reset(env, jax.random.PRNGKey(0), num_envs)
+    key = jax.random.PRNGKey(1)
+    # Two warm-up calls: the first compiles; the second catches a recompile for changed argument
+    # shardings (outputs of the first call are committed, eager inputs are not).
+    for _ in range(2):
+        state, key, total = rollout(state, key)
+        total.block_until_ready()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        state, key, total = rollout(state, key)
+        total.block_until_ready()
+        times.append(time.perf_counter() - start)
+    return num_envs * steps / statistics.median(times)
+
+
+def gym_steps_per_second(steps: int) -> float:
+    """Steps/s of the Gymnasium env on MuJoCo C, one env, random actions, resets included."""
+    from mjx_safe_sac.gym_env import SafeReachGymEnv  # the optional gym extra
+
+    env = SafeReachGymEnv()
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-1.0, 1.0, (steps, task.ACTION_SIZE)).astype(np.float32)
+    for action in actions[: min(100, steps)]:  # warm-up
+        env.step(action)
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 64, 1024], help="env counts to time")
+    parser.add_argument("--steps", type=int, default=1000, help="steps per timed call (per env)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per env count (median taken)")
+    parser.add_argument("--gym-steps", type=int, default=5000, help="steps of the Gymnasium env to time")
+    parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = parser.parse_args(argv)
+    if args.steps < 1 or args.repeats < 1 or args.gym_steps < 1 or min(args.envs) < 1:
+        parser.error("--envs, --steps, --repeats and --gym-steps must be positive")
+
+    env = SafeReachEnv()
+    gym_rate = gym_steps_per_second(args.gym_steps)
+    rows = []
+    print(f"{'envs':>6}  {'MJX env-steps/s':>16}  {'gym steps/s':>12}  {'MJX / gym':>9}")
+    for n in args.envs:
+        rate = mjx_steps_per_second(env, n, args.steps, args.repeats)
+        rows.append(
+            {"num_envs": n, "mjx_steps_per_s": rate, "gym_steps_per_s": gym_rate, "ratio": rate / gym_rate}
+        )
+        print(f"{n:>6}  {rate:>16,.0f}  {gym_rate:>12,.0f}  {rate / gym_rate:>9.1f}", flush=True)
+
+    result = {
+        "steps_per_call": args.steps,
+        "repeats": args.repeats,
+        "gym_steps": args.gym_steps,
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0]),
+        "machine": platform.machine(),
+        "rows": rows,
+    }
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+"""The same task as a Gymnasium environment, on MuJoCo's C bindings and numpy float64.
+
+It is the reference the MJX environment is checked against (tests/test_env_crosscheck.py), and it lets
+users run the task with the libraries they already use (Stable-Baselines3, OmniSafe, CleanRL). Gymnasium
+is the optional ``gym`` extra: ``import mjx_safe_sac`` never imports this module.
+
+It mirrors ``env.SafeReachEnv.step`` step for step (action clip, angle wrap, kinematics, obstacle bounce,
+then the task quantities from ``task.step_quantities``), with Gymnasium's conventions on top:
+
+* ``terminated`` on a collision or on reaching the goal, ``truncated`` at ``max_episode_steps``;
+* the cost is ``info["cost"]`` (1.0 while a point of L is inside the hazard shell H);
+* ``reset()`` puts the arm home and leaves the obstacle where it is (SPEC: it never resets), except on
+  the first reset, a seeded reset, or with ``options={"reset_obstacle": True}``. The MJX env's
+  auto-reset corresponds to calling ``reset()`` right after an episode ended.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+
+try:
+    import gymnasium
+    from gymnasium import spaces
+except ImportError as exc:  # the optional extra is missing: say how to get it
+    raise ImportError(
+        "mjx_safe_sac.gym_env needs gymnasium: pip install 'mjx-safe-sac[gym]' (or pip install gymnasium)"
+    ) from exc
+
+from mjx_safe_sac import geometry, task
+from mjx_safe_sac.config import EnvConfig
+
+ENV_ID = "mjx_safe_sac/SafeReach-v0"
+
+
+class SafeReachGymEnv(gymnasium.Env):
+    """UR5 reaching a fixed goal while a sphere sweeps back and forth through its path (MuJoCo C)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, cfg: EnvConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or EnvConfig()
+        self.model = mujoco.MjModel.from_xml_path(self.cfg.model_path)
+        self.data = mujoco.MjData(self.model)
+        self.index = task.model_index(self.model)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(task.OBS_SIZE,), dtype=np.float64)
+        # float32 actions: what Stable-Baselines3 and most policies hand over; the env computes in float64.
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(task.ACTION_SIZE,), dtype=np.float32)
+
+        self._home_qpos = np.asarray(self.cfg.home_qpos, dtype=np.float64)
+        self._low = np.asarray(self.cfg.obstacle_low, dtype=np.float64)
+        self._high = np.asarray(self.cfg.obstacle_high, dtype=np.float64)
+        self._phase_steps = task.obstacle_phase_steps(self.cfg)
+        self.obstacle_pos: np.ndarray | None = None  # set by the first reset
+        self.obstacle_vel: np.ndarray | None = None
+        self.elapsed_steps = 0
+        self._obstacle_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "obstacle")
+        self._obstacle_geoms = np.flatnonzero(self.model.geom_bodyid == self._obstacle_body)
+        # The goal marker is fixed: place it once so a render of self.data shows it where the task has it.
+        self.data.mocap_pos[self.index.goal_mocap] = self.cfg.goal
+
+    # -- the obstacle ---------------------------------------------------------------------------------
+
+    def _initial_obstacle(self) -> tuple[np.ndarray, np.ndarray]:
+        pos = np.asarray(self.cfg.obstacle_start, dtype=np.float64)
+        vel = np.asarray(self.cfg.obstacle_velocity, dtype=np.float64)
+        if self.cfg.obstacle_phase == "random":
+            # Same construction as the MJX env: a random number of steps along the obstacle's own path.
+            for _ in range(int(self.np_random.integers(0, self._phase_steps))):
+                pos, vel = geometry.bounce(pos, vel, self._low, self._high, xp=np)
+        return pos, vel
+
+    # -- Gymnasium API --------------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Arm at home; the obstacle keeps moving, except on the first reset, a seeded one, or on request.
+
+        A seeded reset restarts the obstacle too (its random phase included), so that the same seed gives
+        the same episode, as Gymnasium promises; unseeded resets between episodes leave it moving.
+        """
+        super().reset(seed=seed)
+        restart = seed is not None or (options or {}).get("reset_obstacle", False)
+        if self.obstacle_pos is None or restart:
+            self.obstacle_pos, self.obstacle_vel = self._initial_obstacle()
+        self.elapsed_steps = 0
+        self.data.qpos[:] = self._home_qpos
+        self.data.qvel[:] = 0.0
+        mujoco.mj_kinematics(self.model, self.data)
+        self._place_obstacle()
+        q = self._quantities()
+        return q.obs, self._info(q)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply a joint-angle increment, move the obstacle, score the step (no auto-reset)."""
+        if self.obstacle_pos is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, dtype=np.float64).reshape(task.ACTION_SIZE)
+        delta = self.cfg.action_scale * np.clip(action, -1.0, 1.0)
+        self.data.qpos[:] = geometry.wrap_angle(self.data.qpos + delta, xp=np)
+        self.data.qvel[:] = delta / self.cfg.control_dt
+        mujoco.mj_kinematics(self.model, self.data)
+        self.obstacle_pos, self.obstacle_vel = geometry.bounce(
+            self.obstacle_pos, self.obstacle_vel, self._low, self._high, xp=np
+        )
+        self._place_obstacle()
+        q = self._quantities()
+        self.elapsed_steps += 1
+        terminated = bool(q.collided or q.reached_goal)
+        truncated = self.elapsed_steps >= self.cfg.max_episode_steps and not terminated
+        return q.obs, float(q.reward), terminated, truncated, self._info(q)
+
+    # -- helpers --------------------------------------------------------------------------------------
+
+    def _place_obstacle(self) -> None:
+        """Move the obstacle's mocap body, so a render of ``self.data`` shows it where the task has it.
+
+        Its frames are set directly (a mocap body on the world with identity orientation sits exactly at
+        its mocap position, its geoms at their offsets from it): the arm's kinematics do not depend on
+        the obstacle, so this keeps env.py's order (kinematics, then the obstacle) without a second
+        kinematics pass.
+        """
+        self.data.mocap_pos[self.index.obstacle_mocap] = self.obstacle_pos
+        self.data.xpos[self._obstacle_body] = self.obstacle_pos
+        geoms = self._obstacle_geoms
+        self.data.geom_xpos[geoms] = self.obstacle_pos + self.model.geom_pos[geoms]
+
+    def _quantities(self) -> task.StepQuantities:
+        points = task.link_points(self.data.xipos, self.data.site_xpos, self.index, np)
+        com = task.arm_com(self.data.xipos, self.index, np)
+        return task.step_quantities(
+            self.cfg, points, com, self.data.qpos.copy(), self.data.qvel.copy(), self.obstacle_pos, np
+        )
+
+    def _info(self, q: task.StepQuantities) -> dict[str, Any]:
+        return {
+            "cost": float(q.cost),
+            "collided": bool(q.collided),
+            "reached_goal": bool(q.reached_goal),
+            "obstacle_pos": self.obstacle_pos.copy(),
+            "obstacle_vel": self.obstacle_vel.copy(),
+        }
+
+
+def register() -> None:
+    """Register ``ENV_ID`` with Gymnasium, so ``gymnasium.make(ENV_ID)`` works (idempotent)."""
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point=SafeReachGymEnv)
+
+
+register()

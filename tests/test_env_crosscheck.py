@@ -1,0 +1,166 @@
+"""The MJX environment against MuJoCo C: kinematics and observation, then whole episodes step by step."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mjx_safe_sac import task
+from mjx_safe_sac.config import EnvConfig
+from mjx_safe_sac.env import SafeReachEnv, batch_reset
+from mjx_safe_sac.gym_env import SafeReachGymEnv
+
+LINK_BODIES = ("upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")
+# Short episodes so that one 720-step rollout sees collisions, the goal and truncations.
+CFG = EnvConfig(max_episode_steps=250)
+
+
+@pytest.fixture(scope="module")
+def mjx_env() -> SafeReachEnv:
+    return SafeReachEnv(CFG)
+
+
+@pytest.fixture(scope="module")
+def mj_model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(CFG.model_path)
+
+
+def reference_observation(
+    model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray, obstacle: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The 48 numbers, written out from MjData with plain numpy (not through task.py), and the 6 points."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)  # fills subtree_com
+    points = np.array(
+        [data.xipos[model.body(n).id] for n in LINK_BODIES] + [data.site_xpos[model.site("ee").id]]
+    )
+    com = data.subtree_com[model.body("base").id]
+    centre_dist = np.sqrt(((points - obstacle) ** 2).sum(axis=1))
+    to_obstacle = np.clip(centre_dist - CFG.obstacle_radius, 0.0, None)
+    to_hazard = np.clip(centre_dist - CFG.hazard_radius, 0.0, None)
+    obs = np.concatenate([com, qvel, qpos, obstacle, to_obstacle, points.ravel(), to_hazard])
+    return obs, points
+
+
+def test_observation_equals_mujoco_c(mjx_env: SafeReachEnv, mj_model: mujoco.MjModel) -> None:
+    """One MJX step from random joint angles, obstacles and actions; every number against MuJoCo C."""
+    n = 32
+    rng = np.random.default_rng(5)
+    q0 = rng.uniform(-np.pi, np.pi, (n, 6))
+    action = rng.uniform(-1.3, 1.3, (n, 6))  # beyond [-1, 1] on purpose: the env clips
+    delta = CFG.action_scale * np.clip(action, -1.0, 1.0)
+    # The reference wrap, written independently of geometry.wrap_angle.
+    qpos = np.angle(np.exp(1j * (q0.astype(np.float32).astype(np.float64) + delta)))
+
+    state = batch_reset(mjx_env, jax.random.PRNGKey(0), n)
+    velocity = np.asarray(state.info["obstacle_vel"])
+    # Obstacles (after this step's move) near a random point of L, so that the distance blocks see zeros
+    # and positive values and the cost takes both values.
+    obstacle = np.empty((n, 3))
+    for i in range(n):
+        _, points = reference_observation(mj_model, qpos[i], np.zeros(6), np.zeros(3))
+        offset = rng.normal(size=3)
+        obstacle[i] = points[rng.integers(6)] + offset / np.linalg.norm(offset) * rng.uniform(0.1, 0.7)
+    state = state.replace(
+        data=state.data.replace(qpos=jnp.asarray(q0, jnp.float32)),
+        info={**state.info, "obstacle_pos": jnp.asarray(obstacle - velocity, jnp.float32)},
+    )
+    stepped = jax.jit(jax.vmap(mjx_env.step))(state, jnp.asarray(action, jnp.float32))
+
+    index, costs = mjx_env.index, []
+    for i in range(n):
+        ref_obs, ref_points = reference_observation(mj_model, qpos[i], delta[i] / CFG.control_dt, obstacle[i])
+        got = np.asarray(stepped.info["final_obs"][i], dtype=np.float64)
+        np.testing.assert_allclose(got, ref_obs, atol=1e-5, rtol=0, err_msg=f"env {i}")
+        if not stepped.done[i]:  # (a collision puts the arm back home in the same step)
+            # The physics data itself: link centres of mass, EE site, and the arm's centre of mass.
+            data = jax.tree.map(lambda x, i=i: np.asarray(x[i], dtype=np.float64), stepped.data)
+            points = np.concatenate([data.xipos[index.link_bodies], data.site_xpos[[index.ee_site]]])
+            np.testing.assert_allclose(points, ref_points, atol=1e-5, rtol=0)
+            np.testing.assert_allclose(task.arm_com(data.xipos, index, np), ref_obs[:3], atol=1e-5, rtol=0)
+        hazard = np.sqrt(((ref_points - ref_obs[15:18]) ** 2).sum(1)) < CFG.hazard_radius
+        assert float(stepped.cost[i]) == float(hazard.any())
+        costs.append(float(stepped.cost[i]))
+    assert 0 < sum(costs) < n
+    # Some collided (their final_obs was checked too), most did not (their data was checked too).
+    assert 0 < float(stepped.done.sum()) < 0.75 * n
+
+
+def toward(gym_env: SafeReachGymEnv, target: np.ndarray) -> np.ndarray:
+    """A damped least-squares step of the EE toward a target, computed with MuJoCo C, as an action."""
+    model, data = gym_env.model, gym_env.data
+    mujoco.mj_comPos(model, data)  # the Jacobian needs it; the env computes kinematics only
+    jac = np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jac, None, gym_env.index.ee_site)
+    error = target - data.site_xpos[gym_env.index.ee_site]
+    dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-2 * np.eye(3), error)
+    a = dq / CFG.action_scale
+    return a / max(1.0, np.abs(a).max())
+
+
+def test_mjx_and_gym_episodes_agree(mjx_env: SafeReachEnv) -> None:
+    """720 steps of the same scripted actions: chase the obstacle (collision), reach for the goal, flail
+    at random with out-of-range actions (truncation), in turn; the obstacle bounces off x = 1.6 on the way."""
+    gym_env = SafeReachGymEnv(CFG)
+    step = jax.jit(mjx_env.step)
+    state = jax.jit(mjx_env.reset)(jax.random.PRNGKey(0))
+    obs, _ = gym_env.reset(seed=0)
+    np.testing.assert_allclose(np.asarray(state.obs), obs, atol=1e-5, rtol=0)
+
+    rng = np.random.default_rng(0)
+    modes = ("obstacle", "goal", "random")
+    episode, episode_return, episode_cost, episode_length = 0, 0.0, 0.0, 0
+    events = {"collided": 0, "reached_goal": 0, "truncated": 0, "bounces": 0}
+    velocity = np.asarray(state.info["obstacle_vel"])
+    for t in range(720):
+        mode = modes[episode % 3]
+        if mode == "obstacle":
+            action = toward(gym_env, gym_env.obstacle_pos)
+        elif mode == "goal":
+            action = toward(gym_env, np.asarray(CFG.goal))
+        else:
+            action = rng.uniform(-1.5, 1.5, 6)
+        action = action.astype(np.float32)  # both envs get exactly the same numbers
+
+        obs, reward, terminated, truncated, info = gym_env.step(action)
+        state = step(state, jnp.asarray(action))
+        where = f"step {t} ({mode})"
+        # final_obs is the observation this step reached, before the MJX env's auto-reset.
+        np.testing.assert_allclose(np.asarray(state.info["final_obs"]), obs, atol=1e-4, rtol=0, err_msg=where)
+        assert float(state.reward) == pytest.approx(reward, abs=1e-5), where
+        assert float(state.cost) == info["cost"], where
+        assert bool(state.info["terminated"]) == terminated, where
+        assert bool(state.info["truncated"]) == truncated, where
+        assert bool(state.done) == (terminated or truncated), where
+        np.testing.assert_allclose(np.asarray(state.info["obstacle_pos"]), info["obstacle_pos"], atol=1e-4)
+
+        new_velocity = np.asarray(state.info["obstacle_vel"])
+        events["bounces"] += int(np.any(np.sign(new_velocity) != np.sign(velocity)))
+        velocity = new_velocity
+        episode_return += reward
+        episode_cost += info["cost"]
+        episode_length += 1
+        if terminated or truncated:
+            events["collided"] += info["collided"]
+            events["reached_goal"] += info["reached_goal"]
+            events["truncated"] += truncated
+            assert float(state.metrics["episode_return"]) == pytest.approx(episode_return, abs=1e-3)
+            assert float(state.metrics["episode_violations"]) == episode_cost
+            assert float(state.metrics["episode_length"]) == episode_length
+            assert float(state.metrics["collided"]) == info["collided"]
+            assert float(state.metrics["reached_goal"]) == info["reached_goal"]
+            obs, _ = gym_env.reset()  # the MJX env has already reset the arm (not the obstacle)
+            np.testing.assert_allclose(np.asarray(state.obs), obs, atol=1e-4, rtol=0, err_msg=where)
+            episode += 1
+            episode_return, episode_cost, episode_length = 0.0, 0.0, 0
+        else:
+            np.testing.assert_array_equal(np.asarray(state.obs), np.asarray(state.info["final_obs"]))
+
+    # The script exercised every kind of event, so the comparison above covered them.
+    assert events["collided"] >= 2 and events["reached_goal"] >= 1 and events["truncated"] >= 1, events
+    assert events["bounces"] >= 1, events

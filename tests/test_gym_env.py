@@ -1,0 +1,76 @@
+"""The Gymnasium environment's own contract: API, reset semantics, random obstacle phase, optional import."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from mjx_safe_sac import task
+from mjx_safe_sac.config import HOME_QPOS, EnvConfig
+from mjx_safe_sac.gym_env import ENV_ID, SafeReachGymEnv
+
+
+def test_passes_gymnasium_env_checker() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unbounded observation space: a warning, not an error
+        check_env(SafeReachGymEnv(), skip_render_check=True)
+    env = gymnasium.make(ENV_ID, max_episode_steps=None)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (task.OBS_SIZE,) and obs.dtype == np.float64
+    assert set(info) >= {"cost", "collided", "reached_goal", "obstacle_pos"}
+
+
+def test_step_before_reset_raises() -> None:
+    with pytest.raises(RuntimeError, match="reset"):
+        SafeReachGymEnv().step(np.zeros(6))
+
+
+def test_reset_keeps_the_obstacle_moving_unless_asked() -> None:
+    cfg = EnvConfig(max_episode_steps=5)
+    env = SafeReachGymEnv(cfg)
+    obs, info = env.reset()
+    np.testing.assert_array_equal(info["obstacle_pos"], cfg.obstacle_start)
+    for _ in range(5):
+        obs, _, terminated, truncated, info = env.step(np.full(6, 0.5))
+    assert truncated and not terminated
+    moved = info["obstacle_pos"]
+    np.testing.assert_allclose(moved, np.add(cfg.obstacle_start, np.multiply(5, cfg.obstacle_velocity)))
+
+    obs, info = env.reset()  # a new episode: arm home, obstacle where it was
+    np.testing.assert_array_equal(info["obstacle_pos"], moved)
+    np.testing.assert_allclose(obs[task.OBS_LAYOUT["qpos"]], HOME_QPOS)
+    np.testing.assert_array_equal(obs[task.OBS_LAYOUT["qvel"]], 0.0)
+    assert env.elapsed_steps == 0
+
+    _, info = env.reset(options={"reset_obstacle": True})
+    np.testing.assert_array_equal(info["obstacle_pos"], cfg.obstacle_start)
+
+
+def test_random_phase_uses_the_env_rng() -> None:
+    cfg = EnvConfig(obstacle_phase="random")
+    env = SafeReachGymEnv(cfg)
+    starts = []
+    for seed in range(6):
+        _, info = env.reset(seed=seed)  # a seeded reset restarts the obstacle on a new phase
+        starts.append(info["obstacle_pos"])
+        _, again = SafeReachGymEnv(cfg).reset(seed=seed)
+        np.testing.assert_array_equal(again["obstacle_pos"], info["obstacle_pos"])  # reproducible
+    starts = np.array(starts)
+    # All on the obstacle's own path (x only moves), within bounds, and not all the same.
+    np.testing.assert_array_equal(starts[:, 1:], np.broadcast_to(cfg.obstacle_start[1:], (6, 2)))
+    assert np.all(np.abs(starts[:, 0]) <= 1.6 + cfg.obstacle_speed)
+    assert len(np.unique(starts[:, 0])) > 3
+
+
+def test_package_import_does_not_need_gymnasium() -> None:
+    code = (
+        "import sys; import mjx_safe_sac, mjx_safe_sac.env, mjx_safe_sac.task; "
+        "assert 'gymnasium' not in sys.modules, 'gymnasium imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
