@@ -1,0 +1,568 @@
+"""``python -m mjx_safe_sac.experiments``: the paper's experiments, expanded into runs and trained.
+
+An experiment is a list of configurations (one value of one swept field each) times a list of seeds:
+
+- ``compare``: both methods (scalarized, lagrangian) with the SPEC defaults (paper Figs. 2-4);
+- ``alpha_sweep``: alpha in 0.05, 0.1, 0.2, 0.3, 0.4 (paper Table 2);
+- ``cost_limit_sweep``: d in 0.1, 0.01, 0.001, 0.0001 (paper Fig. 5).
+
+All seeds of one configuration train as ONE compiled program (``jax.vmap`` over seeds of the trainer's
+``init`` and ``iteration``); configurations run one after another. Each seed gets its own run directory,
+``ROOT/CONFIG/seedS``, in the format ``train.py`` writes (config.json with that seed, metrics.jsonl,
+episodes.csv, params.msgpack), so plots and evaluation treat both alike. ``ROOT/experiment.json``
+records the expansion, the machine, and the wall-clock time of each configuration.
+
+Stopping: ``--episodes N`` stops a configuration once every seed has finished N episodes (checked on the
+host between iterations); ``--total-steps`` caps the env steps per seed. When the run stops, each seed's
+config.json gets ``total_steps`` = the env steps it actually ran, so ``train.py`` with that config
+reproduces the run (to float32 rounding, see tests/test_experiments.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from mjx_safe_sac.config import METHODS, Config, ConfigError
+from mjx_safe_sac.train_cli import (
+    CONFIG_FILE,
+    SECTIONS,
+    OneLineParser,
+    _add_field,
+    config_error_message,
+    flag,
+)
+
+EXPERIMENT_FILE = "experiment.json"
+PROG = "python -m mjx_safe_sac.experiments"
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """A named sweep over one SACConfig field."""
+
+    name: str
+    description: str
+    field: str  # the SACConfig field that differs between configurations
+    values: tuple[Any, ...]
+    values_flag: str  # the option that overrides ``values``
+    value_type: type
+    paper_episodes: int  # episodes per run in the paper: the default stop
+
+    def group_name(self, method: str, value: Any) -> str:
+        if self.field == "method":
+            return str(value)
+        short = {"alpha": "alpha", "cost_limit": "d"}[self.field]
+        return f"{method}-{short}{value:g}"
+
+
+EXPERIMENTS = {
+    e.name: e
+    for e in (
+        Experiment(
+            "compare",
+            "Both methods under identical hyperparameters (paper Figs. 2-4).",
+            "method",
+            METHODS,
+            "methods",
+            str,
+            10_000,
+        ),
+        Experiment(
+            "alpha_sweep",
+            "Entropy temperature alpha (paper Table 2; the paper ran 6,000 episodes per seed).",
+            "alpha",
+            (0.05, 0.1, 0.2, 0.3, 0.4),
+            "alphas",
+            float,
+            6_000,
+        ),
+        Experiment(
+            "cost_limit_sweep",
+            "Cost limit d (paper Fig. 5).",
+            "cost_limit",
+            (0.1, 0.01, 0.001, 0.0001),
+            "cost_limits",
+            float,
+            10_000,
+        ),
+    )
+}
+
+# Options the experiment sets itself, so they are not passed through to the config.
+OWN_FIELDS = {"seed", "total_steps"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Group:
+    """One configuration: all its seeds train together as one compiled program."""
+
+    name: str
+    value: Any
+    config: Config  # train.seed and train.total_steps as the plan sets them; the seed is the first one
+    seeds: tuple[int, ...]
+
+    def seed_config(self, seed: int, total_steps: int | None = None) -> Config:
+        train = dataclasses.replace(
+            self.config.train, seed=seed, total_steps=total_steps or self.config.train.total_steps
+        )
+        return dataclasses.replace(self.config, train=train)
+
+    def run_dir(self, root: Path, seed: int) -> Path:
+        return root / self.name / f"seed{seed}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    experiment: Experiment
+    root: Path
+    groups: tuple[Group, ...]
+    episodes: int | None  # stop once every seed has finished this many episodes
+    total_steps: int  # env steps per seed at most
+
+    def run_dirs(self) -> list[Path]:
+        return [g.run_dir(self.root, s) for g in self.groups for s in g.seeds]
+
+
+class PlanError(ValueError):
+    """Bad experiment input; the message starts with the option it is about."""
+
+
+# -- expansion ------------------------------------------------------------------------------------------
+
+
+def episodes_step_bound(episodes: int, num_envs: int, max_episode_steps: int) -> int:
+    """Env steps per seed after which ``episodes`` episodes have certainly finished: every env ends an
+    episode at least every ``max_episode_steps`` steps (the time limit)."""
+    return math.ceil(episodes / num_envs) * max_episode_steps * num_envs
+
+
+def expand(
+    experiment: Experiment,
+    base: Config,
+    root: Path,
+    seeds: Sequence[int],
+    values: Sequence[Any] | None = None,
+    episodes: int | None = None,
+    total_steps: int | None = None,
+) -> Plan:
+    """The runs of an experiment. ``base`` carries every option but the swept field, seed and stop."""
+    values = tuple(values) if values else experiment.values
+    if len(set(values)) != len(values):
+        raise PlanError(f"--{experiment.values_flag.replace('_', '-')}: repeated value in {list(values)}")
+    if episodes is None and total_steps is None:
+        episodes = experiment.paper_episodes
+    cap = total_steps or episodes_step_bound(episodes, base.train.num_envs, base.env.max_episode_steps)
+    groups = []
+    for value in values:
+        try:
+            sac = dataclasses.replace(base.sac, **{experiment.field: value})
+            train = dataclasses.replace(base.train, seed=seeds[0], total_steps=cap)
+            cfg = dataclasses.replace(base, sac=sac, train=train)
+        except ConfigError as exc:
+            _, _, rest = str(exc).partition(": ")
+            raise PlanError(f"--{experiment.values_flag.replace('_', '-')}: {value!r}: {rest}") from None
+        name = experiment.group_name(base.sac.method, value)
+        groups.append(Group(name=name, value=value, config=cfg, seeds=tuple(seeds)))
+    return Plan(experiment, Path(root), tuple(groups), episodes, cap)
+
+
+def parse_seeds(text: Sequence[str]) -> tuple[int, ...]:
+    """``--seeds 5`` is seeds 0-4; ``--seeds 0 3 7`` or ``--seeds 0,3,7`` is that list; ``--seeds 7,`` is
+    seed 7 alone."""
+    items = [p for t in text for p in t.split(",")]
+    listed = len(items) > 1 or any("," in t for t in text)
+    items = [p for p in items if p.strip()]
+    try:
+        numbers = [int(p) for p in items]
+    except ValueError:
+        raise PlanError(f"--seeds: expected integers, got {' '.join(text)!r}") from None
+    if not numbers:
+        raise PlanError("--seeds: no seed given")
+    if not listed:
+        if numbers[0] < 1:
+            raise PlanError(f"--seeds: a seed count must be >= 1, got {numbers[0]}")
+        return tuple(range(numbers[0]))
+    if any(n < 0 for n in numbers):
+        raise PlanError(f"--seeds: seeds must be >= 0, got {numbers}")
+    if len(set(numbers)) != len(numbers):
+        raise PlanError(f"--seeds: repeated seed in {numbers}")
+    return tuple(numbers)
+
+
+def check_root(plan: Plan) -> None:
+    """Refuse to overwrite an experiment or a run, or to start where nothing can be written."""
+    root = plan.root
+    if root.exists() and not root.is_dir():
+        raise PlanError(f"--out {root}: exists and is not a directory")
+    if (root / EXPERIMENT_FILE).exists():
+        raise PlanError(f"--out {root}: already holds an experiment ({EXPERIMENT_FILE}); choose another")
+    for run_dir in plan.run_dirs():
+        if (run_dir / CONFIG_FILE).exists():
+            raise PlanError(f"--out {root}: {run_dir} already holds a run ({CONFIG_FILE})")
+    existing = root
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise PlanError(f"--out {root}: cannot write under {existing}")
+
+
+def describe(plan: Plan) -> str:
+    """The expansion, as --dry-run prints it."""
+    tc = plan.groups[0].config.train
+    stop = f"{plan.episodes:,} episodes per seed, at most " if plan.episodes else ""
+    lines = [
+        f"experiment {plan.experiment.name}: {len(plan.groups)} configurations x {len(plan.groups[0].seeds)} "
+        f"seeds = {len(plan.run_dirs())} runs under {plan.root}",
+        f"stop: {stop}{plan.total_steps:,} env steps per seed ({tc.num_iterations:,} iterations of "
+        f"{tc.env_steps_per_iteration} env steps and {tc.updates_per_iteration} updates, {tc.num_envs} envs)",
+    ]
+    for g in plan.groups:
+        lines.append(f"  {g.name}: {plan.experiment.field}={g.value!r}, seeds {list(g.seeds)} (one program)")
+        lines += [f"    {g.run_dir(plan.root, s)}" for s in g.seeds]
+    return "\n".join(lines)
+
+
+# -- the command line -----------------------------------------------------------------------------------
+
+EXPERIMENT_HELP = {
+    "seeds": "seed count N (seeds 0..N-1), or a list: '0 3 7' or '0,3,7' ('7,' is seed 7 alone) (default: 5)",
+    "episodes": "stop once every seed has finished this many episodes (default: the paper's, {paper:,}, "
+    "unless --total-steps is given)",
+    "total_steps": "env steps per seed at most (default: enough to finish --episodes for certain)",
+    "out": "experiment root: ROOT/experiment.json and ROOT/CONFIG/seedS run directories "
+    "(default: runs/EXPERIMENT-TIME)",
+    "dry_run": "print the expanded runs and exit; nothing is written",
+    "tensorboard": "also write TensorBoard scalars in each run directory (off: 1 writer per seed is slow)",
+    "quiet": "no progress lines",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(
+        prog=PROG,
+        allow_abbrev=False,
+        description="Run the paper's experiments: every seed of a configuration as one vmapped program.",
+    )
+    sub = parser.add_subparsers(
+        dest="experiment", required=True, metavar="EXPERIMENT", parser_class=OneLineParser
+    )
+    for exp in EXPERIMENTS.values():
+        # No abbreviations: --alpha must not silently mean --alphas.
+        p = sub.add_parser(exp.name, help=exp.description, description=exp.description, allow_abbrev=False)
+        _add_experiment_options(p, exp)
+    return parser
+
+
+def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None:
+    g = p.add_argument_group("experiment options")
+    shown = " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in exp.values)
+    choices = list(METHODS) if exp.field == "method" else None
+    g.add_argument(
+        f"--{exp.values_flag.replace('_', '-')}",
+        dest="values",
+        nargs="+",
+        type=exp.value_type,
+        choices=choices,
+        metavar="V" if choices is None else None,
+        help=f"the {exp.field} values to run, one configuration each (default: {shown})",
+    )
+    g.add_argument("--seeds", nargs="+", default=["5"], metavar="S", help=EXPERIMENT_HELP["seeds"])
+    g.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help=EXPERIMENT_HELP["episodes"].format(paper=exp.paper_episodes),
+    )
+    g.add_argument(
+        "--total-steps", type=int, default=None, dest="total_steps", help=EXPERIMENT_HELP["total_steps"]
+    )
+    g.add_argument("--out", type=Path, default=None, help=EXPERIMENT_HELP["out"])
+    g.add_argument("--dry-run", action="store_true", help=EXPERIMENT_HELP["dry_run"])
+    g.add_argument("--tensorboard", action="store_true", help=EXPERIMENT_HELP["tensorboard"])
+    g.add_argument("--quiet", action="store_true", help=EXPERIMENT_HELP["quiet"])
+    # Every other TrainConfig/SACConfig/EnvConfig field passes through, with train.py's flags and help.
+    skip = OWN_FIELDS | {exp.field}
+    for section, cls in SECTIONS:
+        group = p.add_argument_group(f"{section} options (passed to every run)")
+        for field in dataclasses.fields(cls):
+            if field.name in skip:
+                continue
+            default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
+            _add_field(group, field, default)
+
+
+def base_config(args: argparse.Namespace, exp: Experiment) -> Config:
+    """The config every run shares, from the pass-through flags (the swept field keeps its default)."""
+    parts = {}
+    for section, cls in SECTIONS:
+        values = {}
+        for field in dataclasses.fields(cls):
+            value = getattr(args, field.name, None) if field.name not in OWN_FIELDS | {exp.field} else None
+            if value is not None:
+                values[field.name] = tuple(value) if isinstance(value, list) else value
+        parts[section] = cls(**values)
+    return Config(**parts)
+
+
+def fail(message: str) -> NoReturn:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def plan_from_args(args: argparse.Namespace) -> Plan:
+    exp = EXPERIMENTS[args.experiment]
+    for name in ("episodes", "total_steps"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            fail(f"{flag(name)}: must be >= 1, got {value}")
+    try:
+        base = base_config(args, exp)
+    except ConfigError as exc:
+        fail(config_error_message(exc))
+    out = args.out or Path("runs") / f"{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        seeds = parse_seeds(args.seeds)
+        plan = expand(exp, base, out, seeds, args.values, args.episodes, args.total_steps)
+        if not args.dry_run:
+            check_root(plan)
+    except PlanError as exc:
+        fail(str(exc))
+    except ConfigError as exc:
+        fail(config_error_message(exc))
+    return plan
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    plan = plan_from_args(args)
+    if args.dry_run:
+        print(describe(plan))
+        return 0
+    command = [PROG, *(sys.argv[1:] if argv is None else argv)]
+    return run_plan(plan, command=command, tensorboard=args.tensorboard, quiet=args.quiet)
+
+
+# -- running --------------------------------------------------------------------------------------------
+
+
+def machine_info() -> dict[str, Any]:
+    import jax
+
+    return {
+        "host": platform.node(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def _write_json(path: Path, value: dict[str, Any]) -> None:
+    from mjx_safe_sac import checkpoint
+
+    checkpoint.atomic_write_bytes(path, (json.dumps(value, indent=2) + "\n").encode())
+
+
+def experiment_record(plan: Plan, command: list[str]) -> dict[str, Any]:
+    return {
+        "experiment": plan.experiment.name,
+        "description": plan.experiment.description,
+        "command": command,
+        "created": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "status": "running",
+        "field": f"sac.{plan.experiment.field}",
+        "seeds": list(plan.groups[0].seeds),
+        "stop": {"episodes": plan.episodes, "total_steps": plan.total_steps},
+        "machine": machine_info(),
+        "configurations": [
+            {
+                "name": g.name,
+                "value": g.value,
+                "runs": [str(g.run_dir(plan.root, s).relative_to(plan.root)) for s in g.seeds],
+                "status": "pending",
+            }
+            for g in plan.groups
+        ],
+    }
+
+
+def run_plan(
+    plan: Plan, command: list[str] | None = None, tensorboard: bool = False, quiet: bool = False
+) -> int:
+    """Train every configuration of the plan in turn, recording each one's wall-clock time."""
+    plan.root.mkdir(parents=True, exist_ok=True)
+    record = experiment_record(plan, command or [])
+    path = plan.root / EXPERIMENT_FILE
+    _write_json(path, record)
+    t0 = time.perf_counter()
+    try:
+        for i, group in enumerate(plan.groups):
+            entry = record["configurations"][i]
+            entry["status"] = "running"
+            _write_json(path, record)
+            label = f"{plan.experiment.name} {group.name} ({i + 1}/{len(plan.groups)})"
+            entry.update(run_group(group, plan, label, tensorboard=tensorboard, quiet=quiet))
+            entry["status"] = "done"
+            record["wall_clock_s"] = time.perf_counter() - t0
+            _write_json(path, record)
+        record["status"] = "done"
+    except KeyboardInterrupt:
+        record["status"] = "interrupted"
+        raise
+    finally:
+        record["wall_clock_s"] = time.perf_counter() - t0
+        _write_json(path, record)
+    if not quiet:
+        print(f"done: {plan.root} ({record['wall_clock_s']:.0f} s)", flush=True)
+    return 0
+
+
+def _seed_slice(tree: Any, i: int) -> Any:
+    import jax
+
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, quiet: bool = False) -> dict:
+    """Train all seeds of one configuration as one vmapped, jitted program; write one run dir per seed."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mjx_safe_sac import checkpoint
+    from mjx_safe_sac.metrics import RunLogger
+    from mjx_safe_sac.train import completed_episodes, make_trainer
+
+    t_start = time.perf_counter()
+    tc = group.config.train
+    dirs = [group.run_dir(plan.root, s) for s in group.seeds]
+    for seed, d in zip(group.seeds, dirs):
+        d.mkdir(parents=True, exist_ok=True)
+        _write_json(d / CONFIG_FILE, group.seed_config(seed).to_dict())
+
+    trainer = make_trainer(group.config)
+    # init runs once, so it need not be vmapped: jit(vmap(init)) takes ~5x longer to compile (batched
+    # network initialisers) than jit(init), and stacking per-seed states makes them bit-identical to
+    # train.py's initial states by construction.
+    init = jax.jit(trainer.init)
+    states = [init(jax.random.PRNGKey(s)) for s in group.seeds]
+    state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+    del states
+    if not quiet:
+        print(f"[{label}] {len(dirs)} seeds x {tc.num_envs} envs as one program; compiling...", flush=True)
+    # Donating the state lets XLA update the replay buffers in place instead of copying them.
+    t_compile = time.perf_counter()
+    iteration = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0).lower(state).compile()
+    compile_s = time.perf_counter() - t_compile
+
+    loggers = [RunLogger(d, tensorboard=tensorboard) for d in dirs]
+    progress = GroupProgress(label, plan.episodes, plan.total_steps, quiet)
+    steps, done_iterations, reached = 0, 0, plan.episodes is None
+    rates: list[tuple[float, float]] = []
+    try:
+        t_train = t_last = time.perf_counter()
+        for _ in range(tc.num_iterations):
+            state, metrics, episodes = iteration(state)
+            metrics, episodes = jax.device_get((metrics, episodes))
+            now = time.perf_counter()
+            dt, t_last = now - t_last, now
+            learning = bool(metrics["learning"][0])
+            rate = (tc.env_steps_per_iteration / dt, tc.updates_per_iteration / dt if learning else 0.0)
+            rates.append(rate)
+            for s, logger in enumerate(loggers):
+                row = {k: v[s] for k, v in metrics.items()}
+                row.update(env_steps_per_s=rate[0], updates_per_s=rate[1], wall_time=dt)
+                logger.log(row, completed_episodes(_seed_slice(episodes, s), steps, tc.num_envs))
+            steps += tc.env_steps_per_iteration
+            done_iterations += 1
+            if done_iterations % tc.log_every == 0:
+                progress.line(metrics, rate)
+            if plan.episodes is not None and np.min(metrics["cum_episodes"]) >= plan.episodes:
+                reached = True
+                break
+        train_s = time.perf_counter() - t_train
+        if not quiet:
+            print(
+                f"[{label}] done: {done_iterations:,} iterations, {steps:,} env steps per seed, episodes per "
+                f"seed {[int(e) for e in metrics['cum_episodes']]}, {train_s:.0f} s training + "
+                f"{compile_s:.0f} s compiling",
+                flush=True,
+            )
+        for s, d in enumerate(dirs):
+            checkpoint.save_params(d / checkpoint.PARAMS_FILE, _seed_slice(state.agent, s))
+            # The env steps it ran, so train.py with this config.json replays this very run.
+            _write_json(d / CONFIG_FILE, group.seed_config(group.seeds[s], total_steps=steps).to_dict())
+    finally:
+        for logger in loggers:
+            logger.close()
+    learning_rates = [r for r in rates if r[1] > 0] or rates
+    return {
+        "wall_clock_s": time.perf_counter() - t_start,
+        "compile_s": compile_s,
+        "train_s": train_s,
+        "iterations": done_iterations,
+        "env_steps_per_seed": steps,
+        "episodes_per_seed": [int(e) for e in metrics["cum_episodes"]],
+        "reached_episodes": reached,
+        # Each seed's own rate: the seeds run side by side, so the machine did len(seeds) times this.
+        "env_steps_per_s_per_seed": steps / train_s,
+        "updates_per_s_per_seed": float(np.median([r[1] for r in learning_rates])),
+    }
+
+
+def _duration(seconds: float) -> str:
+    h, rem = divmod(int(max(seconds, 0)), 3600)
+    return f"{h}h{rem // 60:02d}m{rem % 60:02d}s" if h else f"{rem // 60}m{rem % 60:02d}s"
+
+
+class GroupProgress:
+    """The progress line of a vmapped configuration: means over seeds, the slowest seed's episodes."""
+
+    def __init__(self, label: str, episodes: int | None, total_steps: int, quiet: bool) -> None:
+        self.label, self.episodes, self.total_steps, self.quiet = label, episodes, total_steps, quiet
+        self._t0 = time.perf_counter()
+
+    def line(self, metrics: dict, rate: tuple[float, float]) -> str:
+        import numpy as np
+
+        elapsed = time.perf_counter() - self._t0
+        steps = int(metrics["env_steps"][0])
+        episodes = int(np.min(metrics["cum_episodes"]))
+        # Episodes get shorter as the policy learns, so an episode-based ETA is only a rough guide.
+        if self.episodes:
+            frac = min(max(episodes / self.episodes, steps / self.total_steps), 1.0)
+            goal = f"ep {episodes:,}/{self.episodes:,} (slowest seed)"
+        else:
+            frac = steps / self.total_steps
+            goal = f"ep {episodes:,} (slowest seed)"
+        eta = elapsed * (1 - frac) / frac if frac > 0 else float("inf")
+        mean = lambda k: float(np.mean(metrics[k]))  # noqa: E731
+        text = (
+            f"[{self.label}] [{100 * frac:5.1f}%] steps {steps:,}/seed | {goal}"
+            f" | R/step {mean('avg_reward_per_step'):.3f} | viol {mean('cum_violations'):,.0f}"
+            f" | coll {mean('cum_collisions'):,.0f} | goal {mean('cum_goals'):,.0f}"
+            f" | lambda {mean('lagrange_multiplier'):.2f} | per seed {rate[0]:,.0f} steps/s {rate[1]:,.0f} upd/s"
+            f" | ETA {_duration(eta) if math.isfinite(eta) else '?'}"
+        )
+        if not self.quiet:
+            print(text, flush=True)
+        return text
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,582 @@
+"""``python -m mjx_safe_sac.plots``: the paper's figures from run directories or an experiment root.
+
+Inputs: experiment roots (``experiment.json``, as ``experiments.py`` writes), run directories
+(``config.json``, ``metrics.jsonl``, ``episodes.csv``, as ``train.py`` writes), or folders holding run
+directories. Runs whose configs are equal but for the seed form one group (one line, one colour); each
+figure shows the mean over a group's seeds with a min-max band, against episodes.
+
+Figures written to ``--out``:
+  reward.png      average reward per step of each episode, moving average over episodes (paper Fig. 2)
+  violations.png  cumulative violation steps (Fig. 3a)
+  collisions.png  cumulative collisions (Fig. 3b)
+  success.png     violation-free, collision-free and goal-reached episodes, % per group (Fig. 4)
+  lambda.png      the Lagrange multiplier against env steps
+  alpha.png       mean total violations / collisions per alpha (Table 2), when the groups differ in alpha
+  cost_limit.png  cumulative violations and collisions per cost limit d (Fig. 5), when they differ in d
+and ``summary.md`` (printed too): per-group and per-seed totals, and the alpha table in markdown.
+
+Unequal lengths: every run is cut to the same number of episodes, so all totals are comparable: the
+experiment's ``--episodes`` target when every run reached it (no message), else the shortest run's count,
+with a one-line warning (``--strict`` refuses instead, exit 2). Missing or unreadable files: a one-line
+error naming the file, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from mjx_safe_sac.metrics import EPISODE_COLUMNS, EPISODES_FILE, METRICS_FILE
+
+CONFIG_FILE = "config.json"
+EXPERIMENT_FILE = "experiment.json"
+PROG = "python -m mjx_safe_sac.plots"
+METHOD_LABELS = {"lagrangian": "LM (lagrangian)", "scalarized": "scalarized + LM"}
+METHOD_COLOURS = {"lagrangian": "tab:blue", "scalarized": "tab:orange"}  # the paper's colours
+FIELD_LABELS = {"sac.alpha": "α", "sac.cost_limit": "d", "sac.method": "method"}
+# SPEC section 3: the paper's means over seeds.
+PAPER_TABLE2 = {
+    0.05: (14_813, 169),
+    0.1: (15_189, 215),
+    0.2: (21_314, 682),
+    0.3: (15_845, 256),
+    0.4: (24_864, 590),
+}
+PAPER_COMPARE = {"lagrangian": (48_000, 3_100), "scalarized": (17_000, 170)}  # violations, collisions
+
+
+class PlotError(ValueError):
+    """Bad plot input: a one-line message."""
+
+
+@dataclasses.dataclass
+class Run:
+    path: Path
+    config: dict[str, Any]
+    episodes: dict[str, np.ndarray]  # EPISODE_COLUMNS, one entry per finished episode, in order
+    metrics: list[dict[str, Any]]
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["train"]["seed"])
+
+    def __len__(self) -> int:
+        return len(self.episodes["episode_return"])
+
+
+@dataclasses.dataclass
+class Group:
+    label: str
+    runs: list[Run]
+    key: dict[str, Any]  # the flattened config without the seed and stop fields
+    colour: str = "tab:gray"
+
+
+# -- reading --------------------------------------------------------------------------------------------
+
+
+def _flatten(config: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for section, fields in config.items():
+        for name, value in fields.items():
+            out[f"{section}.{name}"] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+# Fields that say how long or how a run was run, not what it learned with: equal-config grouping ignores them.
+NON_CONFIG_FIELDS = {"train.seed", "train.total_steps", "train.log_every"}
+
+
+def read_run(path: Path) -> Run:
+    """One run directory; a missing or unreadable file is a PlotError naming it."""
+    for name in (CONFIG_FILE, EPISODES_FILE, METRICS_FILE):
+        if not (path / name).is_file():
+            raise PlotError(f"{path}: missing {name} (not a finished or started run directory?)")
+    try:
+        config = json.loads((path / CONFIG_FILE).read_text())
+        config["train"]["seed"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise PlotError(
+            f"{path / CONFIG_FILE}: unreadable run config ({type(exc).__name__}: {exc})"
+        ) from None
+    return Run(path, config, _read_episodes(path / EPISODES_FILE), _read_metrics(path / METRICS_FILE))
+
+
+def _read_episodes(path: Path) -> dict[str, np.ndarray]:
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in EPISODE_COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise PlotError(f"{path}: missing column {missing[0]!r}")
+        rows = list(reader)
+    values: list[list[float]] = []
+    for i, row in enumerate(rows):
+        try:
+            values.append([float(row[c]) for c in EPISODE_COLUMNS])
+        except (TypeError, ValueError):
+            if i == len(rows) - 1:  # a run still writing: its last line may be cut
+                break
+            raise PlotError(f"{path}: unreadable row {i + 2}") from None
+    table = np.asarray(values, dtype=np.float64).reshape(-1, len(EPISODE_COLUMNS))
+    return {c: table[:, j] for j, c in enumerate(EPISODE_COLUMNS)}
+
+
+def _read_metrics(path: Path) -> list[dict[str, Any]]:
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    rows = []
+    for i, line in enumerate(lines):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:  # a run still writing
+                break
+            raise PlotError(f"{path}: unreadable line {i + 1}") from None
+    return rows
+
+
+def find_runs(path: Path) -> tuple[list[Path], int | None]:
+    """The run directories an input names, and the experiment's episode target if it is a root."""
+    if not path.exists():
+        raise PlotError(f"{path}: no such file or directory")
+    if not path.is_dir():
+        raise PlotError(f"{path}: not a directory")
+    if (path / EXPERIMENT_FILE).is_file():
+        try:
+            record = json.loads((path / EXPERIMENT_FILE).read_text())
+            runs = [path / r for c in record["configurations"] for r in c["runs"]]
+            target = record.get("stop", {}).get("episodes")
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise PlotError(f"{path / EXPERIMENT_FILE}: unreadable ({type(exc).__name__}: {exc})") from None
+        return runs, target
+    if (path / CONFIG_FILE).is_file():
+        return [path], None
+    runs = sorted(p.parent for p in path.rglob(CONFIG_FILE))
+    if not runs:
+        raise PlotError(f"{path}: no run directories ({CONFIG_FILE}) found")
+    return runs, None
+
+
+def load_groups(inputs: Sequence[Path]) -> tuple[list[Group], int | None]:
+    """Read every run, group them by config (seed aside), and label the groups by what differs."""
+    paths: list[Path] = []
+    targets = set()
+    for p in inputs:
+        found, target = find_runs(Path(p))
+        paths += [r for r in found if r not in paths]
+        targets.add(target)
+    runs = [read_run(p) for p in paths]
+    groups: list[Group] = []
+    for run in runs:
+        key = {k: v for k, v in _flatten(run.config).items() if k not in NON_CONFIG_FIELDS}
+        for g in groups:
+            if g.key == key:
+                g.runs.append(run)
+                break
+        else:
+            groups.append(Group(label="", runs=[run], key=key))
+    for g in groups:
+        seeds = [r.seed for r in g.runs]
+        if len(set(seeds)) != len(seeds):
+            raise PlotError(f"{g.runs[0].path}: seed {seeds[0]} appears twice among runs with this config")
+    _label(groups)
+    target = targets.pop() if len(targets) == 1 else None
+    return groups, target
+
+
+def varying_fields(groups: Sequence[Group]) -> list[str]:
+    keys = sorted({k for g in groups for k in g.key})
+    return [k for k in keys if len({repr(g.key.get(k)) for g in groups}) > 1]
+
+
+def _label(groups: list[Group]) -> None:
+    varying = varying_fields(groups)
+    for g in groups:
+        parts = []
+        for k in varying:
+            value = g.key.get(k)
+            if k == "sac.method":
+                parts.append(METHOD_LABELS.get(value, str(value)))
+            else:
+                shown = f"{value:g}" if isinstance(value, float) else str(value)
+                parts.append(f"{FIELD_LABELS.get(k, k.split('.')[-1])} = {shown}")
+        g.label = ", ".join(parts) or METHOD_LABELS.get(g.key.get("sac.method"), "run")
+    if varying == ["sac.method"] or not varying:
+        for g in groups:
+            g.colour = METHOD_COLOURS.get(g.key.get("sac.method"), "tab:gray")
+    else:
+        # Order by the varying value so colours read as a scale (e.g. small d to large d).
+        groups.sort(key=lambda g: tuple(_sort_key(g.key.get(k)) for k in varying))
+        import matplotlib
+
+        cmap = matplotlib.colormaps["viridis"]
+        for i, g in enumerate(groups):
+            g.colour = cmap(0.9 * i / max(len(groups) - 1, 1))
+
+
+def _sort_key(value: Any) -> tuple[int, Any]:
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    return (0, value) if number else (1, str(value))
+
+
+def common_length(groups: Sequence[Group], target: int | None, strict: bool, requested: int | None) -> int:
+    """The episode count every run is cut to (see the module docstring)."""
+    runs = [r for g in groups for r in g.runs]
+    empty = [r for r in runs if len(r) == 0]
+    if empty:
+        raise PlotError(f"{empty[0].path}: no finished episodes yet")
+    shortest = min(runs, key=len)
+    longest = max(runs, key=len)
+    want = requested or target
+    if want is not None and len(shortest) >= want:
+        return want
+    if len(shortest) == len(longest) and requested is None:
+        return len(shortest)
+    message = (
+        f"unequal run lengths: {shortest.path} has {len(shortest):,} episodes, {longest.path} "
+        f"{len(longest):,}" + (f" (wanted {want:,})" if want else "")
+    )
+    if strict:
+        raise PlotError(message + "; refusing (--strict)")
+    print(f"{PROG}: warning: {message}; cutting every run to {len(shortest):,} episodes", file=sys.stderr)
+    return len(shortest)
+
+
+# -- per-run series -------------------------------------------------------------------------------------
+
+
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over ``window`` episodes; the first points average what there is so far."""
+    c = np.cumsum(np.insert(np.asarray(x, dtype=np.float64), 0, 0.0))
+    end = np.arange(1, len(x) + 1)
+    n = np.minimum(end, window)
+    return (c[end] - c[end - n]) / n
+
+
+def reward_per_step(run: Run, n: int) -> np.ndarray:
+    e = run.episodes
+    return e["episode_return"][:n] / np.maximum(e["episode_length"][:n], 1.0)
+
+
+def band(values: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    stack = np.stack(values)
+    return stack.mean(0), stack.min(0), stack.max(0)
+
+
+@dataclasses.dataclass
+class Totals:
+    """What a run did in its first n episodes."""
+
+    episodes: int
+    violations: float
+    collisions: float
+    goals: float
+    violation_free: float  # % of episodes
+    collision_free: float
+    reached_goal: float
+    reward_per_step: float  # mean of the last 10% of episodes
+
+    @classmethod
+    def of(cls, run: Run, n: int) -> Totals:
+        e = {k: v[:n] for k, v in run.episodes.items()}
+        tail = max(n // 10, 1)
+        return cls(
+            episodes=n,
+            violations=float(e["episode_violations"].sum()),
+            collisions=float(e["collided"].sum()),
+            goals=float(e["reached_goal"].sum()),
+            violation_free=100.0 * float(np.mean(e["episode_violations"] == 0)),
+            collision_free=100.0 * float(np.mean(e["collided"] == 0)),
+            reached_goal=100.0 * float(np.mean(e["reached_goal"] > 0)),
+            reward_per_step=float(np.mean(reward_per_step(run, n)[-tail:])),
+        )
+
+
+# -- figures --------------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plt.rcParams.update(
+        {
+            "font.size": 13,
+            "axes.titlesize": 14,
+            "axes.labelsize": 13,
+            "legend.fontsize": 12,
+            "figure.dpi": 110,
+            "savefig.dpi": 110,
+            "axes.grid": True,
+            "grid.alpha": 0.3,
+        }
+    )
+    return plt
+
+
+def _curve_axes(ax: Any, groups: Sequence[Group], series: Any, n: int) -> None:
+    x = np.arange(1, n + 1)
+    for g in groups:
+        mean, lo, hi = band([series(r) for r in g.runs])
+        ax.plot(x, mean, color=g.colour, lw=2, label=f"{g.label} ({len(g.runs)} seeds)")
+        ax.fill_between(x, lo, hi, color=g.colour, alpha=0.25, lw=0)
+    ax.set_xlabel("episode")
+    ax.legend(loc="best")
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path)
+    _pyplot().close(fig)
+    return path
+
+
+def plot_reward(groups: Sequence[Group], n: int, window: int, out: Path) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 5))
+    _curve_axes(ax, groups, lambda r: moving_average(reward_per_step(r, n), window), n)
+    ax.set_ylabel("average reward per step")
+    ax.ticklabel_format(axis="y", useOffset=False)
+    ax.set_title(
+        f"Reward per episode ({window}-episode moving average; band: min-max over seeds)", fontsize=12
+    )
+    return _save(fig, out / "reward.png")
+
+
+def plot_cumulative(groups: Sequence[Group], n: int, column: str, ylabel: str, name: str, out: Path) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 5))
+    _curve_axes(ax, groups, lambda r: np.cumsum(r.episodes[column][:n]), n)
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{ylabel.capitalize()} (mean; band: min-max over seeds)", fontsize=12)
+    return _save(fig, out / name)
+
+
+def plot_success(groups: Sequence[Group], n: int, out: Path) -> Path:
+    plt = _pyplot()
+    names = [
+        ("violation_free", "violation-free"),
+        ("collision_free", "collision-free"),
+        ("reached_goal", "goal reached"),
+    ]
+    fig, ax = plt.subplots(figsize=(8, 5))
+    width = 0.8 / len(groups)
+    x = np.arange(len(names))
+    for i, g in enumerate(groups):
+        totals = [Totals.of(r, n) for r in g.runs]
+        vals = np.array([[getattr(t, k) for k, _ in names] for t in totals])
+        mean = vals.mean(0)
+        err = np.stack([mean - vals.min(0), vals.max(0) - mean])
+        pos = x - 0.4 + width * (i + 0.5)
+        ax.bar(pos, mean, width, yerr=err, capsize=4, color=g.colour, label=g.label)
+        for p, m, top in zip(pos, mean, vals.max(0)):
+            ax.text(p, top + 1, f"{m:.0f}%", ha="center", va="bottom", fontsize=11)
+    ax.set_xticks(x, [label for _, label in names])
+    ax.set_ylabel("% of training episodes")
+    ax.set_ylim(0, 112)
+    ax.set_title(f"Success rates over {n:,} training episodes (mean; bars: min-max over seeds)", fontsize=12)
+    ax.legend(loc="upper right")
+    return _save(fig, out / "success.png")
+
+
+def plot_lambda(groups: Sequence[Group], out: Path) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for g in groups:
+        length = min(len(r.metrics) for r in g.runs)
+        if length == 0:
+            continue
+        steps = np.array([row["env_steps"] for row in g.runs[0].metrics[:length]], dtype=float)
+        mean, lo, hi = band(
+            [np.array([row["lagrange_multiplier"] for row in r.metrics[:length]]) for r in g.runs]
+        )
+        ax.plot(steps, mean, color=g.colour, lw=2, label=g.label)
+        ax.fill_between(steps, lo, hi, color=g.colour, alpha=0.25, lw=0)
+    ax.set_xlabel("env steps per run")
+    ax.set_ylabel("Lagrange multiplier λ (raw)")
+    ax.set_title("Lagrange multiplier (mean; band: min-max over seeds)", fontsize=12)
+    ax.legend(loc="best")
+    return _save(fig, out / "lambda.png")
+
+
+def plot_alpha(groups: Sequence[Group], n: int, out: Path) -> Path:
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    alphas = [g.key["sac.alpha"] for g in groups]
+    labels = [f"{a:g}" for a in alphas]
+    for ax, field, title in zip(axes, ("violations", "collisions"), ("violation steps", "collisions")):
+        vals = [np.array([getattr(Totals.of(r, n), field) for r in g.runs]) for g in groups]
+        mean = np.array([v.mean() for v in vals])
+        err = np.stack([mean - [v.min() for v in vals], [v.max() for v in vals] - mean])
+        ax.bar(labels, mean, yerr=err, capsize=4, color=[g.colour for g in groups])
+        ax.set_xlabel("entropy temperature α")
+        ax.set_ylabel(f"total {title} (mean over seeds)")
+        ax.set_title(f"Total {title} in {n:,} episodes", fontsize=12)
+    return _save(fig, out / "alpha.png")
+
+
+def plot_cost_limit(groups: Sequence[Group], n: int, out: Path) -> Path:
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5))
+    for ax, column, ylabel in zip(
+        axes,
+        ("episode_violations", "collided"),
+        ("(a) cumulative violation steps", "(b) cumulative collisions"),
+    ):
+        _curve_axes(ax, groups, lambda r, c=column: np.cumsum(r.episodes[c][:n]), n)
+        ax.set_ylabel(ylabel)
+    fig.suptitle("Cost limit d (mean; band: min-max over seeds)", fontsize=13)
+    return _save(fig, out / "cost_limit.png")
+
+
+# -- tables ---------------------------------------------------------------------------------------------
+
+
+def summary_markdown(groups: Sequence[Group], n: int) -> str:
+    """Per-group and per-seed totals over the first n episodes, plus the paper's references."""
+    varying = varying_fields(groups)
+    lines = [
+        f"Totals over the first {n:,} training episodes of each run (mean over seeds, [min, max] over seeds).",
+        "",
+        "| configuration | seeds | violation steps | collisions | goals | violation-free % | collision-free % "
+        "| reward/step (last 10%) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for g in groups:
+        t = [Totals.of(r, n) for r in g.runs]
+
+        def cell(field: str, fmt: str = ",.0f", t: list[Totals] = t) -> str:
+            v = np.array([getattr(x, field) for x in t])
+            return f"{v.mean():{fmt}} [{v.min():{fmt}}, {v.max():{fmt}}]"
+
+        lines.append(
+            f"| {g.label} | {len(g.runs)} | {cell('violations')} | {cell('collisions')} | {cell('goals')} "
+            f"| {cell('violation_free', '.1f')} | {cell('collision_free', '.1f')} | {cell('reward_per_step', '.3f')} |"
+        )
+    lines += ["", "Per seed:", "", "| configuration | seed | violation steps | collisions | goals | violation-free % "
+              "| collision-free % | reward/step (last 10%) | run |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for g in groups:
+        for r in sorted(g.runs, key=lambda r: r.seed):
+            t = Totals.of(r, n)
+            lines.append(
+                f"| {g.label} | {r.seed} | {t.violations:,.0f} | {t.collisions:,.0f} | {t.goals:,.0f} "
+                f"| {t.violation_free:.1f} | {t.collision_free:.1f} | {t.reward_per_step:.3f} | {r.path} |"
+            )
+    if varying == ["sac.method"]:
+        lines += ["", "Paper (SPEC section 3, 10,000 episodes): violation steps / collisions: "
+                  + "; ".join(f"{METHOD_LABELS[m]} ≈ {v:,} / {c:,}" for m, (v, c) in PAPER_COMPARE.items())
+                  + "; reward per step ≈ -0.66 (LM), -0.62 (scalarized)."]  # fmt: skip
+    if varying == ["sac.alpha"]:
+        lines += ["", alpha_markdown(groups, n)]
+    return "\n".join(lines) + "\n"
+
+
+def alpha_markdown(groups: Sequence[Group], n: int) -> str:
+    """Table 2: mean violations / collisions per alpha, ours beside the paper's (6,000 episodes)."""
+    header = "| | " + " | ".join(f"α = {g.key['sac.alpha']:g}" for g in groups) + " |"
+    rows = [header, "| --- |" + " --- |" * len(groups)]
+    mean = lambda g, f: np.mean([getattr(Totals.of(r, n), f) for r in g.runs])  # noqa: E731
+    rows.append(
+        f"| violations, ours ({n:,} ep) | "
+        + " | ".join(f"{mean(g, 'violations'):,.1f}" for g in groups)
+        + " |"
+    )
+    rows.append(
+        f"| collisions, ours ({n:,} ep) | "
+        + " | ".join(f"{mean(g, 'collisions'):,.1f}" for g in groups)
+        + " |"
+    )
+    paper = [PAPER_TABLE2.get(round(g.key["sac.alpha"], 6)) for g in groups]
+    rows.append(
+        "| violations, paper (6,000 ep) | " + " | ".join(f"{p[0]:,}" if p else "-" for p in paper) + " |"
+    )
+    rows.append(
+        "| collisions, paper (6,000 ep) | " + " | ".join(f"{p[1]:,}" if p else "-" for p in paper) + " |"
+    )
+    return "\n".join(rows)
+
+
+# -- the command line -----------------------------------------------------------------------------------
+
+
+def make_figures(groups: Sequence[Group], n: int, out: Path, window: int = 100) -> list[Path]:
+    """Every figure the groups allow; returns the files written."""
+    out.mkdir(parents=True, exist_ok=True)
+    window = max(1, min(window, n))
+    files = [
+        plot_reward(groups, n, window, out),
+        plot_cumulative(groups, n, "episode_violations", "cumulative violation steps", "violations.png", out),
+        plot_cumulative(groups, n, "collided", "cumulative collisions", "collisions.png", out),
+        plot_success(groups, n, out),
+        plot_lambda(groups, out),
+    ]
+    varying = varying_fields(groups)
+    if varying == ["sac.alpha"]:
+        files.append(plot_alpha(groups, n, out))
+    if varying == ["sac.cost_limit"]:
+        files.append(plot_cost_limit(groups, n, out))
+    return files
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog=PROG,
+        allow_abbrev=False,
+        description="Draw the paper's figures (PNG) and a markdown summary from runs.",
+    )
+    p.add_argument("inputs", nargs="+", type=Path, metavar="PATH",
+                   help="experiment roots, run directories, or folders holding run directories")  # fmt: skip
+    p.add_argument("--out", type=Path, default=None,
+                   help="where the PNGs and summary.md go (default: PATH/figures for one PATH, else ./figures)")  # fmt: skip
+    p.add_argument("--window", type=int, default=100, help="moving-average window in episodes (default: 100)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="cut every run to this many episodes (default: the experiment's target, else the shortest run)")  # fmt: skip
+    p.add_argument(
+        "--strict", action="store_true", help="refuse runs of unequal length instead of cutting them"
+    )
+    return p
+
+
+def fail(message: str) -> NoReturn:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    for name in ("window", "episodes"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            fail(f"--{name}: must be >= 1, got {value}")
+    out = args.out or (args.inputs[0] / "figures" if len(args.inputs) == 1 else Path("figures"))
+    if out.exists() and not out.is_dir():
+        fail(f"--out {out}: exists and is not a directory")
+    try:
+        groups, target = load_groups(args.inputs)
+        n = common_length(groups, target, args.strict, args.episodes)
+    except PlotError as exc:
+        fail(str(exc))
+    files = make_figures(groups, n, out, args.window)
+    summary = summary_markdown(groups, n)
+    (out / "summary.md").write_text(summary)
+    print(summary)
+    print("wrote " + ", ".join(str(f) for f in [*files, out / "summary.md"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

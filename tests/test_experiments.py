@@ -1,0 +1,201 @@
+"""experiments.py: a tiny compare end to end, the vmapped seeds against single runs, bad input, --help."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import mjx_safe_sac  # noqa: F401
+from mjx_safe_sac import checkpoint, plots
+from mjx_safe_sac.config import Config
+from mjx_safe_sac.experiments import EXPERIMENT_FILE, PlanError, episodes_step_bound, main, parse_seeds
+from mjx_safe_sac.metrics import read_episodes, read_metrics
+from mjx_safe_sac.train import completed_episodes, make_trainer
+
+ROOT = Path(__file__).resolve().parent.parent
+# 4 envs, 100-step time limit: every env ends an episode at least every 100 steps, so 12 episodes per seed
+# take at most 1,200 env steps (1,216: whole iterations of 64); it must stop there, before the 2,048 cap.
+TINY = [
+    "--num-envs", "4", "--total-steps", "2048", "--episodes", "12", "--steps-per-iteration", "16",
+    "--updates-per-step", "1", "--buffer-size", "2048", "--warmup-steps", "256", "--batch-size", "32",
+    "--hidden-sizes", "16", "16", "--max-episode-steps", "100",
+]  # fmt: skip
+TIMING_KEYS = {"env_steps_per_s", "updates_per_s", "wall_time"}
+
+
+@pytest.fixture(scope="module")
+def tiny_compare(tmp_path_factory):
+    root = tmp_path_factory.mktemp("exp") / "compare"
+    assert main(["compare", "--seeds", "2", *TINY, "--out", str(root), "--quiet"]) == 0
+    return root
+
+
+def test_compare_writes_experiment_and_runs(tiny_compare):
+    record = json.loads((tiny_compare / EXPERIMENT_FILE).read_text())
+    assert record["experiment"] == "compare" and record["status"] == "done"
+    assert record["stop"] == {"episodes": 12, "total_steps": 2048}
+    assert [c["name"] for c in record["configurations"]] == ["scalarized", "lagrangian"]
+    assert record["machine"]["cpu_count"] >= 1 and record["wall_clock_s"] > 0
+    for conf in record["configurations"]:
+        assert conf["status"] == "done" and conf["reached_episodes"]
+        assert conf["wall_clock_s"] >= conf["train_s"] + conf["compile_s"] > 0
+        assert all(e >= 12 for e in conf["episodes_per_seed"])
+        assert conf["env_steps_per_seed"] <= 1216  # stopped on episodes (1,200 rounded up to an iteration)
+        assert conf["runs"] == [f"{conf['name']}/seed0", f"{conf['name']}/seed1"]
+        for seed, rel in enumerate(conf["runs"]):
+            run = tiny_compare / rel
+            cfg = Config.from_dict(json.loads((run / "config.json").read_text()))
+            assert cfg.train.seed == seed and cfg.sac.method == conf["name"]
+            assert cfg.train.total_steps == conf["env_steps_per_seed"]  # what it ran, so train.py replays it
+            rows = read_metrics(run)
+            assert len(rows) == conf["iterations"] == cfg.train.num_iterations
+            assert rows[-1]["cum_episodes"] == len(read_episodes(run)) == conf["episodes_per_seed"][seed]
+            assert TIMING_KEYS <= rows[-1].keys()
+            params = checkpoint.load_params(run / checkpoint.PARAMS_FILE, cfg.sac, 48, 6)
+            assert set(params) >= {"actor_params", "lagrange_multiplier"}
+
+
+def single_run(cfg: Config) -> tuple[list[dict], list[dict], object]:
+    """The single-run path, as train_cli runs it: make_trainer, jit, donate, one seed."""
+    trainer = make_trainer(cfg)
+    init = jax.jit(trainer.init)
+    iteration = jax.jit(trainer.iteration, donate_argnums=0)
+    state = init(jax.random.PRNGKey(cfg.train.seed))
+    rows, episodes = [], []
+    for _ in range(cfg.train.num_iterations):
+        before = int(state.env_steps)
+        state, metrics, eps = iteration(state)
+        metrics, eps = jax.device_get((metrics, eps))
+        rows.append(metrics)
+        episodes += completed_episodes(eps, before, cfg.train.num_envs)
+    return rows, episodes, state.agent
+
+
+def test_vmapped_seeds_match_single_runs(tiny_compare):
+    """Same seeds one at a time through the single-run path: the same run, to float32 rounding.
+
+    Not bit-identical: the initial states are (experiments.py builds them with the same jitted init), and
+    so is every env step until the first gradient update, but XLA:CPU fuses the update differently once it
+    has a seed axis (fusion and reduction order depend on the shapes), so parameters drift by a few ulps
+    from the first update on. Each op alone (matmul, grads, Adam) is bit-identical under vmap here.
+    """
+    for seed in (0, 1):
+        run = tiny_compare / "scalarized" / f"seed{seed}"
+        cfg = Config.from_dict(json.loads((run / "config.json").read_text()))
+        rows, episodes, agent = single_run(cfg)
+        logged = read_metrics(run)
+        assert len(rows) == len(logged)
+        for i, (want, got) in enumerate(zip(rows, logged, strict=True)):
+            assert set(got) - TIMING_KEYS == set(want), i
+            for k, v in want.items():
+                np.testing.assert_allclose(got[k], v, rtol=2e-4, atol=2e-5, err_msg=f"iteration {i + 1} {k}")
+        # Discrete outcomes identical: same episodes ending at the same steps with the same outcome.
+        logged_eps = read_episodes(run)
+        assert len(logged_eps) == len(episodes)
+        for want, got in zip(episodes, logged_eps):
+            for k in ("env_steps", "env", "episode_length", "episode_violations", "collided", "reached_goal"):
+                assert got[k] == want[k], k
+            np.testing.assert_allclose(got["episode_return"], want["episode_return"], rtol=1e-4)
+        params = checkpoint.load_params(run / checkpoint.PARAMS_FILE, cfg.sac, 48, 6)
+        for a, b in zip(
+            jax.tree.leaves(params), jax.tree.leaves(checkpoint.policy_params(agent)), strict=True
+        ):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-5)
+
+
+def test_plots_from_the_compare(tiny_compare, tmp_path, capsys):
+    out = tmp_path / "figures"
+    assert plots.main([str(tiny_compare), "--out", str(out), "--window", "4"]) == 0
+    assert "warning" not in capsys.readouterr().err  # every run cut to the target of 12 episodes quietly
+    for name in ("reward.png", "violations.png", "collisions.png", "success.png", "lambda.png"):
+        assert (out / name).stat().st_size > 10_000, name
+    summary = (out / "summary.md").read_text()
+    assert (
+        "first 12 training episodes" in summary
+        and "scalarized + LM" in summary
+        and "LM (lagrangian)" in summary
+    )
+
+
+def test_dry_run_prints_runs_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert (
+        main(["alpha_sweep", "--seeds", "0,3", "--dry-run", "--out", str(out), "--method", "lagrangian"]) == 0
+    )
+    text = capsys.readouterr().out
+    assert "5 configurations x 2 seeds = 10 runs" in text
+    assert "6,000 episodes per seed" in text  # the paper's Table 2 budget is the default
+    for alpha in ("0.05", "0.1", "0.2", "0.3", "0.4"):
+        assert str(out / f"lagrangian-alpha{alpha}" / "seed3") in text
+    assert not out.exists()
+
+
+def test_episode_bound_and_seeds():
+    assert episodes_step_bound(10_000, 64, 3000) == 157 * 3000 * 64
+    assert parse_seeds(["5"]) == (0, 1, 2, 3, 4)
+    assert parse_seeds(["0", "3", "7"]) == parse_seeds(["0,3,7"]) == (0, 3, 7)
+    assert parse_seeds(["7,"]) == (7,)
+    with pytest.raises(PlanError, match="--seeds"):
+        parse_seeds(["1,1"])
+
+
+BAD = [
+    (["compare", "--seeds", "0"], "--seeds"),
+    (["compare", "--seeds", "a"], "--seeds"),
+    (["compare", "--seeds", "2,2"], "--seeds"),
+    (["compare", "--episodes", "0"], "--episodes"),
+    (["compare", "--total-steps", "-5"], "--total-steps"),
+    (["compare", "--num-envs", "0"], "--num-envs"),
+    (["compare", "--batch-size", "400000"], "--batch-size"),
+    (["compare", "--methods", "ppo"], "--methods"),
+    (["compare", "--methods", "scalarized", "scalarized"], "--methods"),
+    (["compare", "--learning-rate", "nan"], "--learning-rate"),
+    (["alpha_sweep", "--alphas", "-1"], "--alphas"),
+    (["alpha_sweep", "--alpha", "0.1"], "--alpha"),  # no abbreviation of --alphas
+    (["compare", "--episode", "3"], "--episode"),
+    (["cost_limit_sweep", "--cost-limits", "inf"], "--cost-limits"),
+    (["cost_limit_sweep", "--method", "ppo"], "--method"),
+    (["nonsense"], "nonsense"),
+]
+
+
+@pytest.mark.parametrize("args,flag", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, args, flag):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and flag in err, err
+    assert not out.exists()
+
+
+def test_refuses_an_existing_experiment(tmp_path, capsys):
+    (tmp_path / EXPERIMENT_FILE).write_text("{}")
+    with pytest.raises(SystemExit) as exc:
+        main(["compare", "--out", str(tmp_path)])
+    assert exc.value.code == 2 and "already holds an experiment" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [EXPERIMENT_FILE]
+
+
+def test_help_documents_every_option():
+    def help_text(*args: str) -> str:
+        cmd = [sys.executable, "-m", "mjx_safe_sac.experiments", *args, "--help"]
+        return subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT).stdout
+
+    top = help_text()
+    for name in ("compare", "alpha_sweep", "cost_limit_sweep"):
+        assert name in top
+    text = help_text("compare")
+    for option in ("--methods", "--seeds", "--episodes", "--total-steps", "--out", "--dry-run", "--quiet",
+                   "--tensorboard", "--num-envs", "--updates-per-step", "--alpha", "--cost-limit",
+                   "--hidden-sizes", "--max-episode-steps", "--buffer-size", "--warmup-steps"):  # fmt: skip
+        assert option in text, option
+    assert "--method " not in text and "--seed " not in text
+    sweep = help_text("alpha_sweep")
+    assert "--alphas" in sweep and "--method" in sweep and "--alpha " not in sweep
+    assert "--cost-limits" in help_text("cost_limit_sweep")

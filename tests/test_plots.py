@@ -1,0 +1,176 @@
+"""plots.py on synthetic run directories: every figure written, the tables, and clear messages on bad input."""
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib import image
+
+from mjx_safe_sac import plots
+from mjx_safe_sac.config import Config, SACConfig
+from mjx_safe_sac.metrics import EPISODE_COLUMNS
+
+
+def make_run(path: Path, seed: int, episodes: int, rng: np.random.Generator, **sac: object) -> Path:
+    """A run directory in train.py's format, with made-up but plausible numbers."""
+    path.mkdir(parents=True)
+    cfg = Config(sac=SACConfig(**sac))
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
+    (path / "config.json").write_text(json.dumps(cfg.to_dict()))
+    collide_p = 0.2 if cfg.sac.method == "lagrangian" else 0.05
+    with open(path / "episodes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=EPISODE_COLUMNS)
+        w.writeheader()
+        for i in range(episodes):
+            length = int(rng.integers(20, 200))
+            w.writerow({
+                "env_steps": 64 * (i + 1), "env": i % 4, "episode_return": -0.7 * length,
+                "episode_length": length, "episode_violations": int(rng.integers(0, 5)) * (rng.random() < 0.3),
+                "collided": int(rng.random() < collide_p), "reached_goal": int(rng.random() < 0.5),
+            })  # fmt: skip
+    with open(path / "metrics.jsonl", "w") as f:
+        for i in range(20):
+            f.write(
+                json.dumps({"env_steps": 1024 * (i + 1), "lagrange_multiplier": -10 + 0.1 * i + seed}) + "\n"
+            )
+    return path
+
+
+def make_experiment(root: Path, name: str, groups: dict[str, dict], seeds: int, episodes: int, target=None):
+    rng = np.random.default_rng(0)
+    configurations = []
+    for group, sac in groups.items():
+        runs = [f"{group}/seed{s}" for s in range(seeds)]
+        for s, rel in enumerate(runs):
+            make_run(root / rel, s, episodes + s, rng, **sac)
+        configurations.append({"name": group, "runs": runs})
+    record = {"experiment": name, "stop": {"episodes": target}, "configurations": configurations}
+    (root / "experiment.json").write_text(json.dumps(record))
+    return root
+
+
+def check_png(path: Path) -> None:
+    assert path.stat().st_size > 10_000, path
+    pixels = image.imread(path)
+    assert pixels.shape[0] >= 400 and pixels.shape[1] >= 600, pixels.shape
+    assert pixels[..., :3].std() > 0.05  # not blank
+
+
+def test_compare_figures_and_summary(tmp_path, capsys):
+    root = make_experiment(
+        tmp_path / "cmp", "compare", {"scalarized": {}, "lagrangian": {"method": "lagrangian"}}, 3, 300, 300
+    )
+    assert plots.main([str(root)]) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.err  # runs of 300-302 episodes, target 300: cut quietly
+    out = root / "figures"
+    for name in ("reward.png", "violations.png", "collisions.png", "success.png", "lambda.png"):
+        check_png(out / name)
+    assert not (out / "alpha.png").exists() and not (out / "cost_limit.png").exists()
+    summary = (out / "summary.md").read_text()
+    assert summary in captured.out
+    assert "first 300 training episodes" in summary
+    assert (
+        summary.count("| scalarized + LM |") == 4 and summary.count("| LM (lagrangian) |") == 4
+    )  # 1 + 3 seeds
+    assert "48,000" in summary  # the paper's reference beside ours
+
+
+def test_alpha_table(tmp_path, capsys):
+    groups = {f"alpha{a:g}": {"alpha": a} for a in (0.05, 0.1, 0.2, 0.3, 0.4)}
+    root = make_experiment(tmp_path / "alpha", "alpha_sweep", groups, 2, 100, 100)
+    out = tmp_path / "fig"
+    assert plots.main([str(root), "--out", str(out)]) == 0
+    check_png(out / "alpha.png")
+    text = capsys.readouterr().out
+    assert "| | α = 0.05 | α = 0.1 | α = 0.2 | α = 0.3 | α = 0.4 |" in text
+    assert "| violations, paper (6,000 ep) | 14,813 | 15,189 | 21,314 | 15,845 | 24,864 |" in text
+    assert "| collisions, ours (100 ep) |" in text
+
+
+def test_cost_limit_curves(tmp_path):
+    groups = {f"d{d:g}": {"cost_limit": d} for d in (0.1, 0.01, 0.001, 0.0001)}
+    root = make_experiment(tmp_path / "d", "cost_limit_sweep", groups, 2, 80, None)
+    assert plots.main([str(root)]) == 0
+    check_png(root / "figures" / "cost_limit.png")
+    labels = [g.label for g in plots.load_groups([root])[0]]
+    assert labels == ["d = 0.0001", "d = 0.001", "d = 0.01", "d = 0.1"]  # ordered along the colour scale
+
+
+def test_plain_run_dirs_are_grouped_by_config(tmp_path):
+    rng = np.random.default_rng(1)
+    runs = [
+        make_run(tmp_path / f"r{i}", i % 2, 50, rng, method=("scalarized", "lagrangian")[i // 2])
+        for i in range(4)
+    ]
+    groups, target = plots.load_groups(runs)
+    assert target is None
+    assert sorted((g.label, len(g.runs)) for g in groups) == [("LM (lagrangian)", 2), ("scalarized + LM", 2)]
+    # A folder holding run directories works too.
+    assert len(plots.load_groups([tmp_path])[0]) == 2
+
+
+def test_unequal_lengths_cut_with_a_warning_or_refused(tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    make_run(tmp_path / "a", 0, 120, rng)
+    make_run(tmp_path / "b", 1, 90, rng)
+    out = tmp_path / "fig"
+    assert plots.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "warning: unequal run lengths" in err and "90 episodes" in err, err
+    assert "first 90 training episodes" in (out / "summary.md").read_text()
+    with pytest.raises(SystemExit) as exc:
+        plots.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out), "--strict"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--strict" in err and "Traceback" not in err
+
+
+def _fails(args: list[str], capsys) -> str:
+    with pytest.raises(SystemExit) as exc:
+        plots.main(args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_missing_inputs_are_one_line_errors(tmp_path, capsys):
+    assert "no such file or directory" in _fails([str(tmp_path / "nope")], capsys)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "no run directories" in _fails([str(empty)], capsys)
+    rng = np.random.default_rng(3)
+    run = make_run(tmp_path / "run", 0, 30, rng)
+    (run / "episodes.csv").unlink()
+    assert "missing episodes.csv" in _fails([str(run)], capsys)
+    # An experiment whose run directory was never written.
+    root = make_experiment(tmp_path / "exp", "compare", {"scalarized": {}}, 2, 30)
+    for p in (root / "scalarized" / "seed1").iterdir():
+        p.unlink()
+    (root / "scalarized" / "seed1").rmdir()
+    assert "seed1: missing config.json" in _fails([str(root)], capsys)
+    assert "--window" in _fails([str(run), "--window", "0"], capsys)
+
+
+def test_run_still_writing_and_corrupt_files(tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    run = make_run(tmp_path / "run", 0, 30, rng)
+    with open(run / "episodes.csv", "a") as f:
+        f.write("1984,0,-3.5")  # a row cut by a run still writing: dropped
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"env_steps": 2')
+    assert plots.main([str(run), "--out", str(tmp_path / "fig")]) == 0
+    assert "first 30 training episodes" in capsys.readouterr().out
+    (run / "config.json").write_text("{not json")
+    assert "unreadable run config" in _fails([str(run)], capsys)
+
+
+def test_moving_average():
+    x = np.arange(10, dtype=float)
+    got = plots.moving_average(x, 3)
+    want = [np.mean(x[max(0, i - 2) : i + 1]) for i in range(10)]
+    np.testing.assert_allclose(got, want)
