@@ -10,6 +10,8 @@ step, so on a step with ``done`` they are the finished episode's totals; the nex
 
 from __future__ import annotations
 
+import contextlib
+import io
 from typing import Any
 
 import jax
@@ -17,7 +19,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
+
+# MJX prints "Failed to import warp" to stdout when the optional GPU backend is absent (it is not needed
+# on CPU): keep that out of our CLIs' output.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 from mjx_safe_sac import geometry, task
 from mjx_safe_sac.config import EnvConfig
