@@ -99,8 +99,9 @@ EXPERIMENTS = {
     )
 }
 
-# Options the experiment sets itself, so they are not passed through to the config.
-OWN_FIELDS = {"seed", "total_steps"}
+# Options the experiment sets itself, so they are not passed through to the config; and train.py's
+# whole-state checkpoint options, which experiments do not use (each run saves its final params.msgpack).
+OWN_FIELDS = {"seed", "total_steps", "checkpoint_every", "keep_checkpoints"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,6 +133,10 @@ class Plan:
 
     def run_dirs(self) -> list[Path]:
         return [g.run_dir(self.root, s) for g in self.groups for s in g.seeds]
+
+
+class NonFiniteError(RuntimeError):
+    """A seed's losses or parameters went NaN/Inf (train.py's guard flag, ``all_finite``)."""
 
 
 class PlanError(ValueError):
@@ -350,7 +355,11 @@ def main(argv: list[str] | None = None) -> int:
         print(describe(plan))
         return 0
     command = [PROG, *(sys.argv[1:] if argv is None else argv)]
-    return run_plan(plan, command=command, tensorboard=args.tensorboard, quiet=args.quiet)
+    try:
+        return run_plan(plan, command=command, tensorboard=args.tensorboard, quiet=args.quiet)
+    except NonFiniteError as exc:
+        print(f"{PROG}: error: {exc}; stopped (runs so far are kept)", file=sys.stderr)
+        return 1
 
 
 # -- running --------------------------------------------------------------------------------------------
@@ -424,6 +433,9 @@ def run_plan(
     except KeyboardInterrupt:
         record["status"] = "interrupted"
         raise
+    except Exception:
+        record["status"] = "failed"
+        raise
     finally:
         record["wall_clock_s"] = time.perf_counter() - t0
         _write_json(path, record)
@@ -472,7 +484,7 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
 
     loggers = [RunLogger(d, tensorboard=tensorboard) for d in dirs]
     progress = GroupProgress(label, plan.episodes, plan.total_steps, quiet)
-    steps, done_iterations, reached = 0, 0, plan.episodes is None
+    steps, done_iterations, reached = 0, 0, None if plan.episodes is None else False
     rates: list[tuple[float, float]] = []
     try:
         t_train = t_last = time.perf_counter()
@@ -490,6 +502,9 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
                 logger.log(row, completed_episodes(_seed_slice(episodes, s), steps, tc.num_envs))
             steps += tc.env_steps_per_iteration
             done_iterations += 1
+            if "all_finite" in metrics and not np.all(metrics["all_finite"]):
+                bad = [seed for seed, ok in zip(group.seeds, metrics["all_finite"]) if not ok]
+                raise NonFiniteError(f"{label}: seeds {bad} went non-finite at iteration {done_iterations}")
             if done_iterations % tc.log_every == 0:
                 progress.line(metrics, rate)
             if plan.episodes is not None and np.min(metrics["cum_episodes"]) >= plan.episodes:

@@ -388,6 +388,12 @@ def plot_success(groups: Sequence[Group], n: int, out: Path) -> Path:
     return _save(fig, out / "success.png")
 
 
+def _steps_formatter() -> Any:
+    from matplotlib.ticker import FuncFormatter
+
+    return FuncFormatter(lambda x, _: f"{x / 1e6:g}M" if abs(x) >= 1e6 else f"{x / 1e3:g}k" if x else "0")
+
+
 def plot_lambda(groups: Sequence[Group], out: Path) -> Path:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 5))
@@ -402,6 +408,7 @@ def plot_lambda(groups: Sequence[Group], out: Path) -> Path:
         ax.plot(steps, mean, color=g.colour, lw=2, label=g.label)
         ax.fill_between(steps, lo, hi, color=g.colour, alpha=0.25, lw=0)
     ax.set_xlabel("env steps per run")
+    ax.xaxis.set_major_formatter(_steps_formatter())
     ax.set_ylabel("Lagrange multiplier λ (raw)")
     ax.set_title("Lagrange multiplier (mean; band: min-max over seeds)", fontsize=12)
     ax.legend(loc="best")
