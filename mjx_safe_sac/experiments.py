@@ -14,8 +14,13 @@ records the expansion, the machine, and the wall-clock time of each configuratio
 
 Stopping: ``--episodes N`` stops a configuration once every seed has finished N episodes (checked on the
 host between iterations); ``--total-steps`` caps the env steps per seed. When the run stops, each seed's
-config.json gets ``total_steps`` = the env steps it actually ran, so ``train.py`` with that config
-reproduces the run (to float32 rounding, see tests/test_experiments.py).
+config.json gets ``total_steps`` = the env steps it actually ran, so that config describes the run.
+
+Same seed, same numbers? An experiment rerun gives the same files bit for bit. ``train.py`` with a seed's
+config.json runs the same computation but not bit for bit: XLA:CPU fuses the update differently once it
+has a seed axis, so parameters differ by float32 rounding from the first gradient update on. Short runs
+agree to ~1e-4 (tests/test_experiments.py); RL amplifies the difference, so at full scale the two become
+different samples of the same training after a few tens of learning iterations.
 """
 
 from __future__ import annotations
@@ -520,7 +525,7 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
             )
         for s, d in enumerate(dirs):
             checkpoint.save_params(d / checkpoint.PARAMS_FILE, _seed_slice(state.agent, s))
-            # The env steps it ran, so train.py with this config.json replays this very run.
+            # The env steps it ran: the config then says how long this run trained.
             _write_json(d / CONFIG_FILE, group.seed_config(group.seeds[s], total_steps=steps).to_dict())
     finally:
         for logger in loggers:

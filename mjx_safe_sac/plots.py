@@ -544,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         allow_abbrev=False,
         description="Draw the paper's figures (PNG) and a markdown summary from runs.",
+        epilog=__doc__.split("\n\n", 1)[1],  # the figure list and the unequal-length rule
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("inputs", nargs="+", type=Path, metavar="PATH",
                    help="experiment roots, run directories, or folders holding run directories")  # fmt: skip

@@ -50,7 +50,7 @@ def test_compare_writes_experiment_and_runs(tiny_compare):
             run = tiny_compare / rel
             cfg = Config.from_dict(json.loads((run / "config.json").read_text()))
             assert cfg.train.seed == seed and cfg.sac.method == conf["name"]
-            assert cfg.train.total_steps == conf["env_steps_per_seed"]  # what it ran, so train.py replays it
+            assert cfg.train.total_steps == conf["env_steps_per_seed"]  # what it ran
             rows = read_metrics(run)
             assert len(rows) == conf["iterations"] == cfg.train.num_iterations
             assert rows[-1]["cum_episodes"] == len(read_episodes(run)) == conf["episodes_per_seed"][seed]
@@ -81,7 +81,10 @@ def test_vmapped_seeds_match_single_runs(tiny_compare):
     Not bit-identical: the initial states are (experiments.py builds them with the same jitted init), and
     so is every env step until the first gradient update, but XLA:CPU fuses the update differently once it
     has a seed axis (fusion and reduction order depend on the shapes), so parameters drift by a few ulps
-    from the first update on. Each op alone (matmul, grads, Adam) is bit-identical under vmap here.
+    from the first update on. Each op alone (matmul, grads, Adam) is bit-identical under vmap here. This
+    run is short enough (16 learning iterations, 256 updates) for the drift to stay within the tolerance;
+    RL amplifies it, so a full-size run and its single-run replay part ways after some tens of learning
+    iterations (measured: episode counts differ from iteration 30 of 320 at 64 envs).
     """
     for seed in (0, 1):
         run = tiny_compare / "scalarized" / f"seed{seed}"
