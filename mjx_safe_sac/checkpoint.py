@@ -1,9 +1,19 @@
-"""Saving and loading a run's final policy and critics (``params.msgpack``), written atomically."""
+"""Saving and loading: the final policy and critics (``params.msgpack``) and whole-state checkpoints.
+
+A checkpoint (``RUN_DIR/checkpoints/<iteration>/``, written with orbax) holds the WHOLE training state:
+every network, target and optimizer state, lambda and its optimizer, the replay buffer with its cursor and
+size, every environment's state (obstacles included), the PRNG key, the counters and the cumulative totals.
+Next to it, ``meta`` holds the config and the counts the run's log files must agree with on resume.
+Orbax writes each checkpoint into ``<iteration>.orbax-checkpoint-tmp`` and renames it when complete, so a
+crash mid-write leaves the previous checkpoints as they were.
+"""
 
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +26,9 @@ from mjx_safe_sac.config import SACConfig
 from mjx_safe_sac.losses import AgentState, init_agent
 
 PARAMS_FILE = "params.msgpack"
+CHECKPOINT_DIR = "checkpoints"
+CHECKPOINT_FORMAT = 1
+TMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax's name for a checkpoint still being written
 
 
 class CheckpointError(RuntimeError):
@@ -78,3 +91,236 @@ def load_params(path: Path, sac: SACConfig, obs_size: int, action_size: int) -> 
                 f"{path}: {jax.tree_util.keystr(kp)} has shape {got.shape}, the config needs {want.shape}"
             )
     return jax.tree.map(jnp.asarray, restored)
+
+
+# -- whole-state checkpoints ----------------------------------------------------------------------------
+
+
+def _one_line(exc: BaseException) -> str:
+    """Orbax and tensorstore errors run over many lines (a whole TensorStore spec), and their first line
+    starts with what failed and ends with why (``... No space left on device``): keep both ends."""
+    text = str(exc).strip().splitlines()
+    first = (text[0] if text else "").split(" See full TensorStore details")[0]
+    if len(first) > 300:
+        first = f"{first[:140]} ... {first[-140:]}"
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+
+
+def _is_orbax_aftermath(unraisable: Any) -> bool:
+    if isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed":
+        return True
+    code = getattr(unraisable.object, "cr_code", None)  # a coroutine that died with the error
+    return code is not None and "orbax" in code.co_filename
+
+
+def _quiet_orbax_aftermath() -> None:
+    """After a failed read or write, tensorstore's callbacks still try to reach orbax's closed asyncio
+    loop and orbax's coroutines die with the error; Python prints each as an "unraisable" traceback on
+    stderr, after the error itself was raised (and reported in one line). Drop exactly those."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_orbax_aftermath", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        if not _is_orbax_aftermath(unraisable):
+            previous(unraisable)
+
+    hook._drops_orbax_aftermath = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
+def _entry_name(entry: Any) -> str:
+    for attr in ("name", "key", "idx"):  # GetAttrKey, DictKey, SequenceKey
+        if hasattr(entry, attr):
+            return str(getattr(entry, attr))
+    raise TypeError(f"unsupported pytree path entry {entry!r}")
+
+
+def leaf_names(tree: Any) -> list[tuple[str, ...]]:
+    """Every leaf's path as a tuple of names (``("agent", "actor_params", "params", ...)``)."""
+    return [tuple(_entry_name(e) for e in path) for path, _ in jax.tree_util.tree_leaves_with_path(tree)]
+
+
+def state_tree(state: Any) -> dict[str, Any]:
+    """A training state as nested dicts of named arrays, the form orbax stores.
+
+    Zero-size arrays (MJX's empty fields, e.g. ``act`` of a model without actuators) are left out: orbax
+    cannot store them, they hold no data, and the template restores their shapes."""
+    out: dict[str, Any] = {}
+    for names, leaf in zip(leaf_names(state), jax.tree.leaves(state)):
+        if np.size(leaf) == 0:
+            continue
+        node = out
+        for name in names[:-1]:
+            node = node.setdefault(name, {})
+        node[names[-1]] = leaf
+    return out
+
+
+def _flatten_tree(tree: Any, prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
+    if isinstance(tree, dict):
+        flat = {}
+        for k, v in tree.items():
+            flat.update(_flatten_tree(v, (*prefix, str(k))))
+        return flat
+    return {prefix: tree}
+
+
+def checkpoint_dir(run_dir: Path) -> Path:
+    return Path(run_dir) / CHECKPOINT_DIR
+
+
+def open_manager(run_dir: Path, keep: int | None = None) -> Any:
+    """An orbax CheckpointManager on ``RUN_DIR/checkpoints``: read-only when ``keep`` is None, otherwise
+    one that keeps the newest ``keep`` checkpoints and saves synchronously.
+
+    Synchronous on purpose: the training iteration donates its input state, so an async save would read
+    buffers that the next iteration overwrites."""
+    import orbax.checkpoint as ocp
+    from absl import logging as absl_logging
+
+    # Orbax logs routine warnings (a read-only manager) and, on a failure, the traceback of the error it
+    # then raises; it is reported here as a one-line CheckpointError instead.
+    absl_logging.set_verbosity(absl_logging.FATAL)
+    _quiet_orbax_aftermath()
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep,
+        enable_async_checkpointing=False,
+        create=keep is not None,
+        read_only=keep is None,
+        # A writer removes what a killed save left behind (``<step>.orbax-checkpoint-tmp``).
+        cleanup_tmp_directories=keep is not None,
+    )
+    try:
+        return ocp.CheckpointManager(
+            checkpoint_dir(run_dir),
+            options=options,
+            item_handlers={"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()},
+        )
+    except Exception as exc:
+        raise CheckpointError(
+            f"{checkpoint_dir(run_dir)}: cannot open checkpoints ({_one_line(exc)})"
+        ) from None
+
+
+def checkpoint_steps(run_dir: Path) -> list[int]:
+    """Iterations of the complete checkpoints in a run directory, oldest first (none: [])."""
+    if not checkpoint_dir(run_dir).is_dir():
+        return []
+    return sorted(open_manager(run_dir).all_steps())
+
+
+def checksums(tree: dict[str, Any]) -> dict[str, int]:
+    """CRC-32 of every array of a ``state_tree``, by dotted name. Orbax stores no checksums of its own,
+    and a flipped byte in a data file can restore as silently different numbers."""
+    return {".".join(k): zlib.crc32(np.ascontiguousarray(v)) for k, v in _flatten_tree(tree).items()}
+
+
+def make_meta(host: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
+    """What a resume checks before it trusts a checkpoint: the config it was written under, the counts of
+    rows the run's metrics.jsonl and episodes.csv held when it was written, and the arrays' checksums."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "iteration": int(host["iteration"]),
+        "env_steps": int(host["env_steps"]),
+        "episodes": int(host["totals"]["episodes"]),
+        "config": config,
+        "checksums": checksums(host),
+    }
+
+
+def save_checkpoint(manager: Any, state: Any, config: dict[str, Any]) -> int:
+    """Save the whole state as checkpoint ``state.iteration``; returns that step once it is on disk."""
+    import orbax.checkpoint as ocp
+
+    host = state_tree(jax.device_get(state))  # a host copy: nothing here reads device buffers later
+    meta = make_meta(host, config)
+    step = meta["iteration"]
+    try:
+        manager.save(
+            step,
+            args=ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
+        manager.wait_until_finished()
+    except Exception as exc:
+        raise CheckpointError(
+            f"{manager.directory / str(step)}: cannot write checkpoint ({_one_line(exc)})"
+        ) from None
+    return step
+
+
+META_KEYS = ("format", "iteration", "env_steps", "episodes", "config", "checksums")
+
+
+def read_meta(run_dir: Path, step: int) -> dict[str, Any]:
+    import orbax.checkpoint as ocp
+
+    where = checkpoint_dir(run_dir) / str(step)
+    try:
+        meta = open_manager(run_dir).restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+    except Exception as exc:
+        raise CheckpointError(f"{where}: unreadable checkpoint metadata ({_one_line(exc)})") from None
+    if not isinstance(meta, dict) or any(k not in meta for k in META_KEYS):
+        raise CheckpointError(f"{where}: checkpoint metadata lacks one of {', '.join(META_KEYS)}")
+    if meta["format"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"{where}: checkpoint format {meta['format']!r}, this code reads {CHECKPOINT_FORMAT}"
+        )
+    if meta["iteration"] != step:
+        raise CheckpointError(f"{where}: metadata says iteration {meta['iteration']!r}, expected {step}")
+    return meta
+
+
+def _check_stored_arrays(where: Path, stored: dict, wanted: dict) -> None:
+    """Every array the template needs is in the checkpoint, with the template's shape and dtype."""
+    for names, want in wanted.items():
+        have = stored.get(names)
+        label = ".".join(names)
+        if have is None:
+            raise CheckpointError(f"{where}: checkpoint lacks {label}")
+        if tuple(have.shape) != tuple(want.shape) or np.dtype(have.dtype) != np.dtype(want.dtype):
+            raise CheckpointError(
+                f"{where}: {label} is {have.dtype}{list(have.shape)} in the checkpoint, "
+                f"the config needs {want.dtype}{list(want.shape)}"
+            )
+
+
+def restore_checkpoint(run_dir: Path, step: int, template: Any, meta: dict[str, Any]) -> Any:
+    """Restore checkpoint ``step`` (whose ``read_meta`` is ``meta``) into the structure of ``template``
+    (a state, or ``jax.eval_shape`` of one); every array is checked against its stored checksum."""
+    import orbax.checkpoint as ocp
+
+    where = checkpoint_dir(run_dir) / str(step)
+    manager = open_manager(run_dir)
+    wanted = _flatten_tree(state_tree(template))
+    try:
+        index = manager.item_metadata(step)["state"]
+    except Exception as exc:
+        raise CheckpointError(f"{where}: unreadable checkpoint ({_one_line(exc)})") from None
+    if index is None:  # orbax reads a missing or unparsable state/_METADATA as "no metadata"
+        raise CheckpointError(f"{where}: unreadable checkpoint (its array index state/_METADATA is missing)")
+    stored = _flatten_tree(dict(getattr(index, "tree", index)))
+    _check_stored_arrays(where, stored, wanted)
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), state_tree(template)
+    )
+    try:
+        restored = manager.restore(
+            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))
+        ).state
+    except Exception as exc:
+        raise CheckpointError(
+            f"{where}: unreadable checkpoint, truncated or corrupt ({_one_line(exc)})"
+        ) from None
+    sums = checksums(jax.device_get(restored))
+    for label, crc in sums.items():
+        if meta["checksums"].get(label) != crc:
+            raise CheckpointError(f"{where}: {label} does not match its checksum: the checkpoint is corrupt")
+    values = _flatten_tree(restored)
+    leaves = [
+        values[names] if np.size(leaf) else jnp.zeros(leaf.shape, leaf.dtype)
+        for names, leaf in zip(leaf_names(template), jax.tree.leaves(template))
+    ]
+    return jax.tree.unflatten(jax.tree.structure(template), leaves)

@@ -223,6 +223,10 @@ class TrainConfig:
     warmup_steps: int = 10_000  # env steps of uniform random actions before the policy acts
     seed: int = 0
     log_every: int = 1  # iterations between progress lines
+    # Iterations between whole-state checkpoints (one more at the end). A save at the default buffer takes
+    # ~2 s against ~0.11 s per iteration, so every 1000 costs < 2% (bench/checkpoint_cost.py).
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 3  # the newest this many checkpoints are kept
 
     def __post_init__(self) -> None:
         self.validate()
@@ -247,6 +251,8 @@ class TrainConfig:
         _check_int(self, "warmup_steps", 0)
         _check_int(self, "seed", 0)
         _check_int(self, "log_every", 1)
+        _check_int(self, "checkpoint_every", 1)
+        _check_int(self, "keep_checkpoints", 1)
 
     @property
     def env_steps_per_iteration(self) -> int:
@@ -289,3 +295,35 @@ class Config:
             sac=SACConfig(**_tuples(SACConfig, values.get("sac", {}))),
             train=TrainConfig(**_tuples(TrainConfig, values.get("train", {}))),
         )
+
+
+# Fields a resumed run may change: they decide how long it runs and how often it logs and checkpoints, never
+# what an iteration computes, so the continued run stays the run its checkpoint came from.
+RESUMABLE_FIELDS = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints")
+# Fields that set the shapes of the saved training state (the rest change what training computes).
+SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes")
+
+
+def check_resumable(saved: Config, new: Config, done_env_steps: int) -> None:
+    """Refuse a resume whose config differs from the checkpoint's in anything but RESUMABLE_FIELDS, or
+    that would stop before the ``done_env_steps`` the checkpoint has already run."""
+    for section in ("env", "sac", "train"):
+        old_part, new_part = getattr(saved, section), getattr(new, section)
+        for f in dataclasses.fields(old_part):
+            was, now = getattr(old_part, f.name), getattr(new_part, f.name)
+            if f.name in RESUMABLE_FIELDS or was == now:
+                continue
+            why = (
+                "it sets the shapes of the saved training state"
+                if f.name in SHAPE_FIELDS
+                else "it changes what training computes, so the run would no longer be the checkpointed one"
+            )
+            raise ConfigError(
+                f"{f.name}: cannot change on resume ({was!r} in the checkpoint, now {now!r}): {why}"
+            )
+    steps_per_iteration = new.train.env_steps_per_iteration
+    _check(
+        new.train.num_iterations * steps_per_iteration >= done_env_steps,
+        "total_steps",
+        f"the checkpoint has already run {done_env_steps} env steps; give at least that many to resume",
+    )

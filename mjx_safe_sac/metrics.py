@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -33,10 +34,17 @@ def _plain(value: Any) -> Any:
     return value
 
 
-class RunLogger:
-    """Appends to a run directory's metrics and episode files; both survive a restart (append mode)."""
+class RunFilesError(ValueError):
+    """A run's metrics.jsonl or episodes.csv does not hold the rows its checkpoint vouches for."""
 
-    def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
+
+class RunLogger:
+    """Appends to a run directory's metrics and episode files; both survive a restart (append mode).
+
+    ``purge_step``: on a resume, the first env-step count that TensorBoard should forget from the earlier
+    session (tensorboardX writes a purge marker, so the regenerated points do not show twice)."""
+
+    def __init__(self, run_dir: Path, tensorboard: bool = True, purge_step: int | None = None) -> None:
         self.run_dir = Path(run_dir)
         self._metrics = open(self.run_dir / METRICS_FILE, "a")  # noqa: SIM115
         episodes_path = self.run_dir / EPISODES_FILE
@@ -49,12 +57,15 @@ class RunLogger:
         if tensorboard:
             from tensorboardX import SummaryWriter
 
-            self._tb = SummaryWriter(str(self.run_dir / TENSORBOARD_DIR))
+            self._tb = SummaryWriter(str(self.run_dir / TENSORBOARD_DIR), purge_step=purge_step)
 
     def log(self, metrics: dict[str, Any], episodes: list[dict[str, Any]]) -> dict[str, Any]:
         row = {k: _plain(v) for k, v in metrics.items()}
         self._episode_writer.writerows({k: _plain(r[k]) for k in EPISODE_COLUMNS} for r in episodes)
         self._metrics.write(json.dumps(row) + "\n")
+        # Whole rows reach the files every iteration, so a killed run leaves at most one torn last line.
+        self._episodes.flush()
+        self._metrics.flush()
         if self._tb is not None:
             step = int(row["env_steps"])
             for k, v in row.items():
@@ -68,7 +79,16 @@ class RunLogger:
         if self._tb is not None:
             self._tb.flush()
 
+    def sync(self) -> None:
+        """Flush and fsync the metric and episode files: called before a checkpoint is written, so the
+        files on disk never hold fewer rows than the checkpoint says."""
+        self.flush()
+        for f in (self._episodes, self._metrics):
+            os.fsync(f.fileno())
+
     def close(self) -> None:
+        if self._episodes.closed:  # closing twice (an error path after a close) is a no-op
+            return
         self.flush()
         self._episodes.close()
         self._metrics.close()
@@ -85,6 +105,68 @@ def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
 def read_episodes(run_dir: Path) -> list[dict[str, float]]:
     with open(Path(run_dir) / EPISODES_FILE, newline="") as f:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _complete_lines(data: bytes) -> list[bytes]:
+    """The file's whole lines, each with its newline; a torn last line (no newline) is left out."""
+    lines = data.split(b"\n")[:-1]
+    return [line + b"\n" for line in lines]
+
+
+def metrics_rows_to_keep(run_dir: Path, iterations: int) -> int:
+    """Bytes of metrics.jsonl holding exactly the rows of iterations 1..``iterations``.
+
+    Raises RunFilesError when a row is missing, unreadable or out of order: a resume must neither lose
+    nor duplicate rows."""
+    path = Path(run_dir) / METRICS_FILE
+    try:
+        lines = _complete_lines(path.read_bytes())
+    except OSError as exc:
+        raise RunFilesError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if len(lines) < iterations:
+        raise RunFilesError(f"{path}: {len(lines)} rows, but the checkpoint is at iteration {iterations}")
+    for i, line in enumerate(lines[:iterations], start=1):
+        try:
+            it = json.loads(line).get("iteration")
+        except (ValueError, AttributeError):
+            raise RunFilesError(f"{path}: row {i} is not a JSON object") from None
+        if it != i:
+            raise RunFilesError(f"{path}: row {i} is iteration {it!r}, expected {i}")
+    return sum(len(line) for line in lines[:iterations])
+
+
+def episode_rows_to_keep(run_dir: Path, env_steps: int, episodes: int) -> int:
+    """Bytes of episodes.csv holding its header and the ``episodes`` rows of episodes that ended by
+    ``env_steps`` (rows are written in the order episodes end)."""
+    path = Path(run_dir) / EPISODES_FILE
+    try:
+        lines = _complete_lines(path.read_bytes())
+    except OSError as exc:
+        raise RunFilesError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    header = (",".join(EPISODE_COLUMNS) + "\r\n").encode()  # csv's default line ending
+    if not lines or lines[0] != header:
+        raise RunFilesError(f"{path}: missing or unexpected header")
+    keep = 1
+    while keep < len(lines):
+        fields = lines[keep].decode(errors="replace").strip().split(",")
+        try:
+            ended = float(fields[0])
+        except ValueError:
+            raise RunFilesError(f"{path}: row {keep} is unreadable") from None
+        if len(fields) != len(EPISODE_COLUMNS) or ended > env_steps:
+            break
+        keep += 1
+    if keep - 1 != episodes:
+        raise RunFilesError(
+            f"{path}: {keep - 1} episode rows up to env step {env_steps}, the checkpoint counts {episodes}"
+        )
+    return sum(len(line) for line in lines[:keep])
+
+
+def truncate(path: Path, size: int) -> None:
+    """Cut a file back to ``size`` bytes (one syscall: a crash leaves the old or the new length)."""
+    if Path(path).stat().st_size != size:
+        os.truncate(path, size)
 
 
 def _duration(seconds: float) -> str:

@@ -37,6 +37,19 @@ UPDATE_METRIC_KEYS = (
     "lambda_loss",
 )
 EPISODE_KEYS = ("episode_return", "episode_length", "episode_violations", "collided", "reached_goal")
+# The agent's fields the non-finite guard checks (the int update counter cannot go non-finite).
+FINITE_FIELDS = (
+    "actor_params",
+    "critic_params",
+    "critic_target",
+    "cost_critic_params",
+    "cost_critic_target",
+    "lagrange_multiplier",
+    "actor_opt",
+    "critic_opt",
+    "cost_critic_opt",
+    "lambda_opt",
+)
 
 
 @struct.dataclass
@@ -48,6 +61,23 @@ class TrainState:
     env_steps: jax.Array  # () int32, env steps over all envs so far
     iteration: jax.Array  # () int32, iterations done
     totals: dict[str, jax.Array]  # cumulative episode counts, see TOTAL_KEYS (float32)
+
+
+def tree_is_finite(tree: Any, xp: Any = jnp) -> Any:
+    """True when every floating-point leaf of ``tree`` is free of NaN and Inf (``xp``: jnp or numpy)."""
+    flags = [xp.all(xp.isfinite(x)) for x in jax.tree.leaves(tree) if xp.issubdtype(x.dtype, xp.floating)]
+    return xp.all(xp.stack(flags)) if flags else xp.asarray(True)
+
+
+def nonfinite_quantities(metrics: dict, agent: AgentState) -> list[str]:
+    """Host-side, after the ``all_finite`` flag came back 0: name what went non-finite, losses first."""
+    import numpy as np
+
+    bad = [k for k in (*UPDATE_METRIC_KEYS, "lagrange_multiplier") if not np.isfinite(metrics[k])]
+    host = jax.device_get(agent)
+    return bad + [
+        f for f in FINITE_FIELDS if f != "lagrange_multiplier" and not tree_is_finite(getattr(host, f), np)
+    ]
 
 
 class Trainer(NamedTuple):
@@ -168,6 +198,12 @@ def make_trainer(cfg: Config) -> Trainer:
             "learning": ready.astype(jnp.float32),
             **{k: jnp.mean(v) for k, v in update_metrics.items()},
         }
+        # One cheap flag for the host's non-finite guard: losses, lambda, every parameter and optimizer
+        # state. The host names the culprit only when it is 0 (see nonfinite_quantities).
+        metrics["all_finite"] = jnp.logical_and(
+            tree_is_finite([metrics[k] for k in UPDATE_METRIC_KEYS]),
+            tree_is_finite([getattr(agent, f) for f in FINITE_FIELDS]),
+        ).astype(jnp.float32)
         new_state = TrainState(
             agent=agent,
             buffer=buffer,

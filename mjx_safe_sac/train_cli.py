@@ -1,8 +1,16 @@
 """``python train.py``: train safe SAC on the UR5 task and write a run directory.
 
 The run directory holds ``config.json`` (the resolved config), ``metrics.jsonl`` (one row per iteration),
-``episodes.csv`` (one row per finished episode), ``tensorboard/`` and ``params.msgpack`` (final parameters).
-Bad input gets a one-line error naming the flag and exit code 2, before anything is written.
+``episodes.csv`` (one row per finished episode), ``tensorboard/``, ``checkpoints/`` (whole-state orbax
+checkpoints, the newest ``--keep-checkpoints``) and ``params.msgpack`` (final parameters).
+
+``python train.py --resume RUN_DIR`` continues a run from its newest checkpoint: its log files are cut back
+to the checkpoint's iteration and the rows after it are written again, exactly as the uninterrupted run
+wrote them. Only the flags in config.RESUMABLE_FIELDS may change on resume (``--total-steps`` extends).
+
+Exit codes: 2 bad input or unusable run files (a one-line error naming the flag or file, before anything
+is written), 3 training went non-finite (nothing saved from the bad state), 1 a write failed mid-run,
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -19,14 +27,21 @@ from mjx_safe_sac.config import (
     LAMBDA_SIGNALS,
     METHODS,
     OBSTACLE_PHASES,
+    RESUMABLE_FIELDS,
     Config,
     ConfigError,
     EnvConfig,
     SACConfig,
     TrainConfig,
+    check_resumable,
 )
 
 CONFIG_FILE = "config.json"
+EXIT_WRITE_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_NONFINITE = 3
+EXIT_INTERRUPTED = 130
+WALL_CLOCK_COLUMNS = ("env_steps_per_s", "updates_per_s", "wall_time")  # differ between identical runs
 
 HELP = {
     # train
@@ -38,6 +53,8 @@ HELP = {
     "warmup_steps": "env steps of uniform random actions before the policy acts and learning starts",
     "seed": "PRNG seed (same seed and config: identical run)",
     "log_every": "iterations between progress lines",
+    "checkpoint_every": "iterations between whole-state checkpoints (one more is written at the end)",
+    "keep_checkpoints": "how many of the newest checkpoints to keep",
     # sac
     "method": f"actor objective: one of {', '.join(METHODS)}",
     "gamma": "discount",
@@ -112,6 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--out", type=Path, default=None, help="run directory (default: runs/METHOD-seedSEED-TIME)"
     )
+    parser.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="RUN_DIR",
+        help="continue the run in RUN_DIR from its newest checkpoint (flags given with it may change only "
+        f"{', '.join(flag(f) for f in RESUMABLE_FIELDS)})",
+    )
     parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard scalars")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     for section, cls in SECTIONS:
@@ -122,11 +147,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def config_from_args(args: argparse.Namespace) -> Config:
-    """Build and validate the config; a ConfigError names the field, which maps back to its flag."""
+def config_from_args(args: argparse.Namespace, base: Config | None = None) -> Config:
+    """Build and validate the config from ``base`` (default: the defaults) and the flags given; a
+    ConfigError names the field, which maps back to its flag."""
     parts = {}
     for section, cls in SECTIONS:
-        values = {}
+        values = dataclasses.asdict(getattr(base, section)) if base is not None else {}
         for field in dataclasses.fields(cls):
             value = getattr(args, field.name)
             if value is not None:
@@ -135,9 +161,9 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return Config(**parts)
 
 
-def fail(message: str) -> NoReturn:
+def fail(message: str, code: int = EXIT_BAD_INPUT) -> NoReturn:
     print(f"train.py: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
+    raise SystemExit(code)
 
 
 def config_error_message(exc: ConfigError) -> str:
@@ -145,48 +171,80 @@ def config_error_message(exc: ConfigError) -> str:
     return f"{flag(field)}: {rest}" if field in HELP else str(exc)
 
 
+def _check_writable(out: Path, what: str) -> None:
+    try:
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        fail(f"{what} {out}: cannot write there ({exc.strerror or exc})")
+
+
 def prepare_run_dir(out: Path) -> None:
     """Refuse to write into a directory that already holds a run: earlier results are never overwritten."""
     if out.exists() and not out.is_dir():
         fail(f"--out {out}: exists and is not a directory")
     if (out / CONFIG_FILE).exists():
-        fail(f"--out {out}: already holds a run (config.json); choose another directory")
+        fail(f"--out {out}: already holds a run (config.json); choose another directory or --resume it")
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
     except OSError as exc:
         fail(f"--out {out}: cannot write there ({exc.strerror or exc})")
+    _check_writable(out, "--out")
+
+
+def read_run_config(run_dir: Path) -> Config:
+    """The config.json of an existing run, validated like flags are."""
+    path = run_dir / CONFIG_FILE
+    if not run_dir.is_dir():
+        fail(f"--resume {run_dir}: no such run directory")
+    if not path.is_file():
+        fail(f"--resume {run_dir}: not a run directory (no {CONFIG_FILE})")
+    try:
+        values = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        fail(f"{path}: unreadable ({exc})")
+    if not isinstance(values, dict):
+        fail(f"{path}: expected a JSON object, got {type(values).__name__}")
+    try:
+        return Config.from_dict(values)
+    except ConfigError as exc:
+        fail(f"{path}: {exc}")
+    except (TypeError, AttributeError) as exc:  # a section that is not an object, a misspelt key...
+        fail(f"{path}: malformed config ({exc})")
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        cfg = config_from_args(args)
-    except ConfigError as exc:
-        fail(config_error_message(exc))
-    out = args.out or Path("runs") / f"{cfg.sac.method}-seed{cfg.train.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    prepare_run_dir(out)
-    return run(cfg, out, tensorboard=not args.no_tensorboard, quiet=args.quiet)
+        if args.resume is not None:
+            return resume(args)
+        try:
+            cfg = config_from_args(args)
+        except ConfigError as exc:
+            fail(config_error_message(exc))
+        out = (
+            args.out
+            or Path("runs") / f"{cfg.sac.method}-seed{cfg.train.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        )
+        prepare_run_dir(out)
+        return run(cfg, out, tensorboard=not args.no_tensorboard, quiet=args.quiet)
+    except KeyboardInterrupt:
+        where = args.resume or args.out
+        hint = f"; continue with: python train.py --resume {where}" if where else ""
+        fail(f"interrupted{hint}", EXIT_INTERRUPTED)
 
 
 def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -> int:
     """Train from scratch into ``out`` (which must exist). JAX is imported only here, after validation."""
     import jax
-    import numpy as np
 
-    from mjx_safe_sac import checkpoint
-    from mjx_safe_sac.metrics import Progress, RunLogger
-    from mjx_safe_sac.train import completed_episodes, make_trainer
+    from mjx_safe_sac.checkpoint import atomic_write_bytes
+    from mjx_safe_sac.train import make_trainer
 
-    checkpoint.atomic_write_bytes(out / CONFIG_FILE, json.dumps(cfg.to_dict(), indent=2).encode())
-    tc = cfg.train
+    _write_config(out, cfg, atomic_write_bytes)
     trainer = make_trainer(cfg)
-    init = jax.jit(trainer.init)
-    # Donating the state lets XLA update the replay buffer in place instead of copying it each iteration.
-    iteration = jax.jit(trainer.iteration, donate_argnums=0)
-
+    tc = cfg.train
     if not quiet:
         print(
             f"training {cfg.sac.method} on {tc.num_envs} envs for {tc.total_steps:,} env steps "
@@ -194,15 +252,128 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
             f"{tc.updates_per_iteration} updates); compiling...",
             flush=True,
         )
-    state = init(jax.random.PRNGKey(tc.seed))
-    logger = RunLogger(out, tensorboard=tensorboard)
-    progress = Progress(tc.total_steps)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(tc.seed))
+    return train_loop(cfg, out, trainer, state, tensorboard=tensorboard, quiet=quiet)
+
+
+def _write_config(out: Path, cfg: Config, atomic_write_bytes: Any) -> None:
+    path = out / CONFIG_FILE
+    try:
+        atomic_write_bytes(path, json.dumps(cfg.to_dict(), indent=2).encode())
+    except OSError as exc:
+        fail(f"{path}: cannot write ({exc.strerror or exc})", EXIT_WRITE_FAILED)
+
+
+def resume(args: argparse.Namespace) -> int:
+    """Continue the run in ``args.resume`` from its newest checkpoint; every check comes before the first
+    write, so a refused resume leaves the run directory as it was."""
+    run_dir: Path = args.resume
+    if args.out is not None:
+        fail("--out: cannot be combined with --resume (a resumed run continues in its own directory)")
+    try:
+        cfg = config_from_args(args, base=read_run_config(run_dir))
+    except ConfigError as exc:
+        fail(config_error_message(exc))
+    _check_writable(run_dir, "--resume")
+
+    import jax
+
+    from mjx_safe_sac import checkpoint, metrics
+    from mjx_safe_sac.train import make_trainer
+
+    try:
+        steps = checkpoint.checkpoint_steps(run_dir)
+        if not steps:
+            fail(
+                f"--resume {run_dir}: no complete checkpoint in {checkpoint.CHECKPOINT_DIR}/ (the run stopped "
+                "before its first one); start it again"
+            )
+        step = steps[-1]
+        meta = checkpoint.read_meta(run_dir, step)
+        where = checkpoint.checkpoint_dir(run_dir) / str(step)
+        try:
+            saved = Config.from_dict(meta["config"])
+        except (ConfigError, TypeError, AttributeError) as exc:
+            fail(f"{where}: the checkpoint's config is unusable ({exc})")
+        try:
+            check_resumable(saved, cfg, meta["env_steps"])
+        except ConfigError as exc:
+            fail(config_error_message(exc))
+        keep_metrics = metrics.metrics_rows_to_keep(run_dir, step)
+        keep_episodes = metrics.episode_rows_to_keep(run_dir, meta["env_steps"], meta["episodes"])
+        trainer = make_trainer(cfg)
+        template = jax.eval_shape(trainer.init, jax.random.PRNGKey(cfg.train.seed))
+        state = checkpoint.restore_checkpoint(run_dir, step, template, meta)
+    except (checkpoint.CheckpointError, metrics.RunFilesError) as exc:
+        fail(str(exc))
+    if (int(state.iteration), int(state.env_steps)) != (step, meta["env_steps"]):
+        fail(f"{where}: holds iteration {int(state.iteration)}, its metadata says {step}")
+
+    # Everything checked: from here on the run directory changes.
+    _write_config(run_dir, cfg, checkpoint.atomic_write_bytes)
+    metrics.truncate(run_dir / metrics.METRICS_FILE, keep_metrics)
+    metrics.truncate(run_dir / metrics.EPISODES_FILE, keep_episodes)
+    if not args.quiet:
+        print(
+            f"resuming {run_dir} from checkpoint {step} ({meta['env_steps']:,} env steps) to "
+            f"{cfg.train.total_steps:,} env steps; compiling...",
+            flush=True,
+        )
+    # TensorBoard forgets the earlier session's points after the checkpoint: they are logged again.
+    return train_loop(
+        cfg,
+        run_dir,
+        trainer,
+        state,
+        tensorboard=not args.no_tensorboard,
+        quiet=args.quiet,
+        purge_step=meta["env_steps"] + 1,
+    )
+
+
+def train_loop(
+    cfg: Config,
+    out: Path,
+    trainer: Any,
+    state: Any,
+    tensorboard: bool = True,
+    quiet: bool = False,
+    purge_step: int | None = None,
+) -> int:
+    """Run iterations ``state.iteration + 1 .. num_iterations``: log each, stop on a non-finite one,
+    checkpoint every ``checkpoint_every`` and at the end, then write params.msgpack."""
+    import jax
+
+    from mjx_safe_sac import checkpoint
+    from mjx_safe_sac.metrics import Progress, RunLogger
+    from mjx_safe_sac.train import completed_episodes, nonfinite_quantities
+
+    tc = cfg.train
+    # Donating the state lets XLA update the replay buffer in place instead of copying it each iteration.
+    iteration = jax.jit(trainer.iteration, donate_argnums=0)
+    saved_config = cfg.to_dict()
+    try:
+        manager = checkpoint.open_manager(out, keep=tc.keep_checkpoints)
+        logger = RunLogger(out, tensorboard=tensorboard, purge_step=purge_step)
+    except (checkpoint.CheckpointError, OSError) as exc:
+        fail(str(exc), EXIT_WRITE_FAILED)
+    last_saved = manager.latest_step()
+    progress = Progress(tc.total_steps, start_steps=int(state.env_steps))
+    first = int(state.iteration) + 1
     try:
         t_last = time.perf_counter()
-        for i in range(tc.num_iterations):
+        for i in range(first, tc.num_iterations + 1):
             steps_before = int(state.env_steps)
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get((metrics, episodes))
+            if not metrics["all_finite"]:
+                bad = ", ".join(nonfinite_quantities(metrics, state.agent))
+                kept = f"the last good checkpoint is {checkpoint.checkpoint_dir(out) / str(last_saved)}"
+                fail(
+                    f"non-finite {bad} at iteration {i}: training stopped, nothing saved from it; "
+                    + (kept if last_saved is not None else "no checkpoint had been written yet"),
+                    EXIT_NONFINITE,
+                )
             now = time.perf_counter()
             dt, t_last = now - t_last, now
             row = dict(metrics)
@@ -210,12 +381,28 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
             row["updates_per_s"] = (tc.updates_per_iteration / dt) if row["learning"] else 0.0
             row["wall_time"] = dt
             row = logger.log(row, completed_episodes(episodes, steps_before, tc.num_envs))
-            if not quiet and ((i + 1) % tc.log_every == 0 or i + 1 == tc.num_iterations):
+            if i % tc.checkpoint_every == 0 or i == tc.num_iterations:
+                logger.sync()  # the rows a checkpoint vouches for are on disk before it is
+                last_saved = checkpoint.save_checkpoint(manager, state, saved_config)
+            if not quiet and (i % tc.log_every == 0 or i == tc.num_iterations):
                 progress.line(row, row["env_steps_per_s"], row["updates_per_s"])
         checkpoint.save_params(out / checkpoint.PARAMS_FILE, state.agent)
-    finally:
         logger.close()
+    except checkpoint.CheckpointError as exc:
+        fail(str(exc), EXIT_WRITE_FAILED)
+    except OSError as exc:
+        fail(f"{exc.filename or out}: cannot write ({exc.strerror or exc})", EXIT_WRITE_FAILED)
+    finally:
+        manager.close()
+        _close_quietly(logger)
     if not quiet:
         print(f"done: {out}", flush=True)
-    del np
     return 0
+
+
+def _close_quietly(logger: Any) -> None:
+    """Close the log files on the way out of a failed run without hiding the error that stopped it."""
+    try:
+        logger.close()
+    except (OSError, ValueError):
+        pass
