@@ -11,8 +11,11 @@ import math
 from pathlib import Path
 from typing import Any
 
-MODEL_DIR = Path(__file__).resolve().parent.parent / "models" / "ur5"
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+MODEL_DIR = PROJECT_ROOT / "models" / "ur5"
 SCENE_XML = MODEL_DIR / "scene.xml"
+# Stored relative to the project root, so a run directory's config.json works from any checkout.
+DEFAULT_MODEL = "models/ur5/scene.xml"
 
 OBSTACLE_PHASES = ("start", "random")
 
@@ -69,7 +72,7 @@ def _check_vector(obj: Any, field: str, size: int) -> tuple[float, ...]:
 class EnvConfig:
     """The task of SPEC section 1. Distances in metres, angles in radians, one step = one control period."""
 
-    model_path: str = str(SCENE_XML)
+    model_path: str = DEFAULT_MODEL  # a relative path is relative to the project root (see model_file)
     control_dt: float = 0.025  # s per step; only sets qvel = delta / control_dt (the paper gives none)
     action_scale: float = 0.0698132  # largest joint increment per step (4 degrees)
     obstacle_radius: float = 0.2  # sphere O
@@ -89,7 +92,7 @@ class EnvConfig:
         self.validate()
 
     def validate(self) -> None:
-        _check(Path(self.model_path).is_file(), "model_path", f"no such file: {self.model_path}")
+        _check(Path(self.model_file).is_file(), "model_path", f"no such file: {self.model_file}")
         _check_number(self, "control_dt", positive=True)
         _check_number(self, "action_scale", positive=True)
         _check_number(self, "obstacle_radius", positive=True)
@@ -121,6 +124,12 @@ class EnvConfig:
         _check_number(self, "goal_tolerance", positive=True)
         _check_vector(self, "home_qpos", 6)
         _check_int(self, "max_episode_steps", 1)
+
+    @property
+    def model_file(self) -> str:
+        """The model's file: ``model_path`` itself if absolute, else under the project root."""
+        path = Path(self.model_path)
+        return str(path if path.is_absolute() else PROJECT_ROOT / path)
 
     @property
     def obstacle_start(self) -> tuple[float, float, float]:

@@ -48,7 +48,7 @@ class SafeReachEnv:
 
     def __init__(self, cfg: EnvConfig | None = None) -> None:
         self.cfg = cfg or EnvConfig()
-        self.mj_model = mujoco.MjModel.from_xml_path(self.cfg.model_path)
+        self.mj_model = mujoco.MjModel.from_xml_path(self.cfg.model_file)
         self.index = task.model_index(self.mj_model)
         self.model = mjx.put_model(self.mj_model)
 

@@ -43,7 +43,7 @@ class SafeReachGymEnv(gymnasium.Env):
     def __init__(self, cfg: EnvConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or EnvConfig()
-        self.model = mujoco.MjModel.from_xml_path(self.cfg.model_path)
+        self.model = mujoco.MjModel.from_xml_path(self.cfg.model_file)
         self.data = mujoco.MjData(self.model)
         self.index = task.model_index(self.model)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(task.OBS_SIZE,), dtype=np.float64)

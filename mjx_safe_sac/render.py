@@ -228,7 +228,7 @@ def _as_frames(name: str, values: Any, cols: int | None, length: int | None) -> 
 class TaskRenderer:
     """An offscreen renderer for the task scene; use as a context manager (it owns a GL context).
 
-    The model is loaded privately from ``cfg.model_path`` and edited to match ``cfg``: the radii of O and
+    The model is loaded privately from ``cfg.model_file`` and edited to match ``cfg``: the radii of O and
     H, and the goal position, so what is drawn is what the environment scored, not the XML's defaults.
     """
 
@@ -246,7 +246,7 @@ class TaskRenderer:
         self._ctx: mujoco.MjrContext | None = None
         self.cfg = cfg
         self.width, self.height = width, height
-        model = mujoco.MjModel.from_xml_path(cfg.model_path)
+        model = mujoco.MjModel.from_xml_path(cfg.model_file)
         self.model = model
         self.camera = camera_id(model, camera)
         self._obstacle_geom = _id(model, mujoco.mjtObj.mjOBJ_GEOM, OBSTACLE_GEOM)

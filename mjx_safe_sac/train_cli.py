@@ -74,7 +74,7 @@ HELP = {
     "log_std_min": "lower clip of the policy's log std",
     "log_std_max": "upper clip of the policy's log std",
     # env
-    "model_path": "MJCF scene of the arm, goal and obstacle",
+    "model_path": "MJCF scene of the arm, goal and obstacle (default relative to the project root)",
     "control_dt": "seconds per step (sets qvel = delta / control_dt)",
     "action_scale": "largest joint-angle increment per step (rad)",
     "obstacle_radius": "radius of the obstacle sphere O (m)",
@@ -116,6 +116,9 @@ def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default
         kwargs["type"] = type(default[0])
         kwargs["nargs"] = "+" if field.name == "hidden_sizes" else len(default)
         kwargs["metavar"] = {"hidden_sizes": "N", "home_qpos": "Q"}.get(field.name, ("X", "Y", "Z"))
+    elif field.name == "model_path":
+        # A path the user types is relative to where they stand: store it absolute.
+        kwargs["type"] = lambda text: str(Path(text).resolve())
     else:
         kwargs["type"] = type(default)
     group.add_argument(flag(field.name), **kwargs)

@@ -25,7 +25,7 @@ def mjx_env() -> SafeReachEnv:
 
 @pytest.fixture(scope="module")
 def mj_model() -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_path(CFG.model_path)
+    return mujoco.MjModel.from_xml_path(CFG.model_file)
 
 
 def reference_observation(

@@ -67,7 +67,7 @@ def frames(cfg: config.EnvConfig, rollout: dict[str, np.ndarray]) -> np.ndarray:
 @pytest.fixture(scope="module")
 def projections(cfg: config.EnvConfig, rollout: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Projected obstacle centres (T, 2) and apparent radii of O (T,), from a model of our own."""
-    model = mujoco.MjModel.from_xml_path(cfg.model_path)
+    model = mujoco.MjModel.from_xml_path(cfg.model_file)
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     mujoco.mj_camlight(model, data)  # the camera is fixed: its pose does not depend on the arm
@@ -168,7 +168,7 @@ def test_radii_come_from_config(rollout: dict[str, np.ndarray]) -> None:
 
 def test_overview_camera_frames_the_task(cfg: config.EnvConfig) -> None:
     """Arm (reach 0.85 m around the base), goal, home EE and the obstacle's sweep are all in view."""
-    model = mujoco.MjModel.from_xml_path(cfg.model_path)
+    model = mujoco.MjModel.from_xml_path(cfg.model_file)
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     mujoco.mj_camlight(model, data)
@@ -183,7 +183,7 @@ def test_overview_camera_frames_the_task(cfg: config.EnvConfig) -> None:
 
 
 def test_project_point_errors(cfg: config.EnvConfig) -> None:
-    model = mujoco.MjModel.from_xml_path(cfg.model_path)
+    model = mujoco.MjModel.from_xml_path(cfg.model_file)
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     mujoco.mj_camlight(model, data)

@@ -91,3 +91,20 @@ def test_help_documents_every_flag():
                  "--out", "--gamma", "--alpha", "--cost-limit", "--lambda-init", "--lambda-learning-rate",
                  "--softplus-beta", "--tau", "--buffer-size", "--lambda-term-scale", "--lambda-signal"):  # fmt: skip
         assert flag in text, flag
+
+
+def test_config_json_is_portable(tiny_run, tmp_path, monkeypatch):
+    """The default model is stored relative to the project root, so a run dir loads from anywhere."""
+    raw = json.loads((tiny_run / "config.json").read_text())
+    assert raw["env"]["model_path"] == "models/ur5/scene.xml"
+    monkeypatch.chdir(tmp_path)
+    cfg = Config.from_dict(raw)
+    assert Path(cfg.env.model_file).is_file()
+
+
+def test_user_model_path_is_stored_absolute(tmp_path, monkeypatch):
+    from mjx_safe_sac.train_cli import build_parser, config_from_args
+
+    monkeypatch.chdir(ROOT)
+    args = build_parser().parse_args(["--model-path", "models/ur5/scene.xml"])
+    assert config_from_args(args).env.model_path == str(ROOT / "models/ur5/scene.xml")
