@@ -140,13 +140,6 @@ class EnvConfig:
         norm = math.sqrt(sum(v * v for v in self.obstacle_direction))
         return tuple(self.obstacle_speed * v / norm for v in self.obstacle_direction)
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> EnvConfig:
-        return cls(**_tuples(cls, values))
-
 
 def _tuples(cls: type, values: dict[str, Any]) -> dict[str, Any]:
     """JSON turns tuples into lists; turn them back for the fields declared as tuples."""

@@ -29,8 +29,8 @@ EPISODE_COLUMNS = (
 def _plain(value: Any) -> Any:
     """numpy/jax scalars to JSON-friendly Python numbers (ints stay ints)."""
     value = value.item() if hasattr(value, "item") else value
-    if isinstance(value, float) and value.is_integer() and abs(value) < 2**53:
-        return int(value) if not math.isnan(value) else value
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2**53:  # NaN/inf are not integers
+        return int(value)
     return value
 
 

@@ -111,13 +111,9 @@ def actor_terms(agent, nb, key):
     return CFG.alpha * logp - q, float(agent.lagrange_multiplier) * qc
 
 
-@pytest.mark.parametrize("method", ["scalarized", "lagrangian"])
-def test_actor_loss_matches_numpy(setup, method):
-    agent, batch, nb = setup
-    cfg = dataclasses.replace(CFG, method=method)
-    nets = make_networks(ACT, cfg.hidden_sizes)
-    key = jax.random.PRNGKey(7)
-    loss, _ = make_losses(cfg, nets)["actor"](
+def actor_loss(cfg, agent, batch, key) -> float:
+    fn = make_losses(cfg, make_networks(ACT, cfg.hidden_sizes))["actor"]
+    loss, _ = fn(
         agent.actor_params,
         agent.critic_params,
         agent.cost_critic_params,
@@ -125,6 +121,15 @@ def test_actor_loss_matches_numpy(setup, method):
         batch,
         key,
     )
+    return float(loss)
+
+
+@pytest.mark.parametrize("method", ["scalarized", "lagrangian"])
+def test_actor_loss_matches_numpy(setup, method):
+    agent, batch, nb = setup
+    cfg = dataclasses.replace(CFG, method=method)
+    key = jax.random.PRNGKey(7)
+    loss = actor_loss(cfg, agent, batch, key)
     reward_term, cost_term = actor_terms(agent, nb, key)
     if method == "scalarized":
         expected = np.mean((1 - nb.cost) * reward_term + nb.cost * cost_term)
@@ -136,27 +141,15 @@ def test_actor_loss_matches_numpy(setup, method):
 def test_scalarized_limits(setup):
     """c = 0 everywhere: plain SAC's actor loss. c = 1 everywhere: lambda * Q_c alone."""
     agent, batch, nb = setup
-    nets = make_networks(ACT, CFG.hidden_sizes)
-    actor = make_losses(CFG, nets)["actor"]
     key = jax.random.PRNGKey(8)
     reward_term, cost_term = actor_terms(agent, nb, key)
     for c, expected in ((0.0, np.mean(reward_term)), (1.0, np.mean(cost_term))):
         b = batch._replace(cost=jnp.full((B,), c))
-        loss, _ = actor(
-            agent.actor_params,
-            agent.critic_params,
-            agent.cost_critic_params,
-            agent.lagrange_multiplier,
-            b,
-            key,
-        )
+        loss = actor_loss(CFG, agent, b, key)
         np.testing.assert_allclose(float(loss), expected, rtol=1e-4, atol=1e-5)
     # And the x10 option of the original baseline scales only the lambda term.
-    scaled = make_losses(dataclasses.replace(CFG, lambda_term_scale=10.0), nets)["actor"]
     b = batch._replace(cost=jnp.ones((B,)))
-    loss, _ = scaled(
-        agent.actor_params, agent.critic_params, agent.cost_critic_params, agent.lagrange_multiplier, b, key
-    )
+    loss = actor_loss(dataclasses.replace(CFG, lambda_term_scale=10.0), agent, b, key)
     np.testing.assert_allclose(float(loss), 10 * np.mean(cost_term), rtol=1e-4)
 
 

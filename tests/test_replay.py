@@ -4,6 +4,7 @@ filled part."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac import replay
@@ -57,9 +58,5 @@ def test_sampling_never_returns_unfilled_slots():
 
 def test_insert_larger_than_capacity_is_refused():
     buf = replay.init_buffer(3, OBS, ACT)
-    try:
+    with pytest.raises(ValueError, match="capacity 3"):
         replay.insert(buf, batch(0, 4))
-    except ValueError as exc:
-        assert "capacity 3" in str(exc)
-    else:
-        raise AssertionError("inserting more than capacity must raise")
