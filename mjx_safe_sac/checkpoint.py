@@ -10,6 +10,7 @@ crash mid-write leaves the previous checkpoints as they were.
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import tempfile
@@ -127,6 +128,16 @@ def _quiet_orbax_aftermath() -> None:
 
     hook._drops_orbax_aftermath = True  # type: ignore[attr-defined]
     sys.unraisablehook = hook
+    # The same failed write also leaves futures whose exception nobody retrieves; asyncio logs each one
+    # ("Future exception was never retrieved") when it is garbage-collected, possibly at exit.
+    logging.getLogger("asyncio").addFilter(_drop_orbax_future_logs)
+
+
+def _drop_orbax_future_logs(record: logging.LogRecord) -> bool:
+    text = record.getMessage()
+    return not (
+        text.startswith("Future exception was never retrieved") and ("orbax" in text or "OCDBT" in text)
+    )
 
 
 def _entry_name(entry: Any) -> str:
