@@ -32,7 +32,7 @@ def disk_usage(path: Path) -> tuple[int, int]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     parser.add_argument("--fill", type=int, default=1, help="1: train until the buffer is full (default)")
     parser.add_argument("--saves", type=int, default=3, help="saves to time")
     parser.add_argument("--timed-iterations", type=int, default=30, help="learning iterations to time")

@@ -77,7 +77,7 @@ def gym_steps_per_second(steps: int) -> float:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 64, 1024], help="env counts to time")
     parser.add_argument("--steps", type=int, default=1000, help="steps per timed call (per env)")

@@ -178,7 +178,8 @@ def _flatten_tree(tree: Any, prefix: tuple[str, ...] = ()) -> dict[tuple[str, ..
 
 
 def checkpoint_dir(run_dir: Path) -> Path:
-    return Path(run_dir) / CHECKPOINT_DIR
+    """``RUN_DIR/checkpoints``, absolute: orbax refuses relative paths, and ``--out runs/x`` is one."""
+    return Path(run_dir).absolute() / CHECKPOINT_DIR
 
 
 def open_manager(run_dir: Path, keep: int | None = None) -> Any:

@@ -11,10 +11,12 @@ import math
 from pathlib import Path
 from typing import Any
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-MODEL_DIR = PROJECT_ROOT / "models" / "ur5"
+# The models ship inside the package (``mjx_safe_sac/models`` links to the project's ``models/`` in a
+# checkout and is a real folder in a wheel), so they are found wherever the package is installed.
+PACKAGE_DIR = Path(__file__).resolve().parent
+MODEL_DIR = PACKAGE_DIR / "models" / "ur5"
 SCENE_XML = MODEL_DIR / "scene.xml"
-# Stored relative to the project root, so a run directory's config.json works from any checkout.
+# Stored relative to the package, so a run directory's config.json works from any checkout or install.
 DEFAULT_MODEL = "models/ur5/scene.xml"
 
 OBSTACLE_PHASES = ("start", "random")
@@ -72,7 +74,7 @@ def _check_vector(obj: Any, field: str, size: int) -> tuple[float, ...]:
 class EnvConfig:
     """The task of SPEC section 1. Distances in metres, angles in radians, one step = one control period."""
 
-    model_path: str = DEFAULT_MODEL  # a relative path is relative to the project root (see model_file)
+    model_path: str = DEFAULT_MODEL  # a relative path is relative to the package (see model_file)
     control_dt: float = 0.025  # s per step; only sets qvel = delta / control_dt (the paper gives none)
     action_scale: float = 0.0698132  # largest joint increment per step (4 degrees)
     obstacle_radius: float = 0.2  # sphere O
@@ -127,9 +129,10 @@ class EnvConfig:
 
     @property
     def model_file(self) -> str:
-        """The model's file: ``model_path`` itself if absolute, else under the project root."""
+        """The model's file: ``model_path`` itself if absolute, else under the package's directory (where
+        ``models/ur5/`` is shipped)."""
         path = Path(self.model_path)
-        return str(path if path.is_absolute() else PROJECT_ROOT / path)
+        return str(path if path.is_absolute() else PACKAGE_DIR / path)
 
     @property
     def obstacle_start(self) -> tuple[float, float, float]:

@@ -74,7 +74,7 @@ HELP = {
     "log_std_min": "lower clip of the policy's log std",
     "log_std_max": "upper clip of the policy's log std",
     # env
-    "model_path": "MJCF scene of the arm, goal and obstacle (default relative to the project root)",
+    "model_path": "MJCF scene of the arm, goal and obstacle (a relative default is inside the package)",
     "control_dt": "seconds per step (sets qvel = delta / control_dt)",
     "action_scale": "largest joint-angle increment per step (rad)",
     "obstacle_radius": "radius of the obstacle sphere O (m)",
@@ -99,7 +99,13 @@ def flag(name: str) -> str:
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """argparse, but errors are a single line (no usage block) with exit code 2."""
+    """argparse, but errors are a single line (no usage block) with exit code 2, and no abbreviated
+    flags: a typo that is a prefix of a real flag (``--control`` for ``--control-dt``) is an error, not
+    silently that flag."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")

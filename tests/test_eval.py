@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import gl_failure
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac import checkpoint, evaluate, render
@@ -57,8 +58,10 @@ def evaluated(tiny_run: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
     """One eval.py call on the tiny run: summary, episode rows, a video and a still."""
     media = tmp_path_factory.mktemp("media")
     video, still = media / "eval.mp4", media / "still.png"
-    argv = [str(tiny_run), *EVAL, "--video", str(video), "--video-episodes", str(VIDEO_EPISODES),
-            "--frame-stride", str(STRIDE), "--video-size", str(W), str(H), "--still", str(still)]  # fmt: skip
+    argv = [str(tiny_run), *EVAL]
+    if gl_failure() is None:  # without a GL library the video tests skip (conftest.py), the rest still run
+        argv += ["--video", str(video), "--video-episodes", str(VIDEO_EPISODES), "--frame-stride", str(STRIDE),
+                 "--video-size", str(W), str(H), "--still", str(still)]  # fmt: skip
     assert evaluate.main(argv) == 0
     summary = json.loads((tiny_run / "eval" / "summary.json").read_text())
     return {"summary": summary, "rows": evaluate.read_episodes(tiny_run), "video": video, "still": still}
@@ -236,6 +239,7 @@ def read_mp4(path: Path) -> tuple[np.ndarray, float]:
         return np.stack([frame for frame in reader]), reader.get_meta_data()["fps"]
 
 
+@pytest.mark.usefixtures("gl")
 def test_video_has_the_recorded_frames(evaluated: dict) -> None:
     rows = evaluated["rows"]
     # Episode k is its first frame (home) and one frame per step; every STRIDE-th plus the last one.
@@ -252,6 +256,7 @@ def test_video_has_the_recorded_frames(evaluated: dict) -> None:
     assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 0.5
 
 
+@pytest.mark.usefixtures("gl")
 def test_still_is_a_png_frame(evaluated: dict) -> None:
     frame = imageio.imread(evaluated["still"])
     assert frame.shape == (H, W, 3) and frame.std() > 1

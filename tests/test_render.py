@@ -1,7 +1,8 @@
 """Headless rendering: real OpenGL frames (EGL or OSMesa), no mocks.
 
-If no GL backend works these tests fail (RenderError), on purpose: CI installs libosmesa6, so a skip would
-hide a broken video path.
+Tests that draw need a GL library from the system (the ``gl`` fixture in conftest.py): without one they
+skip and name the package to install; CI installs libosmesa6 and sets MJX_SAFE_SAC_REQUIRE_GL=1, so there
+a missing backend fails instead of hiding a broken video path.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def rollout() -> dict[str, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def frames(cfg: config.EnvConfig, rollout: dict[str, np.ndarray]) -> np.ndarray:
+def frames(gl: None, cfg: config.EnvConfig, rollout: dict[str, np.ndarray]) -> np.ndarray:
     return render.render_frames(cfg, **rollout, width=W, height=H)
 
 
@@ -125,6 +126,7 @@ def redness(img: np.ndarray, where: np.ndarray) -> float:
     return float((px[:, 0] - px[:, 1]).mean())
 
 
+@pytest.mark.usefixtures("gl")
 def test_cost_tints_shell_red(
     cfg: config.EnvConfig,
     frames: np.ndarray,
@@ -155,6 +157,7 @@ def test_cost_tints_shell_red(
         assert redness(frames[other], around) < redness(red, annulus) - 40
 
 
+@pytest.mark.usefixtures("gl")
 def test_radii_come_from_config(rollout: dict[str, np.ndarray]) -> None:
     """A bigger O in the config is a bigger orange disc on screen: the XML's sizes are overridden."""
     pos = rollout["obstacle_pos"][2]
@@ -208,6 +211,7 @@ def test_render_frames_rejects_bad_input(cfg: config.EnvConfig) -> None:
         render.render_frames(cfg, np.zeros((0, 6)), np.zeros((0, 3)))
 
 
+@pytest.mark.usefixtures("gl")
 def test_renderer_close_is_final(cfg: config.EnvConfig) -> None:
     renderer = render.TaskRenderer(cfg, 32, 24)
     try:
@@ -288,6 +292,7 @@ def run_child(mujoco_gl: str | None) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.usefixtures("gl")
 def test_backend_auto_when_unset() -> None:
     proc = run_child(None)
     assert proc.returncode == 0, proc.stderr
@@ -297,6 +302,7 @@ def test_backend_auto_when_unset() -> None:
     assert out["std"] > 1
 
 
+@pytest.mark.usefixtures("osmesa")
 def test_backend_honours_mujoco_gl() -> None:
     proc = run_child("osmesa")  # the backend CI installs
     assert proc.returncode == 0, proc.stderr

@@ -94,7 +94,7 @@ def test_help_documents_every_flag():
 
 
 def test_config_json_is_portable(tiny_run, tmp_path, monkeypatch):
-    """The default model is stored relative to the project root, so a run dir loads from anywhere."""
+    """The default model is stored relative to the package, so a run dir loads from anywhere."""
     raw = json.loads((tiny_run / "config.json").read_text())
     assert raw["env"]["model_path"] == "models/ur5/scene.xml"
     monkeypatch.chdir(tmp_path)

@@ -1,0 +1,64 @@
+"""Shared test helpers: which system libraries the rendering tests need, and what to do without them.
+
+Rendering needs an OpenGL library the operating system provides (EGL from a GPU driver or Mesa, or
+OSMesa). Without one, the tests that draw frames skip with the package to install, so the README's test
+command passes on a bare machine. CI installs libosmesa6 and sets ``MJX_SAFE_SAC_REQUIRE_GL=1``, which
+turns those skips into failures: there a missing backend is a broken video path, not a bare machine.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import functools
+import os
+
+import numpy as np
+import pytest
+
+from mjx_safe_sac import config, render
+
+INSTALL_HINT = "apt-get install libosmesa6 (or a GPU driver / libegl1 with Mesa for EGL)"
+
+
+def _skip_or_fail(reason: str) -> None:
+    if os.environ.get("MJX_SAFE_SAC_REQUIRE_GL") == "1":
+        pytest.fail(f"{reason} (MJX_SAFE_SAC_REQUIRE_GL=1: rendering must work here)")
+    pytest.skip(reason)
+
+
+@functools.cache
+def gl_failure() -> str | None:
+    """Why this process cannot render a frame, or None if it can (tried once, with a real frame)."""
+    cfg = config.EnvConfig()
+    try:
+        render.render_frames(
+            cfg, np.asarray([config.HOME_QPOS]), np.asarray([cfg.obstacle_start]), width=8, height=8
+        )
+    except render.RenderError as exc:
+        return str(exc)
+    return None
+
+
+def require_gl() -> None:
+    """Skip (or, under MJX_SAFE_SAC_REQUIRE_GL=1, fail) the calling test when no GL backend works."""
+    why = gl_failure()
+    if why is not None:
+        _skip_or_fail(f"no OpenGL backend for headless rendering: {INSTALL_HINT} ({why})")
+
+
+def require_osmesa() -> None:
+    """Skip (or fail, as above) when the OSMesa library itself is not installed."""
+    if ctypes.util.find_library("OSMesa") is None:
+        _skip_or_fail("libOSMesa not found: apt-get install libosmesa6")
+
+
+@pytest.fixture(scope="session")
+def gl() -> None:
+    """Depend on this fixture to need a working GL backend."""
+    require_gl()
+
+
+@pytest.fixture(scope="session")
+def osmesa() -> None:
+    """Depend on this fixture to need the OSMesa library."""
+    require_osmesa()
