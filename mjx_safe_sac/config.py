@@ -155,6 +155,9 @@ def _tuples(cls: type, values: dict[str, Any]) -> dict[str, Any]:
 
 METHODS = ("scalarized", "lagrangian")
 LAMBDA_SIGNALS = ("cost", "qc")
+# "env_steps": lambda's learning rate is per env step of the one-env original (see
+# Config.lambda_learning_rate_per_step); "update": per lambda step, whatever the env count (before 0.2).
+LAMBDA_CLOCKS = ("env_steps", "update")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,7 +169,8 @@ class SACConfig:
     alpha: float = 0.05  # fixed entropy temperature
     cost_limit: float = 0.001  # d
     lambda_init: float = -10.0
-    lambda_learning_rate: float = 0.001
+    lambda_learning_rate: float = 0.001  # on the "env_steps" clock: as if 1 env and 1 update per env step
+    lambda_clock: str = "env_steps"  # see LAMBDA_CLOCKS and Config.lambda_learning_rate_per_step
     lambda_weight_decay: float = 1e-5  # L2 added to the gradient, as torch's Adam(weight_decay=...)
     lambda_update_every: int = 2  # a lambda step every second update
     lambda_signal: str = "cost"  # "cost": sampled c - d (the code); "qc": Q_c(s, a) - d (the paper's text)
@@ -188,6 +192,11 @@ class SACConfig:
             self.lambda_signal in LAMBDA_SIGNALS,
             "lambda_signal",
             f"unknown signal {self.lambda_signal!r}, expected one of {LAMBDA_SIGNALS}",
+        )
+        _check(
+            self.lambda_clock in LAMBDA_CLOCKS,
+            "lambda_clock",
+            f"unknown clock {self.lambda_clock!r}, expected one of {LAMBDA_CLOCKS}",
         )
         gamma = _check_number(self, "gamma")
         _check(0 <= gamma < 1, "gamma", f"must be in [0, 1), got {gamma}")
@@ -287,6 +296,20 @@ class Config:
             f"must not exceed buffer_size ({self.sac.batch_size} > {self.train.buffer_size})",
         )
 
+    @property
+    def lambda_learning_rate_per_step(self) -> float:
+        """The Adam learning rate lambda's optimizer actually uses, per lambda step.
+
+        On the "env_steps" clock, ``lambda_learning_rate`` is what it was in the paper's one-env code, with
+        one update per env step: lambda then moved ~lr (Adam) per ``lambda_update_every`` env steps. Here
+        one update stands for ``num_envs / updates_per_step`` env steps, so the rate is scaled by that, and
+        lambda moves as far per env step at any env count or update ratio (64 envs, 1 update per vector
+        step: 0.001 x 64). On the "update" clock it is ``lambda_learning_rate`` as given."""
+        sac, train = self.sac, self.train
+        if sac.lambda_clock == "update" or train.updates_per_step == 0:
+            return sac.lambda_learning_rate
+        return sac.lambda_learning_rate * train.num_envs / train.updates_per_step
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -295,9 +318,14 @@ class Config:
         unknown = set(values) - {"env", "sac", "train"}
         if unknown:
             raise ConfigError(f"{sorted(unknown)[0]}: unknown config section")
+        sac = values.get("sac", {})
+        if isinstance(sac, dict) and sac and "lambda_clock" not in sac:
+            # A config.json written before lambda_clock existed ran on the per-update clock: read it so,
+            # and its run resumes as the run it was.
+            sac = {**sac, "lambda_clock": "update"}
         return cls(
             env=EnvConfig(**_tuples(EnvConfig, values.get("env", {}))),
-            sac=SACConfig(**_tuples(SACConfig, values.get("sac", {}))),
+            sac=SACConfig(**_tuples(SACConfig, sac)),
             train=TrainConfig(**_tuples(TrainConfig, values.get("train", {}))),
         )
 

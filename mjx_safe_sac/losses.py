@@ -54,13 +54,14 @@ class Optimizers(struct.PyTreeNode):
     multiplier: optax.GradientTransformation = struct.field(pytree_node=False)
 
 
-def make_optimizers(cfg: SACConfig) -> Optimizers:
+def make_optimizers(cfg: SACConfig, lambda_learning_rate: float | None = None) -> Optimizers:
+    """Adam for the networks; for lambda, Adam at ``lambda_learning_rate`` (default: the config's; the
+    trainer passes ``Config.lambda_learning_rate_per_step``, which puts lambda on the env-step clock)."""
+    lambda_lr = cfg.lambda_learning_rate if lambda_learning_rate is None else lambda_learning_rate
     return Optimizers(
         network=optax.adam(cfg.learning_rate),
         # torch's Adam(weight_decay=wd) adds wd * lambda to the gradient before the moments.
-        multiplier=optax.chain(
-            optax.add_decayed_weights(cfg.lambda_weight_decay), optax.adam(cfg.lambda_learning_rate)
-        ),
+        multiplier=optax.chain(optax.add_decayed_weights(cfg.lambda_weight_decay), optax.adam(lambda_lr)),
     )
 
 
@@ -149,11 +150,14 @@ def make_losses(cfg: SACConfig, nets: Networks) -> dict[str, Callable[..., tuple
     }
 
 
-def make_update(cfg: SACConfig, action_size: int) -> Callable[[AgentState, Transition, jax.Array], tuple]:
+def make_update(
+    cfg: SACConfig, action_size: int, lambda_learning_rate: float | None = None
+) -> Callable[[AgentState, Transition, jax.Array], tuple]:
     """One update: critic step, cost-critic step, soft target update, actor step, and a lambda step on
-    every ``lambda_update_every``-th update. Returns ``update(agent, batch, key) -> (agent, metrics)``."""
+    every ``lambda_update_every``-th update. Returns ``update(agent, batch, key) -> (agent, metrics)``.
+    ``lambda_learning_rate`` overrides the config's (see make_optimizers)."""
     nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max)
-    opts = make_optimizers(cfg)
+    opts = make_optimizers(cfg, lambda_learning_rate)
     losses = make_losses(cfg, nets)
 
     def step(opt: optax.GradientTransformation, params: Params, opt_state: Any, grads: Params):

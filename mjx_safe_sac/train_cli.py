@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from mjx_safe_sac.config import (
+    LAMBDA_CLOCKS,
     LAMBDA_SIGNALS,
     METHODS,
     OBSTACLE_PHASES,
@@ -61,7 +62,10 @@ HELP = {
     "alpha": "entropy temperature (fixed)",
     "cost_limit": "cost limit d",
     "lambda_init": "initial Lagrange multiplier (raw, before softplus)",
-    "lambda_learning_rate": "Adam learning rate of the multiplier",
+    "lambda_learning_rate": "Adam learning rate of the multiplier (on the env_steps clock: per env step as in "
+    "the one-env original, scaled by num_envs / updates_per_step per multiplier step)",
+    "lambda_clock": f"one of {', '.join(LAMBDA_CLOCKS)}. env_steps: the multiplier moves as far per env step at any env count; update: "
+    "lambda_learning_rate per multiplier step whatever the env count (the behaviour before 0.2)",
     "lambda_weight_decay": "L2 weight decay of the multiplier's Adam",
     "lambda_update_every": "a multiplier step every this many updates",
     "lambda_signal": f"multiplier signal: one of {', '.join(LAMBDA_SIGNALS)} (sampled c - d, or Q_c - d)",
@@ -258,7 +262,8 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
         print(
             f"training {cfg.sac.method} on {tc.num_envs} envs for {tc.total_steps:,} env steps "
             f"({tc.num_iterations} iterations of {tc.env_steps_per_iteration} steps and "
-            f"{tc.updates_per_iteration} updates); compiling...",
+            f"{tc.updates_per_iteration} updates; lambda's Adam rate {cfg.lambda_learning_rate_per_step:g} per "
+            f"lambda step on the {cfg.sac.lambda_clock} clock); compiling...",
             flush=True,
         )
     state = jax.jit(trainer.init)(jax.random.PRNGKey(tc.seed))
