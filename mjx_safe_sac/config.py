@@ -175,6 +175,7 @@ class SACConfig:
     lambda_update_every: int = 2  # a lambda step every second update
     lambda_signal: str = "cost"  # "cost": sampled c - d (the code); "qc": Q_c(s, a) - d (the paper's text)
     lambda_term_scale: float = 1.0  # the original LM code multiplied the lambda term by 10
+    lambda_min: float | None = None  # a floor lambda is clipped to after each step (None: no floor)
     softplus_beta: float = 0.5
     learning_rate: float = 1e-4  # actor, critics, cost critic
     tau: float = 0.005
@@ -207,6 +208,13 @@ class SACConfig:
         _check_number(self, "lambda_weight_decay", nonneg=True)
         _check_int(self, "lambda_update_every", 1)
         _check_number(self, "lambda_term_scale", positive=True)
+        if self.lambda_min is not None:
+            _check_number(self, "lambda_min")
+            _check(
+                self.lambda_init >= self.lambda_min,
+                "lambda_min",
+                f"must not exceed lambda_init ({self.lambda_min} > {self.lambda_init})",
+            )
         _check_number(self, "softplus_beta", positive=True)
         _check_number(self, "learning_rate", positive=True)
         tau = _check_number(self, "tau", positive=True)

@@ -4,7 +4,9 @@ An experiment is a list of configurations (one value of one swept field each) ti
 
 - ``compare``: both methods (scalarized, lagrangian) with the SPEC defaults (paper Figs. 2-4);
 - ``alpha_sweep``: alpha in 0.05, 0.1, 0.2, 0.3, 0.4 (paper Table 2);
-- ``cost_limit_sweep``: d in 0.1, 0.01, 0.001, 0.0001 (paper Fig. 5).
+- ``cost_limit_sweep``: d in 0.1, 0.01, 0.001, 0.0001 (paper Fig. 5);
+- ``safe_scaling``: both methods at 16, 64, 256, 1,024 and 4,096 envs (beyond the paper: does training
+  stay as safe when the env count rises?).
 
 All seeds of one configuration train as ONE compiled program (``jax.vmap`` over seeds of the trainer's
 ``init`` and ``iteration``); configurations run one after another. Each seed gets its own run directory,
@@ -54,20 +56,22 @@ PROG = "python -m mjx_safe_sac.experiments"
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
-    """A named sweep over one SACConfig field."""
+    """A named sweep over one config field (of ``section``), optionally crossed with the methods."""
 
     name: str
     description: str
-    field: str  # the SACConfig field that differs between configurations
+    field: str  # the field that differs between configurations
     values: tuple[Any, ...]
     values_flag: str  # the option that overrides ``values``
     value_type: type
-    paper_episodes: int  # episodes per run in the paper: the default stop
+    paper_episodes: int  # episodes per run in the paper (or the issue's minimum): the default stop
+    section: str = "sac"  # the config section ``field`` is in
+    per_method: bool = False  # run every value for each of ``--methods`` (default: both)
 
     def group_name(self, method: str, value: Any) -> str:
         if self.field == "method":
             return str(value)
-        short = {"alpha": "alpha", "cost_limit": "d"}[self.field]
+        short = {"alpha": "alpha", "cost_limit": "d", "num_envs": "envs"}[self.field]
         return f"{method}-{short}{value:g}"
 
 
@@ -100,6 +104,17 @@ EXPERIMENTS = {
             "cost_limits",
             float,
             10_000,
+        ),
+        Experiment(
+            "safe_scaling",
+            "Both methods at several env counts: training-time safety and wall-clock as envs rise.",
+            "num_envs",
+            (16, 64, 256, 1024, 4096),
+            "env_counts",
+            int,
+            5_000,
+            section="train",
+            per_method=True,
         ),
     )
 }
@@ -134,7 +149,7 @@ class Plan:
     root: Path
     groups: tuple[Group, ...]
     episodes: int | None  # stop once every seed has finished this many episodes
-    total_steps: int  # env steps per seed at most
+    total_steps: int  # env steps per seed at most (the largest configuration's cap)
 
     def run_dirs(self) -> list[Path]:
         return [g.run_dir(self.root, s) for g in self.groups for s in g.seeds]
@@ -165,25 +180,37 @@ def expand(
     values: Sequence[Any] | None = None,
     episodes: int | None = None,
     total_steps: int | None = None,
+    methods: Sequence[str] | None = None,
 ) -> Plan:
-    """The runs of an experiment. ``base`` carries every option but the swept field, seed and stop."""
+    """The runs of an experiment. ``base`` carries every option but the swept field, seed and stop;
+    ``methods`` (default: both) applies to experiments that run every value for each method."""
     values = tuple(values) if values else experiment.values
     if len(set(values)) != len(values):
         raise PlanError(f"--{experiment.values_flag.replace('_', '-')}: repeated value in {list(values)}")
     if episodes is None and total_steps is None:
         episodes = experiment.paper_episodes
-    cap = total_steps or episodes_step_bound(episodes, base.train.num_envs, base.env.max_episode_steps)
+    methods = tuple(methods) if methods else METHODS
+    if len(set(methods)) != len(methods):
+        raise PlanError(f"--methods: repeated method in {list(methods)}")
     groups = []
-    for value in values:
-        try:
-            sac = dataclasses.replace(base.sac, **{experiment.field: value})
-            train = dataclasses.replace(base.train, seed=seeds[0], total_steps=cap)
-            cfg = dataclasses.replace(base, sac=sac, train=train)
-        except ConfigError as exc:
-            _, _, rest = str(exc).partition(": ")
-            raise PlanError(f"--{experiment.values_flag.replace('_', '-')}: {value!r}: {rest}") from None
-        name = experiment.group_name(base.sac.method, value)
-        groups.append(Group(name=name, value=value, config=cfg, seeds=tuple(seeds)))
+    for method in methods if experiment.per_method else (base.sac.method,):
+        for value in values:
+            try:
+                part = dataclasses.replace(getattr(base, experiment.section), **{experiment.field: value})
+                cfg = dataclasses.replace(base, **{experiment.section: part})
+                cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, method=method))
+                # Each configuration's cap: its own env count decides how long N episodes can take.
+                cap = total_steps or episodes_step_bound(
+                    episodes, cfg.train.num_envs, cfg.env.max_episode_steps
+                )
+                train = dataclasses.replace(cfg.train, seed=seeds[0], total_steps=cap)
+                cfg = dataclasses.replace(cfg, train=train)
+            except ConfigError as exc:
+                _, _, rest = str(exc).partition(": ")
+                raise PlanError(f"--{experiment.values_flag.replace('_', '-')}: {value!r}: {rest}") from None
+            name = experiment.group_name(method, value)
+            groups.append(Group(name=name, value=value, config=cfg, seeds=tuple(seeds)))
+    cap = max(g.config.train.total_steps for g in groups)
     return Plan(experiment, Path(root), tuple(groups), episodes, cap)
 
 
@@ -235,10 +262,15 @@ def describe(plan: Plan) -> str:
         f"experiment {plan.experiment.name}: {len(plan.groups)} configurations x {len(plan.groups[0].seeds)} "
         f"seeds = {len(plan.run_dirs())} runs under {plan.root}",
         f"stop: {stop}{plan.total_steps:,} env steps per seed ({tc.num_iterations:,} iterations of "
-        f"{tc.env_steps_per_iteration} env steps and {tc.updates_per_iteration} updates, {tc.num_envs} envs)",
+        f"{tc.env_steps_per_iteration} env steps and {tc.updates_per_iteration} updates, {tc.num_envs} envs)"
+        if not plan.experiment.per_method
+        else f"stop: {stop}the env steps shown per configuration",
     ]
     for g in plan.groups:
-        lines.append(f"  {g.name}: {plan.experiment.field}={g.value!r}, seeds {list(g.seeds)} (one program)")
+        extra = f", {g.config.train.total_steps:,} env steps at most" if plan.experiment.per_method else ""
+        lines.append(
+            f"  {g.name}: {plan.experiment.field}={g.value!r}, seeds {list(g.seeds)} (one program){extra}"
+        )
         lines += [f"    {g.run_dir(plan.root, s)}" for s in g.seeds]
     return "\n".join(lines)
 
@@ -278,6 +310,14 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
     g = p.add_argument_group("experiment options")
     shown = " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in exp.values)
     choices = list(METHODS) if exp.field == "method" else None
+    if exp.per_method:
+        g.add_argument(
+            "--methods",
+            nargs="+",
+            choices=list(METHODS),
+            default=None,
+            help=f"the methods to run each value with (default: {' '.join(METHODS)})",
+        )
     g.add_argument(
         f"--{exp.values_flag.replace('_', '-')}",
         dest="values",
@@ -302,7 +342,7 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
     g.add_argument("--tensorboard", action="store_true", help=EXPERIMENT_HELP["tensorboard"])
     g.add_argument("--quiet", action="store_true", help=EXPERIMENT_HELP["quiet"])
     # Every other TrainConfig/SACConfig/EnvConfig field passes through, with train.py's flags and help.
-    skip = OWN_FIELDS | {exp.field}
+    skip = OWN_FIELDS | {exp.field} | ({"method"} if exp.per_method else set())
     for section, cls in SECTIONS:
         group = p.add_argument_group(f"{section} options (passed to every run)")
         for field in dataclasses.fields(cls):
@@ -318,7 +358,8 @@ def base_config(args: argparse.Namespace, exp: Experiment) -> Config:
     for section, cls in SECTIONS:
         values = {}
         for field in dataclasses.fields(cls):
-            value = getattr(args, field.name, None) if field.name not in OWN_FIELDS | {exp.field} else None
+            own = field.name in OWN_FIELDS | {exp.field} or (exp.per_method and field.name == "method")
+            value = None if own else getattr(args, field.name, None)
             if value is not None:
                 values[field.name] = tuple(value) if isinstance(value, list) else value
         parts[section] = cls(**values)
@@ -343,7 +384,8 @@ def plan_from_args(args: argparse.Namespace) -> Plan:
     out = args.out or Path("runs") / f"{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         seeds = parse_seeds(args.seeds)
-        plan = expand(exp, base, out, seeds, args.values, args.episodes, args.total_steps)
+        methods = getattr(args, "methods", None)
+        plan = expand(exp, base, out, seeds, args.values, args.episodes, args.total_steps, methods)
         if not args.dry_run:
             check_root(plan)
     except PlanError as exc:
@@ -399,7 +441,7 @@ def experiment_record(plan: Plan, command: list[str]) -> dict[str, Any]:
         "command": command,
         "created": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         "status": "running",
-        "field": f"sac.{plan.experiment.field}",
+        "field": f"{plan.experiment.section}.{plan.experiment.field}",
         "seeds": list(plan.groups[0].seeds),
         "stop": {"episodes": plan.episodes, "total_steps": plan.total_steps},
         "machine": machine_info(),
@@ -488,7 +530,7 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
     compile_s = time.perf_counter() - t_compile
 
     loggers = [RunLogger(d, tensorboard=tensorboard) for d in dirs]
-    progress = GroupProgress(label, plan.episodes, plan.total_steps, quiet)
+    progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet)
     steps, done_iterations, reached = 0, 0, None if plan.episodes is None else False
     rates: list[tuple[float, float]] = []
     try:

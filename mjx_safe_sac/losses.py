@@ -191,6 +191,8 @@ def make_update(
         stepped_multiplier, stepped_lambda_opt = step(
             opts.multiplier, agent.lagrange_multiplier, agent.lambda_opt, grad
         )
+        if cfg.lambda_min is not None:  # projected gradient step: lambda stays at or above its floor
+            stepped_multiplier = jnp.maximum(stepped_multiplier, cfg.lambda_min)
         count = agent.update_count + 1
         lambda_due = count % cfg.lambda_update_every == 0
         multiplier, lambda_opt = jax.tree.map(

@@ -70,6 +70,7 @@ HELP = {
     "lambda_update_every": "a multiplier step every this many updates",
     "lambda_signal": f"multiplier signal: one of {', '.join(LAMBDA_SIGNALS)} (sampled c - d, or Q_c - d)",
     "lambda_term_scale": "scale of the lambda term in the actor loss (the original LM code used 10)",
+    "lambda_min": "floor the multiplier is clipped to after each step, e.g. 0: lambda never rewards cost",
     "softplus_beta": "beta of softplus applied to lambda in its loss",
     "learning_rate": "Adam learning rate of actor and critics",
     "tau": "soft target update rate",
@@ -130,7 +131,7 @@ def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default
         # A path the user types is relative to where they stand: store it absolute.
         kwargs["type"] = lambda text: str(Path(text).resolve())
     else:
-        kwargs["type"] = type(default)
+        kwargs["type"] = float if default is None else type(default)  # an optional number
     group.add_argument(flag(field.name), **kwargs)
 
 

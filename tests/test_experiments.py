@@ -137,6 +137,23 @@ def test_dry_run_prints_runs_and_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_safe_scaling_plan_crosses_methods_and_env_counts(tmp_path, capsys):
+    out = tmp_path / "scaling"
+    argv = ["safe_scaling", "--seeds", "3", "--env-counts", "16", "1024", "--dry-run", "--out", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "4 configurations x 3 seeds = 12 runs" in text
+    # Each configuration's cap follows its own env count (5,000 episodes by default).
+    for method in ("scalarized", "lagrangian"):
+        assert f"{method}-envs16: num_envs=16" in text and f"{method}-envs1024: num_envs=1024" in text
+    assert f"{episodes_step_bound(5000, 16, 3000):,} env steps at most" in text
+    assert f"{episodes_step_bound(5000, 1024, 3000):,} env steps at most" in text
+    assert main([*argv[:-2], "--methods", "lagrangian", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "2 configurations" in text and "scalarized" not in text
+    assert not out.exists()
+
+
 def test_episode_bound_and_seeds():
     assert episodes_step_bound(10_000, 64, 3000) == 157 * 3000 * 64
     assert parse_seeds(["5"]) == (0, 1, 2, 3, 4)
@@ -162,6 +179,8 @@ BAD = [
     (["compare", "--episode", "3"], "--episode"),
     (["cost_limit_sweep", "--cost-limits", "inf"], "--cost-limits"),
     (["cost_limit_sweep", "--method", "ppo"], "--method"),
+    (["safe_scaling", "--env-counts", "0"], "--env-counts"),
+    (["safe_scaling", "--method", "lagrangian"], "--method"),  # its methods are --methods
     (["nonsense"], "nonsense"),
 ]
 
