@@ -56,6 +56,26 @@ def test_first_adam_step_moves_lambda_by_the_scaled_rate() -> None:
         assert float(new.lagrange_multiplier - agent.lagrange_multiplier) == pytest.approx(rate, rel=1e-3)
 
 
+def test_lambda_min_is_a_floor() -> None:
+    """No cost in the batch pushes lambda down; with a floor it stops there, without one it goes below."""
+    batch = Transition(
+        obs=jnp.zeros((4, OBS)), action=jnp.zeros((4, ACT)), reward=jnp.zeros(4), cost=jnp.zeros(4),
+        next_obs=jnp.zeros((4, OBS)), terminal=jnp.zeros(4),
+    )  # fmt: skip
+    for floor in (None, 0.0):
+        sac = SACConfig(
+            lambda_update_every=1, hidden_sizes=(8,), batch_size=4, lambda_init=0.0, lambda_min=floor
+        )
+        agent = init_agent(sac, OBS, ACT, jax.random.PRNGKey(0))
+        update = jax.jit(make_update(sac, ACT, 0.1))
+        for i in range(3):
+            agent, _ = update(agent, batch, jax.random.PRNGKey(i))
+        lam = float(agent.lagrange_multiplier)
+        assert lam == 0.0 if floor == 0.0 else lam == pytest.approx(-0.3, rel=1e-3)
+    with pytest.raises(ConfigError, match="lambda_min"):
+        SACConfig(lambda_min=0.0)  # above the default lambda_init of -10
+
+
 def test_old_config_reads_as_the_update_clock() -> None:
     values = Config().to_dict()
     del values["sac"]["lambda_clock"]  # a config.json from before the field existed
