@@ -87,6 +87,9 @@ class EnvConfig:
     obstacle_phase: str = "start"  # "start": every env at the paper's start; "random": a random phase per env
     goal: tuple[float, float, float] = GOAL
     goal_tolerance: float = 0.05
+    # 0: reached within goal_tolerance of the goal. > 0: within goal_tolerance of the sphere of this radius
+    # around it (the original code's mesh: 0.08 with tolerance 0.03, so reached at ~0.11 m coming in).
+    goal_shell_radius: float = 0.0
     home_qpos: tuple[float, ...] = HOME_QPOS
     max_episode_steps: int = 3000  # a truncation, not a terminal
 
@@ -124,6 +127,7 @@ class EnvConfig:
         )
         _check_vector(self, "goal", 3)
         _check_number(self, "goal_tolerance", positive=True)
+        _check_number(self, "goal_shell_radius", nonneg=True)
         _check_vector(self, "home_qpos", 6)
         _check_int(self, "max_episode_steps", 1)
 
@@ -158,6 +162,11 @@ LAMBDA_SIGNALS = ("cost", "qc")
 # "env_steps": lambda's learning rate is per env step of the one-env original (see
 # Config.lambda_learning_rate_per_step); "update": per lambda step, whatever the env count (before 0.2).
 LAMBDA_CLOCKS = ("env_steps", "update")
+# "action": log pi of the [-1, 1] action; "joint": of the joint increment it is scaled to (the original
+# code's units: log pi - action_size * log(action_scale), ~15.97 nats more at the default scale).
+ENTROPY_UNITS = ("action", "joint")
+# "default": flax's lecun-normal weights; "xavier": Xavier-uniform weights (the original code). Zero biases.
+NETWORK_INITS = ("default", "xavier")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,6 +189,9 @@ class SACConfig:
     learning_rate: float = 1e-4  # actor, critics, cost critic
     tau: float = 0.005
     hidden_sizes: tuple[int, ...] = (128, 128)
+    network_init: str = "default"  # see NETWORK_INITS
+    independent_targets: bool = False  # targets initialised on their own (the original) instead of copied
+    entropy_units: str = "action"  # see ENTROPY_UNITS
     batch_size: int = 256
     log_std_min: float = -20.0
     log_std_max: float = 2.0
@@ -198,6 +210,21 @@ class SACConfig:
             self.lambda_clock in LAMBDA_CLOCKS,
             "lambda_clock",
             f"unknown clock {self.lambda_clock!r}, expected one of {LAMBDA_CLOCKS}",
+        )
+        _check(
+            self.entropy_units in ENTROPY_UNITS,
+            "entropy_units",
+            f"unknown units {self.entropy_units!r}, expected one of {ENTROPY_UNITS}",
+        )
+        _check(
+            self.network_init in NETWORK_INITS,
+            "network_init",
+            f"unknown initialisation {self.network_init!r}, expected one of {NETWORK_INITS}",
+        )
+        _check(
+            isinstance(self.independent_targets, bool),
+            "independent_targets",
+            f"must be true or false, got {self.independent_targets!r}",
         )
         gamma = _check_number(self, "gamma")
         _check(0 <= gamma < 1, "gamma", f"must be in [0, 1), got {gamma}")
@@ -317,6 +344,15 @@ class Config:
         if sac.lambda_clock == "update" or train.updates_per_step == 0:
             return sac.lambda_learning_rate
         return sac.lambda_learning_rate * train.num_envs / train.updates_per_step
+
+    @property
+    def log_prob_offset(self) -> float:
+        """What the losses add to log pi (the action's log-density): 0 in action units; in joint units the
+        density of the joint increment ``action_scale * a``, which is ``-action_size * log(action_scale)``
+        higher (6 joints)."""
+        if self.sac.entropy_units == "action":
+            return 0.0
+        return -len(self.env.home_qpos) * math.log(self.env.action_scale)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

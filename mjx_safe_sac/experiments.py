@@ -36,16 +36,18 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from mjx_safe_sac.config import METHODS, Config, ConfigError
+from mjx_safe_sac import protocols
+from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
 from mjx_safe_sac.train_cli import (
     CONFIG_FILE,
     SECTIONS,
     OneLineParser,
     _add_field,
+    add_protocol_option,
     config_error_message,
     flag,
 )
@@ -181,9 +183,11 @@ def expand(
     episodes: int | None = None,
     total_steps: int | None = None,
     methods: Sequence[str] | None = None,
+    base_for_method: Callable[[str], Config] | None = None,
 ) -> Plan:
     """The runs of an experiment. ``base`` carries every option but the swept field, seed and stop;
-    ``methods`` (default: both) applies to experiments that run every value for each method."""
+    ``methods`` (default: both) applies to experiments that run every value for each method;
+    ``base_for_method``, if given, gives each method's base instead (a protocol's per-method settings)."""
     values = tuple(values) if values else experiment.values
     if len(set(values)) != len(values):
         raise PlanError(f"--{experiment.values_flag.replace('_', '-')}: repeated value in {list(values)}")
@@ -196,9 +200,11 @@ def expand(
     for method in methods if experiment.per_method else (base.sac.method,):
         for value in values:
             try:
-                part = dataclasses.replace(getattr(base, experiment.section), **{experiment.field: value})
-                cfg = dataclasses.replace(base, **{experiment.section: part})
-                cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, method=method))
+                run_method = value if experiment.field == "method" else method
+                own_base = base_for_method(run_method) if base_for_method else base
+                part = dataclasses.replace(getattr(own_base, experiment.section), **{experiment.field: value})
+                cfg = dataclasses.replace(own_base, **{experiment.section: part})
+                cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, method=run_method))
                 # Each configuration's cap: its own env count decides how long N episodes can take.
                 cap = total_steps or episodes_step_bound(
                     episodes, cfg.train.num_envs, cfg.env.max_episode_steps
@@ -208,7 +214,7 @@ def expand(
             except ConfigError as exc:
                 _, _, rest = str(exc).partition(": ")
                 raise PlanError(f"--{experiment.values_flag.replace('_', '-')}: {value!r}: {rest}") from None
-            name = experiment.group_name(method, value)
+            name = experiment.group_name(run_method, value)
             groups.append(Group(name=name, value=value, config=cfg, seeds=tuple(seeds)))
     cap = max(g.config.train.total_steps for g in groups)
     return Plan(experiment, Path(root), tuple(groups), episodes, cap)
@@ -338,6 +344,7 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
         "--total-steps", type=int, default=None, dest="total_steps", help=EXPERIMENT_HELP["total_steps"]
     )
     g.add_argument("--out", type=Path, default=None, help=EXPERIMENT_HELP["out"])
+    add_protocol_option(g)
     g.add_argument("--dry-run", action="store_true", help=EXPERIMENT_HELP["dry_run"])
     g.add_argument("--tensorboard", action="store_true", help=EXPERIMENT_HELP["tensorboard"])
     g.add_argument("--quiet", action="store_true", help=EXPERIMENT_HELP["quiet"])
@@ -352,11 +359,14 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
             _add_field(group, field, default)
 
 
-def base_config(args: argparse.Namespace, exp: Experiment) -> Config:
-    """The config every run shares, from the pass-through flags (the swept field keeps its default)."""
+def base_config(args: argparse.Namespace, exp: Experiment, method: str | None = None) -> Config:
+    """The config every run shares, from the pass-through flags (the swept field keeps its default), over
+    ``--protocol``'s settings for ``method`` if one is given."""
+    method = method or getattr(args, "method", None) or SACConfig().method
+    start = protocols.apply(Config(), args.protocol or "default", method)
     parts = {}
     for section, cls in SECTIONS:
-        values = {}
+        values = dataclasses.asdict(getattr(start, section))
         for field in dataclasses.fields(cls):
             own = field.name in OWN_FIELDS | {exp.field} or (exp.per_method and field.name == "method")
             value = None if own else getattr(args, field.name, None)
@@ -379,13 +389,16 @@ def plan_from_args(args: argparse.Namespace) -> Plan:
             fail(f"{flag(name)}: must be >= 1, got {value}")
     try:
         base = base_config(args, exp)
+        base_for_method = (lambda m: base_config(args, exp, m)) if args.protocol else None
     except ConfigError as exc:
         fail(config_error_message(exc))
     out = args.out or Path("runs") / f"{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         seeds = parse_seeds(args.seeds)
         methods = getattr(args, "methods", None)
-        plan = expand(exp, base, out, seeds, args.values, args.episodes, args.total_steps, methods)
+        plan = expand(
+            exp, base, out, seeds, args.values, args.episodes, args.total_steps, methods, base_for_method
+        )
         if not args.dry_run:
             check_root(plan)
     except PlanError as exc:

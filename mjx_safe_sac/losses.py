@@ -66,7 +66,7 @@ def make_optimizers(cfg: SACConfig, lambda_learning_rate: float | None = None) -
 
 
 def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) -> AgentState:
-    nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max)
+    nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max, cfg.network_init)
     opts = make_optimizers(cfg)
     k_actor, k_critic, k_cost = jax.random.split(key, 3)
     obs = jnp.zeros((1, obs_size), jnp.float32)
@@ -74,13 +74,18 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
     actor_params = nets.actor.init(k_actor, obs)
     critic_params = nets.critic.init(k_critic, obs, action)
     cost_critic_params = nets.cost_critic.init(k_cost, obs, action)
+    critic_target, cost_critic_target = critic_params, cost_critic_params
+    if cfg.independent_targets:  # drawn on their own, as the original did (keys apart from the ones above)
+        k_target, k_cost_target = jax.random.split(jax.random.fold_in(key, 1))
+        critic_target = nets.critic.init(k_target, obs, action)
+        cost_critic_target = nets.cost_critic.init(k_cost_target, obs, action)
     multiplier = jnp.asarray(cfg.lambda_init, jnp.float32)
     return AgentState(
         actor_params=actor_params,
         critic_params=critic_params,
-        critic_target=critic_params,
+        critic_target=critic_target,
         cost_critic_params=cost_critic_params,
-        cost_critic_target=cost_critic_params,
+        cost_critic_target=cost_critic_target,
         actor_opt=opts.network.init(actor_params),
         critic_opt=opts.network.init(critic_params),
         cost_critic_opt=opts.network.init(cost_critic_params),
@@ -90,14 +95,19 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
     )
 
 
-def make_losses(cfg: SACConfig, nets: Networks) -> dict[str, Callable[..., tuple[jax.Array, dict]]]:
-    """The four losses as pure functions of (params being optimised, fixed inputs, batch, key)."""
+def make_losses(
+    cfg: SACConfig, nets: Networks, log_prob_offset: float = 0.0
+) -> dict[str, Callable[..., tuple[jax.Array, dict]]]:
+    """The four losses as pure functions of (params being optimised, fixed inputs, batch, key).
+    ``log_prob_offset`` is added to every log pi the losses use (``Config.log_prob_offset``: 0 in action
+    units); the reported entropy stays in action units."""
 
     def critic_loss(
         critic_params: Params, critic_target: Params, actor_params: Params, batch: Transition, key: jax.Array
     ) -> tuple[jax.Array, dict]:
         next_action, next_log_prob = sample_action(nets.actor, actor_params, batch.next_obs, key)
         next_q = jnp.min(nets.critic.apply(critic_target, batch.next_obs, next_action), axis=0)
+        next_log_prob = next_log_prob + log_prob_offset
         target = batch.reward + cfg.gamma * (1.0 - batch.terminal) * (next_q - cfg.alpha * next_log_prob)
         q = nets.critic.apply(critic_params, batch.obs, batch.action)  # (2, B)
         loss = jnp.sum(jnp.mean((q - jax.lax.stop_gradient(target)) ** 2, axis=-1))
@@ -124,7 +134,7 @@ def make_losses(cfg: SACConfig, nets: Networks) -> dict[str, Callable[..., tuple
         action, log_prob = sample_action(nets.actor, actor_params, batch.obs, key)
         q = jnp.min(nets.critic.apply(critic_params, batch.obs, action), axis=0)
         qc = nets.cost_critic.apply(cost_params, batch.obs, action)
-        reward_term = cfg.alpha * log_prob - q
+        reward_term = cfg.alpha * (log_prob + log_prob_offset) - q
         cost_term = cfg.lambda_term_scale * multiplier * qc
         if cfg.method == "scalarized":
             per_sample = (1.0 - batch.cost) * reward_term + batch.cost * cost_term
@@ -151,14 +161,18 @@ def make_losses(cfg: SACConfig, nets: Networks) -> dict[str, Callable[..., tuple
 
 
 def make_update(
-    cfg: SACConfig, action_size: int, lambda_learning_rate: float | None = None
+    cfg: SACConfig,
+    action_size: int,
+    lambda_learning_rate: float | None = None,
+    log_prob_offset: float = 0.0,
 ) -> Callable[[AgentState, Transition, jax.Array], tuple]:
     """One update: critic step, cost-critic step, soft target update, actor step, and a lambda step on
     every ``lambda_update_every``-th update. Returns ``update(agent, batch, key) -> (agent, metrics)``.
-    ``lambda_learning_rate`` overrides the config's (see make_optimizers)."""
+    ``lambda_learning_rate`` overrides the config's (see make_optimizers); ``log_prob_offset`` see
+    make_losses."""
     nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max)
     opts = make_optimizers(cfg, lambda_learning_rate)
-    losses = make_losses(cfg, nets)
+    losses = make_losses(cfg, nets, log_prob_offset)
 
     def step(opt: optax.GradientTransformation, params: Params, opt_state: Any, grads: Params):
         updates, opt_state = opt.update(grads, opt_state, params)

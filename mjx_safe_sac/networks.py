@@ -9,16 +9,23 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+KERNEL_INITS = {
+    "default": nn.initializers.lecun_normal(),  # flax's own default for Dense
+    "xavier": nn.initializers.xavier_uniform(),  # torch's xavier_uniform_, as the original code used
+}
+
 
 class MLP(nn.Module):
     hidden_sizes: Sequence[int]
     out_size: int
+    weight_init: str = "default"  # a key of KERNEL_INITS; biases start at zero either way
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        kernel_init = KERNEL_INITS[self.weight_init]
         for size in self.hidden_sizes:
-            x = nn.relu(nn.Dense(size)(x))
-        return nn.Dense(self.out_size)(x)
+            x = nn.relu(nn.Dense(size, kernel_init=kernel_init)(x))
+        return nn.Dense(self.out_size, kernel_init=kernel_init)(x)
 
 
 class Actor(nn.Module):
@@ -28,10 +35,11 @@ class Actor(nn.Module):
     action_size: int
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    weight_init: str = "default"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden_sizes, 2 * self.action_size)(obs)
+        out = MLP(self.hidden_sizes, 2 * self.action_size, self.weight_init)(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
@@ -40,21 +48,23 @@ class TwinQ(nn.Module):
     """Two independent Q-functions of (obs, action): returns (2, ...)."""
 
     hidden_sizes: Sequence[int]
+    weight_init: str = "default"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        return jnp.stack([MLP(self.hidden_sizes, 1)(x)[..., 0] for _ in range(2)])
+        return jnp.stack([MLP(self.hidden_sizes, 1, self.weight_init)(x)[..., 0] for _ in range(2)])
 
 
 class CostQ(nn.Module):
     """Expected discounted cost of (obs, action): returns (...)."""
 
     hidden_sizes: Sequence[int]
+    weight_init: str = "default"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        return MLP(self.hidden_sizes, 1)(jnp.concatenate([obs, action], axis=-1))[..., 0]
+        return MLP(self.hidden_sizes, 1, self.weight_init)(jnp.concatenate([obs, action], axis=-1))[..., 0]
 
 
 class Networks(NamedTuple):
@@ -64,13 +74,18 @@ class Networks(NamedTuple):
 
 
 def make_networks(
-    action_size: int, hidden_sizes: Sequence[int], log_std_min: float = -20.0, log_std_max: float = 2.0
+    action_size: int,
+    hidden_sizes: Sequence[int],
+    log_std_min: float = -20.0,
+    log_std_max: float = 2.0,
+    weight_init: str = "default",
 ) -> Networks:
+    """The three networks; ``weight_init`` changes how ``.init`` draws weights, not what ``.apply`` does."""
     sizes = tuple(hidden_sizes)
     return Networks(
-        actor=Actor(sizes, action_size, log_std_min, log_std_max),
-        critic=TwinQ(sizes),
-        cost_critic=CostQ(sizes),
+        actor=Actor(sizes, action_size, log_std_min, log_std_max, weight_init),
+        critic=TwinQ(sizes, weight_init),
+        cost_critic=CostQ(sizes, weight_init),
     )
 
 

@@ -112,12 +112,14 @@ def step_quantities(
         [com, qvel, qpos, obstacle_pos, obstacle_gap, points.reshape(-1), hazard_gap], axis=0
     )
     goal_dist = xp.linalg.norm(points[-1] - xp.asarray(cfg.goal, dtype=points.dtype))
+    # Within goal_tolerance of the goal (shell radius 0), or of a sphere around it (the original's mesh).
+    goal_gap = xp.abs(goal_dist - cfg.goal_shell_radius)
     return StepQuantities(
         obs=obs,
         reward=-goal_dist,
         cost=xp.any(centre_dist < cfg.hazard_radius).astype(points.dtype),
         collided=xp.any(centre_dist < cfg.obstacle_radius),
-        reached_goal=goal_dist < cfg.goal_tolerance,
+        reached_goal=goal_gap < cfg.goal_tolerance,
     )
 
 

@@ -95,7 +95,7 @@ def make_trainer(cfg: Config) -> Trainer:
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)
     # lambda's rate per lambda step, from its rate per env step (the env-step clock, Config docs).
-    update = make_update(sac, action_size, cfg.lambda_learning_rate_per_step)
+    update = make_update(sac, action_size, cfg.lambda_learning_rate_per_step, cfg.log_prob_offset)
     learning_starts = max(tc.warmup_steps, sac.batch_size)
 
     def init(key: jax.Array) -> TrainState:

@@ -23,10 +23,13 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn
 
+from mjx_safe_sac import protocols
 from mjx_safe_sac.config import (
+    ENTROPY_UNITS,
     LAMBDA_CLOCKS,
     LAMBDA_SIGNALS,
     METHODS,
+    NETWORK_INITS,
     OBSTACLE_PHASES,
     RESUMABLE_FIELDS,
     Config,
@@ -75,6 +78,12 @@ HELP = {
     "learning_rate": "Adam learning rate of actor and critics",
     "tau": "soft target update rate",
     "hidden_sizes": "hidden layer widths of every network",
+    "network_init": f"weight initialisation, one of {', '.join(NETWORK_INITS)} (xavier: Xavier-uniform, "
+    "the original code; biases start at zero either way)",
+    "independent_targets": "true: target networks initialised on their own, then blended at tau (the "
+    "original); false: copies of the networks",
+    "entropy_units": f"units of log pi, one of {', '.join(ENTROPY_UNITS)} (joint: of the joint increment in "
+    "radians, the original code's, 6 log(1/action_scale) nats higher)",
     "batch_size": "minibatch size",
     "log_std_min": "lower clip of the policy's log std",
     "log_std_max": "upper clip of the policy's log std",
@@ -91,7 +100,9 @@ HELP = {
     "obstacle_high": "upper bounds the obstacle centre bounces off (x y z)",
     "obstacle_phase": f"obstacle start: one of {', '.join(OBSTACLE_PHASES)}",
     "goal": "goal point (x y z)",
-    "goal_tolerance": "EE distance to the goal that counts as reached (m)",
+    "goal_tolerance": "EE distance to the goal (or to its shell) that counts as reached (m)",
+    "goal_shell_radius": "0: reached within goal-tolerance of the goal; > 0: within goal-tolerance of a "
+    "sphere of this radius around it (the original: 0.08 with tolerance 0.03) (m)",
     "home_qpos": "home joint angles (6)",
     "max_episode_steps": "time limit (a truncation, not a terminal)",
 }
@@ -101,6 +112,15 @@ SECTIONS = (("train", TrainConfig), ("sac", SACConfig), ("env", EnvConfig))
 
 def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
+
+
+def parse_bool(text: str) -> bool:
+    value = text.strip().lower()
+    if value in ("true", "1", "yes"):
+        return True
+    if value in ("false", "0", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -130,6 +150,9 @@ def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default
     elif field.name == "model_path":
         # A path the user types is relative to where they stand: store it absolute.
         kwargs["type"] = lambda text: str(Path(text).resolve())
+    elif isinstance(default, bool):
+        kwargs["type"] = parse_bool
+        kwargs["metavar"] = "{true,false}"
     else:
         kwargs["type"] = float if default is None else type(default)  # an optional number
     group.add_argument(flag(field.name), **kwargs)
@@ -151,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue the run in RUN_DIR from its newest checkpoint (flags given with it may change only "
         f"{', '.join(flag(f) for f in RESUMABLE_FIELDS)})",
     )
+    add_protocol_option(parser)
     parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard scalars")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     for section, cls in SECTIONS:
@@ -161,9 +185,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def add_protocol_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--protocol",
+        choices=protocols.PROTOCOLS,
+        default=None,
+        help="a named set of settings under the flags given: default, or paper (the original code's: LM "
+        "x10, entropy in joint units, its goal region and time limits, no warm-up, 3 x 128 Xavier networks, "
+        "lambda on the env-step clock; see README)",
+    )
+
+
 def config_from_args(args: argparse.Namespace, base: Config | None = None) -> Config:
-    """Build and validate the config from ``base`` (default: the defaults) and the flags given; a
-    ConfigError names the field, which maps back to its flag."""
+    """Build and validate the config from ``base`` (default: the defaults, under ``--protocol`` if given)
+    and the flags given, which win; a ConfigError names the field, which maps back to its flag."""
+    if base is None and getattr(args, "protocol", None):
+        method = args.method or SACConfig().method
+        base = protocols.apply(Config(), args.protocol, method)
     parts = {}
     for section, cls in SECTIONS:
         values = dataclasses.asdict(getattr(base, section)) if base is not None else {}
@@ -285,6 +323,8 @@ def resume(args: argparse.Namespace) -> int:
     run_dir: Path = args.resume
     if args.out is not None:
         fail("--out: cannot be combined with --resume (a resumed run continues in its own directory)")
+    if args.protocol is not None:
+        fail("--protocol: cannot be combined with --resume (the run's settings come from its config.json)")
     try:
         cfg = config_from_args(args, base=read_run_config(run_dir))
     except ConfigError as exc:

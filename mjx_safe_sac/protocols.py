@@ -1,0 +1,51 @@
+"""Named sets of settings: ``default`` (the config's own defaults) and ``paper`` (what the authors' code did,
+read from their notebooks, so a run can be compared with the paper's numbers on its own terms).
+
+A protocol only chooses values of ordinary config fields, each of which also has its own flag; flags given
+on the command line win over the protocol. Some values depend on the method (the original ran LM and the
+scalarized method with different time limits, and scaled LM's lambda term by 10).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from mjx_safe_sac.config import METHODS, Config, ConfigError
+
+PROTOCOLS = ("default", "paper")
+
+
+def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
+    """The fields ``protocol`` sets for ``method``, by config section ({} for ``default``)."""
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"protocol: unknown protocol {protocol!r}, expected one of {PROTOCOLS}")
+    if method not in METHODS:
+        raise ConfigError(f"method: unknown method {method!r}, expected one of {METHODS}")
+    if protocol == "default":
+        return {}
+    lagrangian = method == "lagrangian"
+    return {
+        "sac": {
+            "lambda_clock": "env_steps",  # lambda moves per env step as with one env, one update per step
+            "lambda_term_scale": 10.0 if lagrangian else 1.0,  # both LM notebooks: 10 * lambda * Q_c
+            "entropy_units": "joint",  # log pi of the joint increment in radians
+            "hidden_sizes": (128, 128, 128),
+            "network_init": "xavier",
+            "independent_targets": True,
+        },
+        "env": {
+            # EE within 0.03 m of the nearest vertex of a radius-0.08 m sphere mesh around the target
+            "goal_tolerance": 0.03,
+            "goal_shell_radius": 0.08,
+            "max_episode_steps": 5000 if lagrangian else 3000,
+        },
+        "train": {"warmup_steps": 0},  # no random warm-up; learning starts at batch_size (256) transitions
+    }
+
+
+def apply(cfg: Config, protocol: str, method: str | None = None) -> Config:
+    """``cfg`` with ``protocol``'s values for ``method`` (default: ``cfg.sac.method``) in place."""
+    sections = overrides(protocol, method or cfg.sac.method)
+    parts = {name: dataclasses.replace(getattr(cfg, name), **values) for name, values in sections.items()}
+    return dataclasses.replace(cfg, **parts)
