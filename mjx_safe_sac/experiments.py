@@ -6,7 +6,9 @@ An experiment is a list of configurations (one value of one swept field each) ti
 - ``alpha_sweep``: alpha in 0.05, 0.1, 0.2, 0.3, 0.4 (paper Table 2);
 - ``cost_limit_sweep``: d in 0.1, 0.01, 0.001, 0.0001 (paper Fig. 5);
 - ``safe_scaling``: both methods at 16, 64, 256, 1,024 and 4,096 envs (beyond the paper: does training
-  stay as safe when the env count rises?).
+  stay as safe when the env count rises?);
+- ``ablation``: both methods, from the defaults to the paper protocol one factor at a time and all
+  together (``protocols.ABLATION_FACTORS``), to say which factor moves the gap to the paper and by how much.
 
 All seeds of one configuration train as ONE compiled program (``jax.vmap`` over seeds of the trainer's
 ``init`` and ``iteration``); configurations run one after another. Each seed gets its own run directory,
@@ -69,10 +71,15 @@ class Experiment:
     paper_episodes: int  # episodes per run in the paper (or the minimum): the default stop
     section: str = "sac"  # the config section ``field`` is in
     per_method: bool = False  # run every value for each of ``--methods`` (default: both)
+    # Named sets of overrides instead of one field's values: each value is a name, and its function gives
+    # the fields it sets for (method, base config), or None where it does not apply to that method.
+    variants: dict[str, Any] | None = None
 
     def group_name(self, method: str, value: Any) -> str:
         if self.field == "method":
             return str(value)
+        if self.variants is not None:
+            return f"{method}-{value}"
         short = {"alpha": "alpha", "cost_limit": "d", "num_envs": "envs"}[self.field]
         return f"{method}-{short}{value:g}"
 
@@ -117,6 +124,18 @@ EXPERIMENTS = {
             5_000,
             section="train",
             per_method=True,
+        ),
+        Experiment(
+            "ablation",
+            "Both methods, from the defaults to the paper protocol one factor at a time, and all together.",
+            "factor",
+            tuple(protocols.ABLATION_FACTORS),
+            "factors",
+            str,
+            3_000,
+            section="",
+            per_method=True,
+            variants=protocols.ABLATION_FACTORS,
         ),
     )
 }
@@ -202,8 +221,16 @@ def expand(
             try:
                 run_method = value if experiment.field == "method" else method
                 own_base = base_for_method(run_method) if base_for_method else base
-                part = dataclasses.replace(getattr(own_base, experiment.section), **{experiment.field: value})
-                cfg = dataclasses.replace(own_base, **{experiment.section: part})
+                if experiment.variants is not None:
+                    changes = experiment.variants[value](run_method, own_base)
+                    if changes is None:  # the factor does not apply to this method
+                        continue
+                    cfg = protocols.apply_overrides(own_base, changes)
+                else:
+                    part = dataclasses.replace(
+                        getattr(own_base, experiment.section), **{experiment.field: value}
+                    )
+                    cfg = dataclasses.replace(own_base, **{experiment.section: part})
                 cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, method=run_method))
                 # Each configuration's cap: its own env count decides how long N episodes can take.
                 cap = total_steps or episodes_step_bound(
@@ -315,7 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None:
     g = p.add_argument_group("experiment options")
     shown = " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in exp.values)
-    choices = list(METHODS) if exp.field == "method" else None
+    choices = list(METHODS) if exp.field == "method" else list(exp.variants) if exp.variants else None
     if exp.per_method:
         g.add_argument(
             "--methods",
@@ -454,7 +481,7 @@ def experiment_record(plan: Plan, command: list[str]) -> dict[str, Any]:
         "command": command,
         "created": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         "status": "running",
-        "field": f"{plan.experiment.section}.{plan.experiment.field}",
+        "field": f"{plan.experiment.section}.{plan.experiment.field}".lstrip("."),
         "seeds": list(plan.groups[0].seeds),
         "stop": {"episodes": plan.episodes, "total_steps": plan.total_steps},
         "machine": machine_info(),

@@ -35,6 +35,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from mjx_safe_sac.metrics import EPISODE_COLUMNS, EPISODES_FILE, METRICS_FILE
+from mjx_safe_sac.protocols import ABLATION_FACTORS
 
 CONFIG_FILE = "config.json"
 EXPERIMENT_FILE = "experiment.json"
@@ -42,7 +43,7 @@ PROG = "python -m mjx_safe_sac.plots"
 METHOD_LABELS = {"lagrangian": "LM (lagrangian)", "scalarized": "scalarized + LM"}
 METHOD_COLOURS = {"lagrangian": "tab:blue", "scalarized": "tab:orange"}  # the paper's colours
 FIELD_LABELS = {"sac.alpha": "α", "sac.cost_limit": "d", "sac.method": "method"}
-# SPEC section 3: the paper's means over seeds.
+# The paper's Section 5: its means over seeds.
 PAPER_TABLE2 = {
     0.05: (14_813, 169),
     0.1: (15_189, 215),
@@ -479,12 +480,63 @@ def summary_markdown(groups: Sequence[Group], n: int) -> str:
                 f"| {t.violation_free:.1f} | {t.collision_free:.1f} | {t.reward_per_step:.3f} | {r.path} |"
             )
     if varying == ["sac.method"]:
-        lines += ["", "Paper (SPEC section 3, 10,000 episodes): violation steps / collisions: "
+        lines += ["", "Paper (its Section 5, 10,000 episodes): violation steps / collisions: "
                   + "; ".join(f"{METHOD_LABELS[m]} ≈ {v:,} / {c:,}" for m, (v, c) in PAPER_COMPARE.items())
                   + "; reward per step ≈ -0.66 (LM), -0.62 (scalarized)."]  # fmt: skip
     if varying == ["sac.alpha"]:
         lines += ["", alpha_markdown(groups, n)]
+    ablation = ablation_markdown(groups, n)
+    if ablation:
+        lines += ["", ablation]
     return "\n".join(lines) + "\n"
+
+
+def ablation_factor(group: Group) -> tuple[str, str] | None:
+    """(method, factor) of an ablation group, read from its directory name ``ROOT/METHOD-FACTOR/seedS``."""
+    method, _, factor = group.runs[0].path.parent.name.partition("-")
+    if method in METHOD_LABELS and factor in ABLATION_FACTORS and group.key.get("sac.method") == method:
+        return method, factor
+    return None
+
+
+def ablation_markdown(groups: Sequence[Group], n: int) -> str:
+    """The ablation table: per factor, each method's cumulative collisions and violation steps over the
+    first n episodes (mean [min, max] over seeds) and LM / scalarized of the means. Empty if the groups are
+    not an ablation's."""
+    cells: dict[str, dict[str, list[Totals]]] = {}
+    for g in groups:
+        found = ablation_factor(g)
+        if found is None:
+            return ""
+        method, factor = found
+        cells.setdefault(factor, {})[method] = [Totals.of(r, n) for r in g.runs]
+
+    def stat(t: list[Totals] | None, field: str) -> tuple[str, float]:
+        if not t:
+            return "-", float("nan")
+        v = np.array([getattr(x, field) for x in t])
+        return f"{v.mean():,.0f} [{v.min():,.0f}, {v.max():,.0f}]", float(v.mean())
+
+    rows = [
+        f"Ablation, first {n:,} episodes: cumulative collisions and violation steps, mean [min, max] over seeds.",
+        "",
+        "| factor | scalarized collisions | scalarized violations | LM collisions | LM violations "
+        "| LM / scalarized collisions | LM / scalarized violations |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    ratio = lambda a, b: f"{a / b:.2f}" if b > 0 and np.isfinite(a) else "-"  # noqa: E731
+    for factor in ABLATION_FACTORS:
+        if factor not in cells:
+            continue
+        sc, lm = cells[factor].get("scalarized"), cells[factor].get("lagrangian")
+        if sc is None and factor == "lm_x10":
+            sc = cells.get("defaults", {}).get("scalarized")  # x10 does not apply to scalarized
+        (sc_c, sc_cm), (sc_v, sc_vm) = stat(sc, "collisions"), stat(sc, "violations")
+        (lm_c, lm_cm), (lm_v, lm_vm) = stat(lm, "collisions"), stat(lm, "violations")
+        rows.append(
+            f"| {factor} | {sc_c} | {sc_v} | {lm_c} | {lm_v} | {ratio(lm_cm, sc_cm)} | {ratio(lm_vm, sc_vm)} |"
+        )
+    return "\n".join(rows)
 
 
 def alpha_markdown(groups: Sequence[Group], n: int) -> str:

@@ -46,6 +46,38 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
 
 def apply(cfg: Config, protocol: str, method: str | None = None) -> Config:
     """``cfg`` with ``protocol``'s values for ``method`` (default: ``cfg.sac.method``) in place."""
-    sections = overrides(protocol, method or cfg.sac.method)
+    return apply_overrides(cfg, overrides(protocol, method or cfg.sac.method))
+
+
+# -- the ablation: from the defaults to the paper protocol, one factor at a time ------------------------
+
+Overrides = dict[str, dict[str, Any]]
+
+
+def _factor_utd(fraction: float) -> Any:
+    """Updates per env step = ``fraction`` (1/64 is the default at 64 envs): per vector step, num_envs x it."""
+
+    def overrides_for(method: str, base: Config) -> Overrides:
+        return {"train": {"updates_per_step": base.train.num_envs * fraction}}
+
+    return overrides_for
+
+
+# Each factor gives, for a method and the experiment's base config, the fields it changes, or None where it
+# does not apply to that method (LM's x10 for the scalarized method). "paper" is every factor together.
+ABLATION_FACTORS: dict[str, Any] = {
+    "defaults": lambda method, base: {},
+    "lambda_clock_update": lambda method, base: {"sac": {"lambda_clock": "update"}},
+    "utd_1_8": _factor_utd(1 / 8),
+    "utd_1_1": _factor_utd(1.0),
+    "entropy_joint": lambda method, base: {"sac": {"entropy_units": "joint"}},
+    "goal_shell": lambda method, base: {"env": {"goal_tolerance": 0.03, "goal_shell_radius": 0.08}},
+    "lm_x10": lambda method, base: {"sac": {"lambda_term_scale": 10.0}} if method == "lagrangian" else None,
+    "phase_random": lambda method, base: {"env": {"obstacle_phase": "random"}},
+    "paper": lambda method, base: overrides("paper", method),
+}
+
+
+def apply_overrides(cfg: Config, sections: Overrides) -> Config:
     parts = {name: dataclasses.replace(getattr(cfg, name), **values) for name, values in sections.items()}
     return dataclasses.replace(cfg, **parts)

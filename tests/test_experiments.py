@@ -11,8 +11,16 @@ import pytest
 
 import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac import checkpoint, plots
-from mjx_safe_sac.config import Config
-from mjx_safe_sac.experiments import EXPERIMENT_FILE, PlanError, episodes_step_bound, main, parse_seeds
+from mjx_safe_sac.config import Config, EnvConfig, SACConfig
+from mjx_safe_sac.experiments import (
+    EXPERIMENT_FILE,
+    PlanError,
+    build_parser,
+    episodes_step_bound,
+    main,
+    parse_seeds,
+    plan_from_args,
+)
 from mjx_safe_sac.metrics import read_episodes, read_metrics
 from mjx_safe_sac.train import completed_episodes, make_trainer
 
@@ -221,3 +229,37 @@ def test_help_documents_every_option():
     sweep = help_text("alpha_sweep")
     assert "--alphas" in sweep and "--method" in sweep and "--alpha " not in sweep
     assert "--cost-limits" in help_text("cost_limit_sweep")
+
+
+def test_ablation_plan_sets_each_factor(tmp_path):
+    args = build_parser().parse_args(["ablation", "--seeds", "1", "--out", str(tmp_path / "a")])
+    configs = {g.name: g.config for g in plan_from_args(args).groups}
+    base = configs["scalarized-defaults"]
+    assert base.sac == SACConfig() and base.env == EnvConfig()  # the defaults, as built from no flags
+    assert "scalarized-lm_x10" not in configs  # x10 scales LM's lambda term only
+    assert configs["lagrangian-lm_x10"].sac.lambda_term_scale == 10.0
+    assert configs["scalarized-lambda_clock_update"].sac.lambda_clock == "update"
+    assert configs["scalarized-utd_1_8"].train.updates_per_step == 8.0  # 64 envs: 1 update per 8 env steps
+    assert configs["scalarized-utd_1_1"].train.updates_per_step == 64.0
+    assert configs["lagrangian-entropy_joint"].sac.entropy_units == "joint"
+    assert configs["lagrangian-goal_shell"].env.goal_shell_radius == 0.08
+    assert configs["scalarized-phase_random"].env.obstacle_phase == "random"
+    assert configs["lagrangian-paper"].env.max_episode_steps == 5000
+    assert configs["scalarized-paper"].sac.hidden_sizes == (128, 128, 128)
+
+
+def test_ablation_runs_and_tabulates(tmp_path):
+    """A tiny ablation run (one factor, LM, one seed): the plots' ablation table recounted from the run's
+    own episode rows."""
+    root = tmp_path / "ablation"
+    argv = ["ablation", "--methods", "lagrangian", "--factors", "lm_x10", "--seeds", "1"]
+    assert main([*argv, *TINY, "--out", str(root), "--quiet"]) == 0
+    run = root / "lagrangian-lm_x10" / "seed0"
+    assert Config.from_dict(json.loads((run / "config.json").read_text())).sac.lambda_term_scale == 10.0
+    groups, _ = plots.load_groups([root])
+    table = plots.ablation_markdown(groups, 12)
+    episodes = read_episodes(run)[:12]
+    collisions = sum(int(r["collided"]) for r in episodes)
+    violations = sum(r["episode_violations"] for r in episodes)
+    row = next(line for line in table.splitlines() if line.startswith("| lm_x10 |"))
+    assert f"| - | - | {collisions:,} [{collisions:,}, {collisions:,}] | {violations:,.0f} [" in row, row
