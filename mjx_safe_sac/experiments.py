@@ -11,7 +11,10 @@ An experiment is a list of configurations (one value of one swept field each) ti
   together (``protocols.ABLATION_FACTORS``), to say which factor moves the gap to the paper and by how much.
 
 All seeds of one configuration train as ONE compiled program (``jax.vmap`` over seeds of the trainer's
-``init`` and ``iteration``); configurations run one after another. Each seed gets its own run directory,
+``init`` and ``iteration``); configurations run one after another. With several local devices (GPUs, or
+XLA host devices on CPU) the seed axis is sharded across them (``jax.sharding``; vmapped within a device
+when there are more seeds than devices; an uneven count is padded with a copy of the last seed, computed
+and discarded). Each seed gets its own run directory,
 ``ROOT/CONFIG/seedS``, in the format ``train.py`` writes (config.json with that seed, metrics.jsonl,
 episodes.csv, params.msgpack), so plots and evaluation treat both alike. ``ROOT/experiment.json``
 records the expansion, the machine, and the wall-clock time of each configuration.
@@ -464,6 +467,7 @@ def machine_info() -> dict[str, Any]:
         "jax": jax.__version__,
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
+        "local_devices": jax.local_device_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
@@ -537,6 +541,20 @@ def _seed_slice(tree: Any, i: int) -> Any:
     return jax.tree.map(lambda x: x[i], tree)
 
 
+def seed_sharding(num_seeds: int) -> tuple[int, Any]:
+    """How many seed slots to run (``num_seeds`` padded to a multiple of the devices used) and the sharding
+    of the seed axis over the local devices (None on one device: today's single-device program)."""
+    import jax
+    import numpy as np
+
+    devices = jax.local_devices()[: min(jax.local_device_count(), num_seeds)]
+    if len(devices) <= 1:
+        return num_seeds, None
+    slots = -(-num_seeds // len(devices)) * len(devices)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("seeds",))
+    return slots, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
+
+
 def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, quiet: bool = False) -> dict:
     """Train all seeds of one configuration as one vmapped, jitted program; write one run dir per seed."""
     import jax
@@ -559,14 +577,23 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
     # network initialisers) than jit(init), and stacking per-seed states makes them bit-identical to
     # train.py's initial states by construction.
     init = jax.jit(trainer.init)
-    states = [init(jax.random.PRNGKey(s)) for s in group.seeds]
+    slots, sharding = seed_sharding(len(group.seeds))
+    padding = (group.seeds[-1],) * (slots - len(group.seeds))  # computed, never written
+    states = [init(jax.random.PRNGKey(s)) for s in (*group.seeds, *padding)]
     state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
     del states
+    if sharding is not None:
+        state = jax.device_put(state, sharding)
     if not quiet:
-        print(f"[{label}] {len(dirs)} seeds x {tc.num_envs} envs as one program; compiling...", flush=True)
+        where = f" over {len(sharding.mesh.devices)} devices" if sharding is not None else ""
+        print(
+            f"[{label}] {len(dirs)} seeds x {tc.num_envs} envs as one program{where}; compiling...",
+            flush=True,
+        )
     # Donating the state lets XLA update the replay buffers in place instead of copying them.
     t_compile = time.perf_counter()
-    iteration = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0).lower(state).compile()
+    shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
+    iteration = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, **shardings).lower(state).compile()
     compile_s = time.perf_counter() - t_compile
 
     loggers = [RunLogger(d, tensorboard=tensorboard) for d in dirs]
@@ -578,6 +605,8 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
         for _ in range(tc.num_iterations):
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get((metrics, episodes))
+            if padding:  # the padded slots are copies of the last seed: drop them
+                metrics, episodes = jax.tree.map(lambda x: x[: len(dirs)], (metrics, episodes))
             now = time.perf_counter()
             dt, t_last = now - t_last, now
             learning = bool(metrics["learning"][0])
@@ -615,6 +644,8 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
     learning_rates = [r for r in rates if r[1] > 0] or rates
     return {
         "wall_clock_s": time.perf_counter() - t_start,
+        "devices": 1 if sharding is None else len(sharding.mesh.devices),
+        "seed_slots": slots,
         "compile_s": compile_s,
         "train_s": train_s,
         "iterations": done_iterations,

@@ -1,8 +1,8 @@
 """XLA:CPU flags the package needs, applied before JAX starts its backend.
 
 XLA:CPU's fusion emitters (on by default since jax 0.7.1) make loops with small dynamic updates 100-500x
-slower; MJX's kinematics is a scan over the body tree, exactly that case (see shared/PERF-NOTES.md and
-jax issues #31282, #31284). JAX reads ``XLA_FLAGS`` when it creates its first backend, so setting the
+slower; MJX's kinematics is a scan over the body tree, exactly that case (measured here: 100-500x on
+jax 0.7.1 to 0.10.2; jax issues #31282, #31284). JAX reads ``XLA_FLAGS`` when it creates its first backend, so setting the
 variable at package import works as long as no JAX computation has run yet.
 
 Set ``MJX_SAFE_SAC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` exactly as you set it.

@@ -1,6 +1,7 @@
 """experiments.py: a tiny compare end to end, the vmapped seeds against single runs, bad input, --help."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -116,6 +117,31 @@ def test_vmapped_seeds_match_single_runs(tiny_compare):
             jax.tree.leaves(params), jax.tree.leaves(checkpoint.policy_params(agent)), strict=True
         ):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-5)
+
+
+def test_seeds_sharded_over_two_devices_match_one_device(tiny_compare, tmp_path):
+    """Three seeds (an uneven count: padded to four) sharded over two XLA host devices, in a fresh process
+    that has them: the same runs as the single-device vmap, to float32 rounding."""
+    root = tmp_path / "sharded"
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    cmd = [sys.executable, "-m", "mjx_safe_sac.experiments", "compare", "--methods", "scalarized"]
+    proc = subprocess.run(
+        [*cmd, "--seeds", "3", *TINY, "--out", str(root), "--quiet"],
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((root / EXPERIMENT_FILE).read_text())
+    assert record["machine"]["local_devices"] == 2
+    assert (record["configurations"][0]["devices"], record["configurations"][0]["seed_slots"]) == (2, 4)
+    assert sorted(p.name for p in (root / "scalarized").iterdir()) == ["seed0", "seed1", "seed2"]
+    for seed in (0, 1):
+        one, two = tiny_compare / "scalarized" / f"seed{seed}", root / "scalarized" / f"seed{seed}"
+        for want, got in zip(read_metrics(one), read_metrics(two), strict=True):
+            for k in ("lagrange_multiplier", "critic_loss", "cum_violations", "cum_episodes"):
+                np.testing.assert_allclose(got[k], want[k], rtol=2e-4, atol=2e-5, err_msg=k)
+        for want, got in zip(read_episodes(one), read_episodes(two), strict=True):
+            for k in ("env_steps", "env", "episode_length", "episode_violations", "collided", "reached_goal"):
+                assert got[k] == want[k], k
 
 
 def test_plots_from_the_compare(tiny_compare, tmp_path, capsys):
