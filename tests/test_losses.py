@@ -5,11 +5,19 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac.config import SACConfig
-from mjx_safe_sac.losses import init_agent, make_losses, make_update, softplus_beta
+from mjx_safe_sac.losses import (
+    AgentState,
+    init_agent,
+    make_losses,
+    make_optimizers,
+    make_update,
+    softplus_beta,
+)
 from mjx_safe_sac.networks import make_networks
 from mjx_safe_sac.replay import Transition
 
@@ -176,26 +184,131 @@ def test_lambda_rises_above_limit_and_falls_below(setup):
     assert float(hot.lagrange_multiplier) > lam0 > float(cold.lagrange_multiplier)
 
 
-def test_lambda_steps_every_second_update(setup):
+@pytest.fixture(scope="module")
+def update_cfg():
+    """CFG's update, compiled once for the tests below (lambda_update_every = 2)."""
+    return jax.jit(make_update(CFG, ACT))
+
+
+def leaves_equal(a, b) -> bool:
+    return all(
+        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
+    )
+
+
+def test_lambda_steps_every_second_update(setup, update_cfg):
     agent, batch, _ = setup
-    update = jax.jit(make_update(CFG, ACT))  # lambda_update_every = 2
     hot = batch._replace(cost=jnp.ones((B,)))
-    lams = [float(agent.lagrange_multiplier)]
+    history = [agent]
     for i in range(4):
-        agent, _ = update(agent, hot, jax.random.PRNGKey(i))
-        lams.append(float(agent.lagrange_multiplier))
+        agent, _ = update_cfg(agent, hot, jax.random.PRNGKey(i))
+        history.append(agent)
+    lams = [float(a.lagrange_multiplier) for a in history]
     assert lams[1] == lams[0] and lams[2] > lams[1] and lams[3] == lams[2] and lams[4] > lams[3]
+    # The multiplier's optimizer state (Adam moments and step count) moves with it, not on the skipped
+    # updates: a skipped step that still advanced Adam would change the size of the next real one.
+    for i in (1, 3):
+        assert leaves_equal(history[i].lambda_opt, history[i - 1].lambda_opt), f"update {i} skipped lambda"
+    for i in (2, 4):
+        assert not leaves_equal(history[i].lambda_opt, history[i - 1].lambda_opt), f"update {i} stepped"
     assert int(agent.update_count) == 4
 
 
-def test_update_moves_targets_by_tau(setup):
+def test_update_moves_targets_by_tau(setup, update_cfg):
     agent, batch, _ = setup
-    new, metrics = jax.jit(make_update(CFG, ACT))(agent, batch, jax.random.PRNGKey(3))
-    expected = jax.tree.map(
-        lambda online, target: CFG.tau * online + (1 - CFG.tau) * target,
-        new.critic_params,
-        agent.critic_target,
-    )
-    for got, want in zip(jax.tree.leaves(new.critic_target), jax.tree.leaves(expected)):
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7)
+    new, metrics = update_cfg(agent, batch, jax.random.PRNGKey(3))
+    for online, target in (("critic_params", "critic_target"), ("cost_critic_params", "cost_critic_target")):
+        expected = jax.tree.map(
+            lambda o, t: CFG.tau * o + (1 - CFG.tau) * t, getattr(new, online), getattr(agent, target)
+        )
+        # The online networks did move, so a target left alone or copied whole would not match.
+        assert not leaves_equal(getattr(new, online), getattr(agent, online)), online
+        for got, want in zip(jax.tree.leaves(getattr(new, target)), jax.tree.leaves(expected), strict=True):
+            np.testing.assert_allclose(
+                np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-7, err_msg=target
+            )
     assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+# A config whose update order shows in the numbers: a large learning rate moves the critics far in one
+# step, lambda steps on every update with a signal that reads the cost critic.
+ORDER_CFG = dataclasses.replace(
+    CFG, learning_rate=1e-2, lambda_learning_rate=0.05, lambda_update_every=1, lambda_signal="qc"
+)
+
+
+def hand_ordered_update(agent, batch, key, actor_sees_new_critics=True, lambda_sees_new_cost_critic=True):
+    """One update written out step by step from the losses, in the paper's code's order: critic, cost
+    critic, targets, then the actor against the critics just updated and lambda against the cost critic
+    just updated. The two flags (traced booleans, so one compile serves every order) switch the actor
+    or lambda to the networks from before the update."""
+    cfg = ORDER_CFG
+    fns = make_losses(cfg, make_networks(ACT, cfg.hidden_sizes))
+    opts = make_optimizers(cfg)
+
+    def step(opt, fn, params, opt_state, *args):
+        grads, _ = jax.grad(fn, has_aux=True)(params, *args)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
+
+    k_critic, k_cost, k_actor = jax.random.split(key, 3)
+    critic, critic_opt = step(
+        opts.network, fns["critic"], agent.critic_params, agent.critic_opt,
+        agent.critic_target, agent.actor_params, batch, k_critic,
+    )  # fmt: skip
+    cost, cost_opt = step(
+        opts.network, fns["cost_critic"], agent.cost_critic_params, agent.cost_critic_opt,
+        agent.cost_critic_target, agent.actor_params, batch, k_cost,
+    )  # fmt: skip
+    soft = lambda new, old: jax.tree.map(lambda n, o: cfg.tau * n + (1 - cfg.tau) * o, new, old)  # noqa: E731
+    pick = lambda flag, new, old: jax.tree.map(lambda n, o: jnp.where(flag, n, o), new, old)  # noqa: E731
+    actor_critic = pick(actor_sees_new_critics, critic, agent.critic_params)
+    actor_cost = pick(actor_sees_new_critics, cost, agent.cost_critic_params)
+    actor, actor_opt = step(
+        opts.network, fns["actor"], agent.actor_params, agent.actor_opt,
+        actor_critic, actor_cost, agent.lagrange_multiplier, batch, k_actor,
+    )  # fmt: skip
+    lambda_cost = pick(lambda_sees_new_cost_critic, cost, agent.cost_critic_params)
+    multiplier, lambda_opt = step(
+        opts.multiplier, fns["lambda"], agent.lagrange_multiplier, agent.lambda_opt, lambda_cost, batch
+    )
+    return agent.replace(
+        actor_params=actor,
+        critic_params=critic,
+        critic_target=soft(critic, agent.critic_target),
+        cost_critic_params=cost,
+        cost_critic_target=soft(cost, agent.cost_critic_target),
+        actor_opt=actor_opt,
+        critic_opt=critic_opt,
+        cost_critic_opt=cost_opt,
+        lagrange_multiplier=multiplier,
+        lambda_opt=lambda_opt,
+        update_count=agent.update_count + 1,
+    )
+
+
+def max_difference(a, b) -> float:
+    return max(
+        float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def test_update_order_matches_a_hand_ordered_update(setup):
+    agent, batch, _ = setup
+    update = jax.jit(make_update(ORDER_CFG, ACT))
+    # A few updates first, so Adam's moments are warm: its very first step is lr * sign(grad), which
+    # hides most of what the gradient was computed from.
+    for i in range(3):
+        agent, _ = update(agent, batch, jax.random.PRNGKey(10 + i))
+    key = jax.random.PRNGKey(20)
+    got, _ = update(agent, batch, key)
+    by_hand = jax.jit(hand_ordered_update)
+    want = by_hand(agent, batch, key, True, True)
+    for field in AgentState.__dataclass_fields__:
+        assert max_difference(getattr(got, field), getattr(want, field)) < 1e-6, field
+    # The two orders that the comparison must tell apart really differ by far more than its tolerance.
+    stale_actor = by_hand(agent, batch, key, False, True)
+    assert max_difference(got.actor_params, stale_actor.actor_params) > 1e-4
+    stale_lambda = by_hand(agent, batch, key, True, False)
+    assert abs(float(got.lagrange_multiplier) - float(stale_lambda.lagrange_multiplier)) > 1e-5
