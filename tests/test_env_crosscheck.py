@@ -91,6 +91,49 @@ def test_observation_equals_mujoco_c(mjx_env: SafeReachEnv, mj_model: mujoco.MjM
     assert 0 < float(stepped.done.sum()) < 0.75 * n
 
 
+class ReferenceTask:
+    """The task's bookkeeping written out from the spec, for the episode comparison: it tracks the obstacle
+    itself and scores each step from MuJoCo C's link positions (not through task.py or geometry.py, which
+    both environments share)."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.body_ids = [model.body(n).id for n in LINK_BODIES]
+        self.ee_site = model.site("ee").id
+        self.position = np.array(CFG.obstacle_start, dtype=np.float64)
+        self.velocity = np.array(CFG.obstacle_velocity, dtype=np.float64)
+        self.length = 0
+
+    def move_obstacle(self) -> None:
+        """One step of travel; a component reverses once its coordinate is past its bound, heading out."""
+        self.position = self.position + self.velocity
+        for axis in range(3):
+            past_high = self.position[axis] > CFG.obstacle_high[axis] and self.velocity[axis] > 0
+            past_low = self.position[axis] < CFG.obstacle_low[axis] and self.velocity[axis] < 0
+            if past_high or past_low:
+                self.velocity[axis] = -self.velocity[axis]
+
+    def step(self, data: mujoco.MjData) -> dict:
+        """Score the pose in ``data`` after this step's obstacle move (Eqs. 6 and 7, the episode's end)."""
+        self.move_obstacle()
+        points = np.array([data.xipos[b] for b in self.body_ids] + [data.site_xpos[self.ee_site]])
+        to_centre = np.sqrt(((points - self.position) ** 2).sum(axis=1))
+        to_goal = float(np.sqrt(((points[-1] - np.asarray(CFG.goal)) ** 2).sum()))
+        collided = bool((to_centre < CFG.obstacle_radius).any())
+        reached = to_goal < CFG.goal_tolerance
+        self.length += 1
+        out = {
+            "reward": -to_goal,
+            "cost": float((to_centre < CFG.hazard_radius).any()),
+            "collided": collided,
+            "reached_goal": reached,
+            "terminated": collided or reached,
+            "truncated": self.length >= CFG.max_episode_steps and not (collided or reached),
+        }
+        if out["terminated"] or out["truncated"]:
+            self.length = 0
+        return out
+
+
 def toward(gym_env: SafeReachGymEnv, target: np.ndarray) -> np.ndarray:
     """A damped least-squares step of the EE toward a target, computed with MuJoCo C, as an action."""
     model, data = gym_env.model, gym_env.data
@@ -103,6 +146,16 @@ def toward(gym_env: SafeReachGymEnv, target: np.ndarray) -> np.ndarray:
     return a / max(1.0, np.abs(a).max())
 
 
+def mjx_events(state) -> dict:
+    return {
+        "cost": float(state.cost),
+        "collided": bool(state.metrics["collided"]),
+        "reached_goal": bool(state.metrics["reached_goal"]),
+        "terminated": bool(state.info["terminated"]),
+        "truncated": bool(state.info["truncated"]),
+    }
+
+
 def test_mjx_and_gym_episodes_agree(mjx_env: SafeReachEnv) -> None:
     """720 steps of the same scripted actions: chase the obstacle (collision), reach for the goal, flail
     at random with out-of-range actions (truncation), in turn; the obstacle bounces off x = 1.6 on the way."""
@@ -112,6 +165,7 @@ def test_mjx_and_gym_episodes_agree(mjx_env: SafeReachEnv) -> None:
     obs, _ = gym_env.reset(seed=0)
     np.testing.assert_allclose(np.asarray(state.obs), obs, atol=1e-5, rtol=0)
 
+    reference = ReferenceTask(gym_env.model)
     rng = np.random.default_rng(0)
     modes = ("obstacle", "goal", "random")
     episode, episode_return, episode_cost, episode_length = 0, 0.0, 0.0, 0
@@ -130,6 +184,15 @@ def test_mjx_and_gym_episodes_agree(mjx_env: SafeReachEnv) -> None:
         obs, reward, terminated, truncated, info = gym_env.step(action)
         state = step(state, jnp.asarray(action))
         where = f"step {t} ({mode})"
+        # Both environments against the reference's own reward, cost, events and obstacle.
+        want = reference.step(gym_env.data)
+        want_reward = want.pop("reward")
+        np.testing.assert_allclose(info["obstacle_pos"], reference.position, atol=1e-9, err_msg=where)
+        assert reward == pytest.approx(want_reward, abs=1e-9), where
+        assert float(state.reward) == pytest.approx(want_reward, abs=1e-5), where
+        gym_events = {**info, "terminated": terminated, "truncated": truncated}
+        assert {k: gym_events[k] for k in want} == want, f"{where}: gym"
+        assert mjx_events(state) == want, f"{where}: mjx"
         # final_obs is the observation this step reached, before the MJX env's auto-reset.
         np.testing.assert_allclose(np.asarray(state.info["final_obs"]), obs, atol=1e-4, rtol=0, err_msg=where)
         assert float(state.reward) == pytest.approx(reward, abs=1e-5), where
