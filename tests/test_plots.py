@@ -27,7 +27,7 @@ def make_run(path: Path, seed: int, episodes: int, rng: np.random.Generator, **s
         for i in range(episodes):
             length = int(rng.integers(20, 200))
             w.writerow({
-                "env_steps": 64 * (i + 1), "env": i % 4, "episode_return": -0.7 * length,
+                "env_steps": 64 * (i + 1), "env": i % 4, "episode_return": -rng.uniform(0.3, 1.0) * length,
                 "episode_length": length, "episode_violations": int(rng.integers(0, 5)) * (rng.random() < 0.3),
                 "collided": int(rng.random() < collide_p), "reached_goal": int(rng.random() < 0.5),
             })  # fmt: skip
@@ -59,6 +59,51 @@ def check_png(path: Path) -> None:
     assert pixels[..., :3].std() > 0.05  # not blank
 
 
+def recount(run: Path, n: int) -> dict[str, float]:
+    """A run's totals over its first n episodes, straight from its episodes.csv."""
+    with open(run / "episodes.csv", newline="") as f:
+        rows = list(csv.DictReader(f))[:n]
+    assert len(rows) == n
+    violations = [float(r["episode_violations"]) for r in rows]
+    collided = [float(r["collided"]) for r in rows]
+    per_step = [float(r["episode_return"]) / float(r["episode_length"]) for r in rows]
+    tail = per_step[-max(n // 10, 1) :]
+    return {
+        "violations": sum(violations),
+        "collisions": sum(collided),
+        "goals": sum(float(r["reached_goal"]) for r in rows),
+        "violation_free": 100 * sum(v == 0 for v in violations) / n,
+        "collision_free": 100 * sum(c == 0 for c in collided) / n,
+        "reward_per_step": sum(tail) / len(tail),
+    }
+
+
+COLUMNS = ("violations", "collisions", "goals", "violation_free", "collision_free", "reward_per_step")
+DECIMALS = (0, 0, 0, 1, 1, 3)  # as the summary prints them
+
+
+def table_rows(markdown: str, label: str) -> list[list[str]]:
+    """The cells of every markdown table row whose first cell is ``label``."""
+    lines = [line.strip() for line in markdown.splitlines() if line.startswith("|")]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    return [r for r in rows if r[0] == label]
+
+
+def numbers(cell: str) -> list[float]:
+    """``"1,234 [1,200, 1,300]"`` -> [1234.0, 1200.0, 1300.0]."""
+    return [
+        float(x) for x in cell.replace("[", " ").replace("]", " ").replace(", ", " ").replace(",", "").split()
+    ]
+
+
+def assert_printed(cell: str, values: list[float], decimals: int) -> None:
+    """The cell shows these values, each rounded to ``decimals`` places."""
+    shown = numbers(cell)
+    assert len(shown) == len(values), cell
+    for got, want in zip(shown, values):
+        assert abs(got - want) <= 0.5 * 10**-decimals + 1e-9, (cell, values)
+
+
 def test_compare_figures_and_summary(tmp_path, capsys):
     root = make_experiment(
         tmp_path / "cmp", "compare", {"scalarized": {}, "lagrangian": {"method": "lagrangian"}}, 3, 300, 300
@@ -77,6 +122,20 @@ def test_compare_figures_and_summary(tmp_path, capsys):
         summary.count("| scalarized + LM |") == 4 and summary.count("| LM (lagrangian) |") == 4
     )  # 1 + 3 seeds
     assert "48,000" in summary  # the paper's reference beside ours
+    # Our cells, recounted from the synthetic episodes (the first 300 of each run).
+    for group, label in (("scalarized", "scalarized + LM"), ("lagrangian", "LM (lagrangian)")):
+        per_seed = {s: recount(root / group / f"seed{s}", 300) for s in range(3)}
+        (overall,) = [r for r in table_rows(summary, label) if len(r) == 8]
+        assert overall[1] == "3"
+        for cell, column, decimals in zip(overall[2:], COLUMNS, DECIMALS):
+            values = [v[column] for v in per_seed.values()]
+            assert_printed(cell, [np.mean(values), min(values), max(values)], decimals)
+        seed_rows = [r for r in table_rows(summary, label) if len(r) == 9]
+        assert [int(r[1]) for r in seed_rows] == [0, 1, 2]
+        for row in seed_rows:
+            assert row[8] == str(root / group / f"seed{row[1]}")
+            for cell, column, decimals in zip(row[2:8], COLUMNS, DECIMALS):
+                assert_printed(cell, [per_seed[int(row[1])][column]], decimals)
 
 
 def test_alpha_table(tmp_path, capsys):
@@ -88,7 +147,17 @@ def test_alpha_table(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "| | α = 0.05 | α = 0.1 | α = 0.2 | α = 0.3 | α = 0.4 |" in text
     assert "| violations, paper (6,000 ep) | 14,813 | 15,189 | 21,314 | 15,845 | 24,864 |" in text
-    assert "| collisions, ours (100 ep) |" in text
+    # Our rows of Table 2: mean over the seeds of each alpha, recounted from the first 100 episodes.
+    header = table_rows(text, "")[0]
+    assert header[1:] == [f"α = {a:g}" for a in (0.05, 0.1, 0.2, 0.3, 0.4)]
+    for column, label in (
+        ("violations", "violations, ours (100 ep)"),
+        ("collisions", "collisions, ours (100 ep)"),
+    ):
+        (row,) = table_rows(text, label)
+        for cell, alpha in zip(row[1:], (0.05, 0.1, 0.2, 0.3, 0.4), strict=True):
+            runs = [root / f"alpha{alpha:g}" / f"seed{s}" for s in range(2)]
+            assert_printed(cell, [np.mean([recount(r, 100)[column] for r in runs])], 1)
 
 
 def test_cost_limit_curves(tmp_path):
