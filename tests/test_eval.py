@@ -6,6 +6,7 @@ one training run, one evaluation with video, one comparison (which also evaluate
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -19,9 +20,11 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac import checkpoint, evaluate, render
-from mjx_safe_sac.config import Config
+from mjx_safe_sac import checkpoint, evaluate, render, task
+from mjx_safe_sac import env as env_lib
+from mjx_safe_sac.config import GOAL, HOME_EE, Config
 from mjx_safe_sac.losses import init_agent
+from mjx_safe_sac.networks import make_networks
 from mjx_safe_sac.train_cli import main as train_main
 
 # Writing and reading mp4 starts ffmpeg (fork + exec at once), which JAX's fork hook warns about.
@@ -32,14 +35,20 @@ render.gl_backend()
 
 ROOT = Path(__file__).resolve().parent.parent
 MAX_STEPS = 40
-EPISODES, NUM_ENVS = 12, 4
+# 11 episodes on 4 envs: the cut falls inside a round of episodes, so the counting order decides it.
+EPISODES, NUM_ENVS = 11, 4
+# The obstacle sweeps fast (0.04 m/step) through the arm's home pose, and evaluation gives each env its
+# own phase of that sweep: episodes end by collision at different steps in different envs, or run into
+# the time limit, so the counted episodes are not copies of each other and their order matters.
+HOME_EE_FROM_GOAL = [f"{h - g:.3f}" for h, g in zip(HOME_EE, GOAL)]
 TINY = [
     "--num-envs", "4", "--total-steps", "256", "--steps-per-iteration", "16", "--updates-per-step", "0.25",
     "--buffer-size", "256", "--warmup-steps", "64", "--batch-size", "16", "--hidden-sizes", "8",
-    "--max-episode-steps", str(MAX_STEPS), "--quiet", "--no-tensorboard",
+    "--max-episode-steps", str(MAX_STEPS), "--obstacle-start-offset", *HOME_EE_FROM_GOAL,
+    "--obstacle-speed", "0.04", "--quiet", "--no-tensorboard",
 ]  # fmt: skip
-EVAL = ["--episodes", str(EPISODES), "--num-envs", str(NUM_ENVS), "--quiet"]
-VIDEO_EPISODES, STRIDE, W, H = 2, 3, 160, 120
+EVAL = ["--episodes", str(EPISODES), "--num-envs", str(NUM_ENVS), "--obstacle-phase", "random", "--quiet"]
+VIDEO_EPISODES, STRIDE, W, H = 5, 3, 160, 120
 # A static obstacle on the circle the end effector sweeps when only the shoulder pan turns: the home
 # EE position turned 60 degrees about z (computed with MuJoCo's kinematics), as an offset from the goal.
 CRASH_OBSTACLE_OFFSET = [-0.6886, 0.4637, -0.061]
@@ -111,6 +120,7 @@ def test_summary_matches_a_recount_of_the_episodes(evaluated: dict) -> None:
     summary, rows = evaluated["summary"], evaluated["rows"]
     assert summary["episodes"] == len(rows) == EPISODES
     assert summary["policy"] == "deterministic" and summary["seed"] == 0
+    assert summary["obstacle_phase"] == "random" and summary["num_envs"] == NUM_ENVS
     n = len(rows)
     returns = [r["episode_return"] for r in rows]
     lengths = [r["episode_length"] for r in rows]
@@ -151,12 +161,59 @@ def test_episode_rows_are_ordered_and_consistent(evaluated: dict) -> None:
         assert [r["end_step"] for r in own] == list(ends)
 
 
+def finished_episodes_step_by_step(run: evaluate.Run, steps: int) -> list[dict[str, float]]:
+    """Every episode that ends within ``steps`` vector steps of the evaluation eval.py runs (deterministic
+    policy, random obstacle phases, seed 0), found by stepping the environments one step at a time and
+    then sorted by (step it ended, env): the brute-force version of eval.py's counting."""
+    env = env_lib.SafeReachEnv(random_phase(run))
+    actor = make_networks(env.action_size, run.cfg.sac.hidden_sizes).actor
+    params = run.params["actor_params"]
+    gaps = task.OBS_LAYOUT["obstacle_surface_distance"]
+
+    @jax.jit
+    def step(state):
+        state = jax.vmap(env.step)(state, jnp.tanh(actor.apply(params, state.obs)[0]))
+        return state, (state.done, state.metrics, jnp.min(state.info["final_obs"][:, gaps], axis=1))
+
+    reset_key, _ = jax.random.split(jax.random.PRNGKey(0))  # eval.py's reset key for --seed 0
+    state = env_lib.batch_reset(env, reset_key, NUM_ENVS)
+    closest = np.full(NUM_ENVS, np.inf)
+    found = []
+    for t in range(1, steps + 1):
+        state, outputs = step(state)
+        done, metrics, gap = jax.device_get(outputs)
+        closest = np.minimum(closest, gap)
+        for e in np.flatnonzero(done):
+            row = {"env": e, "end_step": t, "min_obstacle_distance": closest[e]}
+            row.update({k: metrics[k][e] for k in evaluate.EPISODE_COLUMNS[3:8]})
+            found.append({k: float(v) for k, v in row.items()})
+            closest[e] = np.inf
+    return sorted(found, key=lambda r: (r["end_step"], r["env"]))
+
+
+def random_phase(run: evaluate.Run):
+    return dataclasses.replace(run.cfg.env, obstacle_phase="random")
+
+
+def test_counted_episodes_are_the_first_in_end_order(tiny_run: Path, evaluated: dict) -> None:
+    rows = evaluated["rows"]
+    everything = finished_episodes_step_by_step(evaluate.load_run(tiny_run), steps=3 * MAX_STEPS)
+    assert len(everything) > EPISODES
+    for got, want in zip(rows, everything[:EPISODES], strict=True):
+        assert {k: v for k, v in got.items() if k != "episode"} == pytest.approx(want, rel=1e-5), got
+    # The evaluation is one where the order and the cut matter: episodes of different lengths, several
+    # ending on the same step, and env by env would be another order.
+    assert len({r["episode_length"] for r in rows}) > 1
+    assert len({r["end_step"] for r in rows}) < EPISODES
+    assert sorted(rows, key=lambda r: (r["env"], r["end_step"])) != rows
+
+
 def test_rollout_does_not_depend_on_chunking(tiny_run: Path, evaluated: dict) -> None:
     run = evaluate.load_run(tiny_run)
     policy = evaluate.make_policy(run.cfg.sac, stochastic=False)
     # 7 steps a chunk: episodes (40 steps) straddle chunk boundaries, so recordings must be stitched.
     result = evaluate.rollout(
-        run.cfg.env,
+        random_phase(run),
         policy,
         run.params["actor_params"],
         EPISODES,
@@ -211,7 +268,7 @@ def test_crashing_policy_has_collision_free_rate_zero(crash_run: Path, compared:
     assert rows[0]["episode_length"] < MAX_STEPS
 
 
-def test_compare_prints_one_table(tiny_run: Path, crash_run: Path, compared: str) -> None:
+def test_compare_prints_one_table(crash_run: Path, evaluated: dict, compared: str) -> None:
     lines = compared.strip().splitlines()
     header = next(i for i, line in enumerate(lines) if line.startswith("run "))
     table = lines[header:]
@@ -222,9 +279,16 @@ def test_compare_prints_one_table(tiny_run: Path, crash_run: Path, compared: str
     assert tiny_row[:3] == ["tiny", "scalarized", "0"]
     assert crash_row[:3] == ["crash", "lagrangian", "0"]
     assert crash_row[5] == "0.000"  # collision-free rate
-    # Same seeds and settings as the single-run evaluation: the same figures.
-    tiny = json.loads((tiny_run / "eval" / "summary.json").read_text())
-    assert float(tiny_row[3]) == pytest.approx(tiny["success_rate"], abs=1e-3)
+    # Every figure of a row is its run's: the tiny run's as its own evaluation (same seed and settings,
+    # before the comparison) found them, the crashing run's as the comparison wrote them.
+    crash = json.loads((crash_run / "eval" / "summary.json").read_text())
+    for row, summary in ((tiny_row, evaluated["summary"]), (crash_row, crash)):
+        for cell, (key, _, fmt) in zip(row[3:], evaluate.FIGURES, strict=True):
+            decimals = int(fmt.split(".")[1][0])
+            assert abs(float(cell) - summary[key]) <= 0.5 * 10**-decimals + 1e-9, (row[0], key, cell)
+    # ... and the figures compared do vary between the runs.
+    column = table[0].split().index("return")
+    assert tiny_row[column] != crash_row[column]
 
 
 # -- rendering ------------------------------------------------------------------------------------------
