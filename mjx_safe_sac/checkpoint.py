@@ -10,11 +10,13 @@ crash mid-write leaves the previous checkpoints as they were.
 
 from __future__ import annotations
 
-import logging
+import asyncio
+import contextlib
 import os
 import sys
 import tempfile
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -128,16 +130,79 @@ def _quiet_orbax_aftermath() -> None:
 
     hook._drops_orbax_aftermath = True  # type: ignore[attr-defined]
     sys.unraisablehook = hook
-    # The same failed write also leaves futures whose exception nobody retrieves; asyncio logs each one
-    # ("Future exception was never retrieved") when it is garbage-collected, possibly at exit.
-    logging.getLogger("asyncio").addFilter(_drop_orbax_future_logs)
 
 
-def _drop_orbax_future_logs(record: logging.LogRecord) -> bool:
-    text = record.getMessage()
-    return not (
-        text.startswith("Future exception was never retrieved") and ("orbax" in text or "OCDBT" in text)
-    )
+class _LoopReports:
+    """What the asyncio loops created during one orbax call report to their exception handler.
+
+    A failed write fails many of orbax's concurrent write tasks at once; orbax raises the first error and
+    never retrieves the others, so asyncio reports each ("Task exception was never retrieved", with its
+    traceback) whenever the task is garbage-collected, which may be at exit, after the error was already
+    reported in one line. Reports are held while the call runs; once it has failed they are the same
+    failure again and are dropped, once it has succeeded they go to asyncio's default handler as usual.
+    """
+
+    def __init__(self) -> None:
+        self._held: list[tuple[asyncio.AbstractEventLoop, dict[str, Any]]] = []
+        self._failed: bool | None = None  # None while the call runs
+
+    def handle(self, loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        if self._failed is None:
+            self._held.append((loop, context))
+        elif not self._failed:
+            loop.default_exception_handler(context)
+
+    def finish(self, failed: bool) -> None:
+        self._failed = failed
+        held, self._held = self._held, []
+        if not failed:
+            for loop, context in held:
+                loop.default_exception_handler(context)
+
+
+class _ReportingPolicy(asyncio.AbstractEventLoopPolicy):
+    """The current event loop policy, except that every new loop gets ``handler`` as its exception
+    handler (orbax runs each call in loops it creates with ``asyncio.new_event_loop``)."""
+
+    def __init__(self, inner: asyncio.AbstractEventLoopPolicy, handler: Any) -> None:
+        self._inner, self._handler = inner, handler
+
+    def new_event_loop(self) -> asyncio.AbstractEventLoop:
+        loop = self._inner.new_event_loop()
+        loop.set_exception_handler(self._handler)
+        return loop
+
+    def get_event_loop(self) -> asyncio.AbstractEventLoop:
+        return self._inner.get_event_loop()
+
+    def set_event_loop(self, loop: asyncio.AbstractEventLoop | None) -> None:
+        self._inner.set_event_loop(loop)
+
+    def get_child_watcher(self) -> Any:
+        return self._inner.get_child_watcher()
+
+    def set_child_watcher(self, watcher: Any) -> None:
+        self._inner.set_child_watcher(watcher)
+
+
+@contextlib.contextmanager
+def _orbax_call() -> Iterator[None]:
+    """Run one orbax call so that a failure is reported once, by the exception it raises: every asyncio
+    loop orbax creates meanwhile (its writes run in such loops, some in background threads) keeps its
+    tasks' leftover errors to itself (see _LoopReports). The handler stays with those loops after the
+    call, since their tasks may be collected later, at exit in a failed run."""
+    reports = _LoopReports()
+    previous = asyncio.get_event_loop_policy()
+    asyncio.set_event_loop_policy(_ReportingPolicy(previous, reports.handle))
+    try:
+        yield
+    except BaseException:
+        reports.finish(failed=True)
+        raise
+    else:
+        reports.finish(failed=False)
+    finally:
+        asyncio.set_event_loop_policy(previous)
 
 
 def _entry_name(entry: Any) -> str:
@@ -248,12 +313,13 @@ def save_checkpoint(manager: Any, state: Any, config: dict[str, Any]) -> int:
     meta = make_meta(host, config)
     step = meta["iteration"]
     try:
-        manager.save(
-            step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)),
-            force=True,
-        )
-        manager.wait_until_finished()
+        with _orbax_call():
+            manager.save(
+                step,
+                args=ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)),
+                force=True,
+            )
+            manager.wait_until_finished()
     except Exception as exc:
         raise CheckpointError(
             f"{manager.directory / str(step)}: cannot write checkpoint ({_one_line(exc)})"

@@ -1,6 +1,8 @@
 """Whole-state checkpoints: exact round trip, keep-last-K, partial writes ignored, corruption caught; the
 log-file truncation a resume does; which config changes a resume accepts; the non-finite check."""
 
+import asyncio
+import gc
 import json
 import shutil
 
@@ -135,6 +137,54 @@ def test_missing_metadata_is_an_error(tmp_path, template):
     (checkpoint.checkpoint_dir(tmp_path) / "5" / "meta" / "metadata").write_text("{not json")
     with pytest.raises(checkpoint.CheckpointError, match="unreadable checkpoint metadata"):
         checkpoint.read_meta(tmp_path, 5)
+
+
+# -- a failed write is reported once ---------------------------------------------------------------------
+
+
+def asyncio_reports(records) -> list[str]:
+    return [r.getMessage().splitlines()[0] for r in records if r.name == "asyncio"]
+
+
+async def fail_unretrieved() -> None:
+    """Start a task that fails and is never awaited, as orbax's other writes are after the first error."""
+
+    async def write() -> None:
+        raise OSError(28, "No space left on device")
+
+    asyncio.ensure_future(write())
+    for _ in range(3):
+        await asyncio.sleep(0)
+
+
+def run_in_a_new_loop(coro) -> None:
+    loop = asyncio.new_event_loop()
+    try:
+        loop.run_until_complete(coro)
+    finally:
+        loop.close()
+
+
+def test_leftover_asyncio_errors_are_dropped_only_after_a_failed_call(caplog):
+    """On a full disk orbax's concurrent writes fail together; it raises the first error and leaves the
+    others in tasks nobody retrieves, which asyncio reports ("Task exception was never retrieved", with a
+    traceback) when they are collected, at exit in a real run: lines after our one-line error (the
+    flaky tests/test_resume.py::test_disk_full). A checkpoint call drops exactly those, and only once it
+    has failed: a call that succeeded, or a loop made after the call, still reports as asyncio does."""
+    with pytest.raises(checkpoint.CheckpointError), checkpoint._orbax_call():
+        run_in_a_new_loop(fail_unretrieved())
+        raise checkpoint.CheckpointError("the write failed")
+    gc.collect()
+    assert asyncio_reports(caplog.records) == []
+
+    with checkpoint._orbax_call():
+        run_in_a_new_loop(fail_unretrieved())
+    gc.collect()
+    assert asyncio_reports(caplog.records) == ["Task exception was never retrieved"]
+
+    run_in_a_new_loop(fail_unretrieved())  # no checkpoint call: asyncio's own handler, as always
+    gc.collect()
+    assert asyncio_reports(caplog.records) == ["Task exception was never retrieved"] * 2
 
 
 # -- the log files a resume cuts back -------------------------------------------------------------------

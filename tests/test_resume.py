@@ -3,7 +3,6 @@ then resumed, ends with exactly the files of the same run left alone; the non-fi
 that diverges for real and keeps the last good checkpoint; bad input of every kind is a one-line error
 with a non-zero exit that leaves earlier results as they were."""
 
-import contextlib
 import hashlib
 import json
 import os
@@ -402,52 +401,34 @@ def test_out_under_a_regular_file(tmp_path, capsys):
     assert (tmp_path / "file").read_text() == "x"
 
 
-@contextlib.contextmanager
-def tmpfs(path: Path, size: str, readonly: bool = False):
-    """A fresh tmpfs at ``path`` (root runs these tests, so chmod would not stop a write; a mount does)."""
-    path.mkdir()
-    options = f"size={size}" + (",ro" if readonly else "")
-    if (
-        shutil.which("mount") is None
-        or subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True
-        ).returncode
-    ):
-        pytest.skip("cannot mount a tmpfs here")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False)
+def test_out_on_a_read_only_filesystem(tmp_path, capsys, tmpfs):
+    ro = tmpfs(tmp_path / "ro", "1m", readonly=True)
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(ro / "run")])
+    assert exc.value.code == 2
+    assert "cannot write there (Read-only file system)" in one_line_error(capsys.readouterr().err)
 
 
-def test_out_on_a_read_only_filesystem(tmp_path, capsys):
-    with tmpfs(tmp_path / "ro", "1m", readonly=True) as ro:
-        with pytest.raises(SystemExit) as exc:
-            main(["--out", str(ro / "run")])
-        assert exc.value.code == 2
-        assert "cannot write there (Read-only file system)" in one_line_error(capsys.readouterr().err)
+def test_resume_on_a_read_only_filesystem(reference, tmp_path, capsys, tmpfs):
+    mnt = tmpfs(tmp_path / "mnt", "16m")
+    shutil.copytree(reference, mnt / "run")
+    before = snapshot(mnt / "run")
+    subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
+    with pytest.raises(SystemExit) as exc:
+        main(["--resume", str(mnt / "run"), "--total-steps", "8192"])
+    assert exc.value.code == 2
+    assert "cannot write there (Read-only file system)" in one_line_error(capsys.readouterr().err)
+    assert snapshot(mnt / "run") == before
 
 
-def test_resume_on_a_read_only_filesystem(reference, tmp_path, capsys):
-    with tmpfs(tmp_path / "mnt", "16m") as mnt:
-        shutil.copytree(reference, mnt / "run")
-        before = snapshot(mnt / "run")
-        subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
-        with pytest.raises(SystemExit) as exc:
-            main(["--resume", str(mnt / "run"), "--total-steps", "8192"])
-        assert exc.value.code == 2
-        assert "cannot write there (Read-only file system)" in one_line_error(capsys.readouterr().err)
-        assert snapshot(mnt / "run") == before
-
-
-def test_disk_full(env, tmp_path):
-    """A 96 KiB disk: config.json and the first rows fit, the first checkpoint does not."""
-    with tmpfs(tmp_path / "full", "96k") as full:
-        run = full / "run"
-        result = train(*TINY, "--out", run, "--quiet", env=env)
-        assert result.returncode == 1
-        err = one_line_error(result.stderr)
-        assert "checkpoints/5: cannot write checkpoint" in err and "No space left on device" in err, err
-        assert Config.from_dict(json.loads((run / "config.json").read_text())).train.num_envs == 4
-        assert [r["iteration"] for r in read_metrics(run)] == [1, 2, 3, 4, 5]
-        assert steps_done(run) == [] and not (run / "params.msgpack").exists()
+def test_disk_full(env, tmp_path, tmpfs):
+    """A 96 KiB disk: config.json and the first rows fit, the first checkpoint does not. The error is
+    the only line on stderr: orbax's other failed writes must not add asyncio's reports after it."""
+    run = tmpfs(tmp_path / "full", "96k") / "run"
+    result = train(*TINY, "--out", run, "--quiet", env=env)
+    assert result.returncode == 1
+    err = one_line_error(result.stderr)
+    assert "checkpoints/5: cannot write checkpoint" in err and "No space left on device" in err, err
+    assert Config.from_dict(json.loads((run / "config.json").read_text())).train.num_envs == 4
+    assert [r["iteration"] for r in read_metrics(run)] == [1, 2, 3, 4, 5]
+    assert steps_done(run) == [] and not (run / "params.msgpack").exists()
