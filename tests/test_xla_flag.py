@@ -9,8 +9,7 @@ import json
 import os
 import subprocess
 import sys
-
-import pytest
+from pathlib import Path
 
 from mjx_safe_sac.xla_flags import FUSION_EMITTERS_OFF, OPT_OUT_VARIABLE
 
@@ -73,50 +72,30 @@ print(any("no effect" in str(w.message) for w in caught))
     assert run_python(code) == "True"
 
 
-# Median seconds per call of a compiled lax.scan of batched mjx.kinematics (64 envs, 5 steps).
-KINEMATICS_TIMING = """
-import json, time
-import mjx_safe_sac
-import jax, jax.numpy as jnp, mujoco
-from mujoco import mjx
-from mjx_safe_sac.config import SCENE_XML
-
-model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
-mx = mjx.put_model(model)
-data0 = mjx.make_data(mx)
-data = jax.vmap(lambda q: data0.replace(qpos=q))(jnp.zeros((64, model.nq)))
-
-@jax.jit
-def roll(d):
-    def body(d, _):
-        d = jax.vmap(lambda x: mjx.kinematics(mx, x))(d.replace(qpos=d.qpos + 0.01))
-        return d, d.xpos[:, -1].sum()
-    return jax.lax.scan(body, d, None, length=5)
-
-# Twice before timing: a state built by eager ops has uncommitted shardings, so the second call
-# compiles again.
-for _ in range(2):
-    data, out = roll(data)
-    out.block_until_ready()
-times = []
-for _ in range(3):
-    t = time.perf_counter()
-    data, out = roll(data)
-    out.block_until_ready()
-    times.append(time.perf_counter() - t)
-print(json.dumps(sorted(times)[len(times) // 2]))
+# Compile one small function with XLA's dump on: XLA writes, per compiled module, the debug options it
+# compiled with and the kernels it emitted.
+COMPILE_ONE = """
+import mjx_safe_sac, jax, jax.numpy as jnp
+jax.jit(lambda x: jnp.sin(x) * 2.0 + jnp.cos(x).sum())(jnp.ones((64, 8))).block_until_ready()
+print("compiled")
 """
 
 
-@pytest.fixture(scope="module")
-def kinematics_seconds() -> dict[str, float]:
-    return {
-        "package": json.loads(run_python(KINEMATICS_TIMING)),
-        "opt_out": json.loads(run_python(KINEMATICS_TIMING, **{OPT_OUT_VARIABLE: "1"})),
-    }
+def compiled_with(dump: Path, **env: str) -> tuple[str, set[str]]:
+    """The debug options XLA compiled the function under, and the names of the kernels it emitted."""
+    flags = f"--xla_dump_to={dump}"
+    assert run_python(COMPILE_ONE, XLA_FLAGS=flags, **env) == "compiled"
+    (options,) = dump.glob("*jit__lambda.debug_options")
+    module = options.name.removesuffix(".debug_options")
+    kernels = {p.name.removeprefix(module) for p in dump.glob(f"{module}*kernel*.ll")}
+    return options.read_text(), kernels
 
 
-def test_flag_is_in_effect(kinematics_seconds: dict[str, float]) -> None:
-    # Measured on 2 cores: ~100-500x; a regression to XLA's default would put the ratio near 1.
-    ratio = kinematics_seconds["opt_out"] / kinematics_seconds["package"]
-    assert ratio > 10, kinematics_seconds
+def test_flag_is_in_effect(tmp_path: Path) -> None:
+    """The flag reached XLA's compiler and changed what it emitted, without timing anything (the speed-up
+    it buys is measured by bench/xla_flag_speedup.py)."""
+    options, kernels = compiled_with(tmp_path / "package")
+    assert "xla_cpu_use_fusion_emitters: false" in options.splitlines(), options
+    default_options, default_kernels = compiled_with(tmp_path / "opt_out", **{OPT_OUT_VARIABLE: "1"})
+    assert "xla_cpu_use_fusion_emitters" not in default_options, default_options
+    assert kernels and default_kernels and kernels != default_kernels, (kernels, default_kernels)
