@@ -1,24 +1,32 @@
 """train.py: a tiny real run writes every output; bad input is a one-line error, exit 2, nothing written."""
 
 import json
+import struct
 import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac import checkpoint
-from mjx_safe_sac.config import Config
+from mjx_safe_sac.config import GOAL, HOME_EE, Config
 from mjx_safe_sac.metrics import read_episodes, read_metrics
+from mjx_safe_sac.train import make_trainer
 from mjx_safe_sac.train_cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
+# 32 iterations of 64 env steps, 4 updates each from the 4th (the 256-step warm-up is stored by then).
+# The obstacle's path runs through the arm's home pose, so the run has collisions and violations to count.
 TINY = [
     "--num-envs", "4", "--total-steps", "2048", "--steps-per-iteration", "16", "--updates-per-step", "0.25",
     "--buffer-size", "2048", "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16",
-    "--max-episode-steps", "200", "--quiet",
+    "--max-episode-steps", "200", "--obstacle-start-offset", *(f"{h - g:.3f}" for h, g in zip(HOME_EE, GOAL)),
+    "--quiet",
 ]  # fmt: skip
+STEPS_PER_ITERATION, UPDATES_PER_ITERATION, FIRST_LEARNING = 64, 4, 4
 
 
 @pytest.fixture(scope="module")
@@ -28,24 +36,80 @@ def tiny_run(tmp_path_factory):
     return out
 
 
+def tensorboard_scalars(run) -> dict[str, dict[int, float]]:
+    """Every scalar in the run's TensorBoard event files: {tag: {step: value}}. The files are TFRecords
+    (length, its CRC, an Event protobuf, its CRC), read here with tensorboardX's own protobuf classes."""
+    from tensorboardX.proto import event_pb2
+
+    scalars: dict[str, dict[int, float]] = {}
+    for path in sorted((run / "tensorboard").iterdir()):
+        data, at = path.read_bytes(), 0
+        while at < len(data):
+            (length,) = struct.unpack("<Q", data[at : at + 8])
+            event = event_pb2.Event.FromString(data[at + 12 : at + 12 + length])
+            at += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, {})[event.step] = value.simple_value
+    return scalars
+
+
 def test_run_writes_everything(tiny_run):
+    """Every output, and its values recounted: metric rows against the episode rows that ended in each
+    iteration, totals against the final checkpoint, parameters and TensorBoard against the rows."""
     cfg = Config.from_dict(json.loads((tiny_run / "config.json").read_text()))
     assert cfg.train.num_envs == 4 and cfg.sac.hidden_sizes == (16, 16)
     rows = read_metrics(tiny_run)
-    assert len(rows) == cfg.train.num_iterations == 32
-    assert [r["iteration"] for r in rows] == list(range(1, 33))
-    for key in ("env_steps", "episodes", "episode_return", "avg_reward_per_step", "violation_steps",
-                "collisions", "goals", "cum_violations", "cum_collisions", "lagrange_multiplier",
-                "critic_loss", "actor_loss", "env_steps_per_s", "updates_per_s"):  # fmt: skip
-        assert key in rows[-1], key
     episodes = read_episodes(tiny_run)
-    # 2048 steps over 4 envs with a 200-step limit: at least 4 * 2 finished episodes.
-    assert len(episodes) >= 8 and len(episodes) == rows[-1]["cum_episodes"]
+    assert len(rows) == cfg.train.num_iterations == 32
     assert all(e["episode_length"] <= 200 for e in episodes)
-    assert sum(e["episode_violations"] for e in episodes) <= rows[-1]["cum_violations"]
-    assert any(p.name.startswith("events") for p in (tiny_run / "tensorboard").iterdir())
+    assert sum(e["collided"] for e in episodes) > 0 and sum(e["episode_violations"] for e in episodes) > 0
+    totals = {"episodes": 0, "collisions": 0, "goals": 0}
+    for i, row in enumerate(rows, start=1):
+        assert row["iteration"] == i and row["env_steps"] == STEPS_PER_ITERATION * i
+        ended = [
+            e for e in episodes if STEPS_PER_ITERATION * (i - 1) < e["env_steps"] <= STEPS_PER_ITERATION * i
+        ]
+        assert row["episodes"] == len(ended), i
+        assert row["collisions"] == sum(e["collided"] for e in ended), i
+        assert row["goals"] == sum(e["reached_goal"] for e in ended), i
+        assert row["violation_free_episodes"] == sum(e["episode_violations"] == 0 for e in ended), i
+        mean = lambda k, ended=ended: sum(e[k] for e in ended) / max(len(ended), 1)  # noqa: E731
+        assert row["episode_return"] == pytest.approx(mean("episode_return"), rel=1e-5, abs=1e-5), i
+        assert row["episode_length"] == pytest.approx(mean("episode_length"), rel=1e-6), i
+        totals = {k: totals[k] + row[k] for k in totals}
+        assert [row[f"cum_{k}"] for k in totals] == list(totals.values()), i
+        assert -3.0 <= row["avg_reward_per_step"] < 0 and row["env_steps_per_s"] > 0
+        learning = i >= FIRST_LEARNING
+        assert row["learning"] == learning and row["updates"] == UPDATES_PER_ITERATION * max(0, i - 3), i
+        losses = [row[k] for k in ("critic_loss", "cost_critic_loss", "actor_loss", "lambda_loss")]
+        assert all(v != 0 for v in losses) if learning else losses == [0, 0, 0, 0], i
+        assert (row["updates_per_s"] > 0) == learning, i
+    assert rows[-1]["cum_episodes"] == len(episodes)
+    assert rows[-1]["cum_violations"] == sum(r["violation_steps"] for r in rows)
+
+    # The final checkpoint (iteration 32) holds the same totals, and the violations of the episodes still
+    # running make up the difference between the finished episodes' violations and the total.
+    template = jax.eval_shape(make_trainer(cfg).init, jax.random.PRNGKey(cfg.train.seed))
+    final = checkpoint.restore_checkpoint(tiny_run, 32, template, checkpoint.read_meta(tiny_run, 32))
+    assert {k: float(v) for k, v in final.totals.items()} == {
+        "episodes": rows[-1]["cum_episodes"],
+        "violations": rows[-1]["cum_violations"],
+        "collisions": rows[-1]["cum_collisions"],
+        "goals": rows[-1]["cum_goals"],
+    }
+    running = final.env_state.metrics["episode_violations"] * (1 - final.env_state.done)
+    finished = sum(e["episode_violations"] for e in episodes)
+    assert rows[-1]["cum_violations"] == finished + float(running.sum())
+
     params = checkpoint.load_params(tiny_run / "params.msgpack", cfg.sac, 48, 6)
     assert set(params) == {"actor_params", "critic_params", "cost_critic_params", "lagrange_multiplier"}
+    assert float(params["lagrange_multiplier"]) == rows[-1]["lagrange_multiplier"]
+    for got, want in zip(jax.tree.leaves(params), jax.tree.leaves(checkpoint.policy_params(final.agent))):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+    scalars = tensorboard_scalars(tiny_run)
+    for key in ("episodes", "cum_violations", "critic_loss", "lagrange_multiplier", "env_steps_per_s"):
+        assert scalars[key] == pytest.approx({r["env_steps"]: r[key] for r in rows}, rel=1e-6), key
 
 
 def test_refuses_to_overwrite_a_run(tiny_run, capsys):
