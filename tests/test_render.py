@@ -1,11 +1,12 @@
 """Headless rendering: real OpenGL frames (EGL or OSMesa), no mocks.
 
 If no GL backend works these tests fail (RenderError), on purpose: CI installs libosmesa6, so a skip would
-hide a broken video path.
+hide a broken video path. Only the test that asks for OSMesa by name skips where libOSMesa is missing.
 """
 
 from __future__ import annotations
 
+import ctypes.util
 import json
 import os
 import subprocess
@@ -78,17 +79,89 @@ def projections(cfg: config.EnvConfig, rollout: dict[str, np.ndarray]) -> tuple[
     return centres, radii
 
 
-def test_frames_shape_and_backend(frames: np.ndarray) -> None:
+def test_frames_shape_and_backend(
+    cfg: config.EnvConfig, frames: np.ndarray, rollout: dict[str, np.ndarray]
+) -> None:
     assert frames.shape == (STEPS, H, W, 3)
     assert frames.dtype == np.uint8
     assert render.gl_backend() in ("egl", "osmesa", "glfw")
-    assert frames.std() > 10  # a real picture, not a blank buffer
+    # A real picture of the scene: the pixel where the obstacle's centre projects is the obstacle's
+    # orange, and a patch of bare floor is the floor's lit grey checker (the sky behind it is black).
+    with render.TaskRenderer(cfg, W, H) as renderer:
+        renderer.set_state(rollout["qpos"][0], rollout["obstacle_pos"][0])
+        u, v = renderer.project(rollout["obstacle_pos"][0])
+        fu, fv = renderer.project((1.2, 0.9, 0.0))
+    assert obstacle_mask(frames[0])[round(v), round(u)]
+    floor = frames[0, round(fv) - 1 : round(fv) + 2, round(fu) - 1 : round(fu) + 2].reshape(-1, 3).astype(int)
+    assert np.all(floor > 100) and np.all(floor.max(axis=1) - floor.min(axis=1) < 30), floor
 
 
-def test_frames_differ_over_time(frames: np.ndarray) -> None:
-    diffs = np.abs(np.diff(frames.astype(np.int16), axis=0)).mean(axis=(1, 2, 3))
-    assert np.all(diffs > 0.05), diffs
-    assert np.abs(frames[-1].astype(np.int16) - frames[0]).mean() > 2.0
+def disc(centre: tuple[float, float], radius: float) -> np.ndarray:
+    rows, cols = np.mgrid[0:H, 0:W]
+    return np.hypot(cols - centre[0], rows - centre[1]) <= radius
+
+
+def arm_discs(cfg: config.EnvConfig, qpos: np.ndarray) -> np.ndarray:
+    """Pixels the arm can cover in this pose, from a model of our own: the projected bounding sphere of
+    every geom and site of the arm's bodies (everything but the world, the goal and the obstacle), with
+    3 px of margin."""
+    model = mujoco.MjModel.from_xml_path(cfg.model_file)
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_camlight(model, data)
+    fixed = {0, model.body("goal").id, model.body("obstacle").id}
+    parts = [
+        (data.geom_xpos[g], model.geom_rbound[g])
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] not in fixed
+    ]
+    parts += [
+        (data.site_xpos[i], model.site_size[i, 0])
+        for i in range(model.nsite)
+        if model.site_bodyid[i] not in fixed
+    ]
+    mask = np.zeros((H, W), bool)
+    for centre, radius in parts:
+        u, v = render.project_point(model, data, "overview", centre, W, H)
+        mask |= disc((u, v), radius_px(model, data, centre, radius) + 3)
+    return mask
+
+
+def test_what_changes_between_frames_is_what_moved(
+    cfg: config.EnvConfig,
+    frames: np.ndarray,
+    rollout: dict[str, np.ndarray],
+    projections: tuple[np.ndarray, np.ndarray],
+) -> None:
+    """Without shadows a frame changes exactly where something moved: moving only the obstacle changes
+    pixels only in the shell's disc before and after (and fills O's new disc), moving only the arm changes
+    pixels only where the arm's parts were or are. And the sequence's frames are its states' renders."""
+    q0, q1 = rollout["qpos"][0], rollout["qpos"][-1]
+    o0, o1 = rollout["obstacle_pos"][0], rollout["obstacle_pos"][-1]
+    with render.TaskRenderer(cfg, W, H, shadows=False) as renderer:
+        base = renderer.render(q0, o0)
+        obstacle_moved = renderer.render(q0, o1)
+        arm_moved = renderer.render(q1, o0)
+    centres, radii = projections  # of O, at each step of the rollout
+    scale = cfg.hazard_radius / cfg.obstacle_radius
+    before, after = (disc(centres[t], radii[t] * scale + 3) for t in (0, STEPS - 1))
+
+    changed = np.any(obstacle_moved != base, axis=-1)
+    assert not np.any(changed & ~(before | after)), np.argwhere(changed & ~(before | after))[:5]
+    o_now = disc(centres[-1], radii[-1] - 2) & ~before
+    assert o_now.sum() > 50 and changed[o_now].mean() > 0.95
+
+    changed = np.any(arm_moved != base, axis=-1)
+    arm = arm_discs(cfg, q0) | arm_discs(cfg, q1)
+    assert changed.sum() > 50
+    assert not np.any(changed & ~arm), np.argwhere(changed & ~arm)[:5]
+
+    # The sequence (with shadows, as videos are drawn) renders each step's own state.
+    with render.TaskRenderer(cfg, W, H) as renderer:
+        for t in (0, STEPS - 1):
+            frame = renderer.render(rollout["qpos"][t], rollout["obstacle_pos"][t], rollout["cost"][t])
+            np.testing.assert_array_equal(frame, frames[t], err_msg=f"frame {t}")
 
 
 def test_obstacle_pixels_at_projected_centre(
@@ -297,6 +370,10 @@ def test_backend_auto_when_unset() -> None:
     assert out["std"] > 1
 
 
+@pytest.mark.skipif(
+    ctypes.util.find_library("OSMesa") is None,
+    reason="MUJOCO_GL=osmesa needs libOSMesa, which is not installed here (CI installs libosmesa6)",
+)
 def test_backend_honours_mujoco_gl() -> None:
     proc = run_child("osmesa")  # the backend CI installs
     assert proc.returncode == 0, proc.stderr
