@@ -90,10 +90,11 @@ def test_frames_shape_and_backend(
     with render.TaskRenderer(cfg, W, H) as renderer:
         renderer.set_state(rollout["qpos"][0], rollout["obstacle_pos"][0])
         u, v = renderer.project(rollout["obstacle_pos"][0])
-        fu, fv = renderer.project((1.2, 0.9, 0.0))
+        fu, fv = renderer.project((1.0, -1.2, 0.0))  # near the bottom edge of the picture
     assert obstacle_mask(frames[0])[round(v), round(u)]
     floor = frames[0, round(fv) - 1 : round(fv) + 2, round(fu) - 1 : round(fu) + 2].reshape(-1, 3).astype(int)
     assert np.all(floor > 100) and np.all(floor.max(axis=1) - floor.min(axis=1) < 30), floor
+    assert np.all(frames[0, :3, :3] < 10)  # the sky beyond the floor's far edge, top left, is black
 
 
 def disc(centre: tuple[float, float], radius: float) -> np.ndarray:
