@@ -1,9 +1,12 @@
-"""Shared test helpers: which system libraries the rendering tests need, and what to do without them.
+"""Shared test helpers.
 
-Rendering needs an OpenGL library the operating system provides (EGL from a GPU driver or Mesa, or
-OSMesa). Without one, the tests that draw frames skip with the package to install, so the README's test
-command passes on a bare machine. CI installs libosmesa6 and sets ``MJX_SAFE_SAC_REQUIRE_GL=1``, which
-turns those skips into failures: there a missing backend is a broken video path, not a bare machine.
+- ``tmpfs``: a small or read-only tmpfs mount for write-failure tests (skips with the reason where none
+  can be mounted).
+- ``gl`` / ``osmesa``: which system libraries the rendering tests need, and what to do without them.
+  Rendering needs an OpenGL library the operating system provides (EGL from a GPU driver or Mesa, or
+  OSMesa). Without one, the tests that draw frames skip with the package to install, so the README's test
+  command passes on a bare machine. CI installs libosmesa6 and sets ``MJX_SAFE_SAC_REQUIRE_GL=1``, which
+  turns those skips into failures: there a missing backend is a broken video path, not a bare machine.
 """
 
 from __future__ import annotations
@@ -11,6 +14,10 @@ from __future__ import annotations
 import ctypes.util
 import functools
 import os
+import shutil
+import subprocess
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -62,3 +69,30 @@ def gl() -> None:
 def osmesa() -> None:
     """Depend on this fixture to need the OSMesa library."""
     require_osmesa()
+
+
+@pytest.fixture
+def tmpfs() -> Iterator[Callable[..., Path]]:
+    """``mount(path, size, readonly=False)``: a fresh tmpfs at ``path``, unmounted after the test.
+
+    Root runs these tests, so chmod would not stop a write; a small or read-only mount does. Where no
+    tmpfs can be mounted the test is skipped with the reason, which pytest's summary shows."""
+    mounted: list[Path] = []
+
+    def mount(path: Path, size: str, readonly: bool = False) -> Path:
+        path.mkdir(parents=True, exist_ok=True)
+        if shutil.which("mount") is None:
+            pytest.skip("needs a tmpfs mount: no `mount` command on this machine")
+        options = f"size={size}" + (",ro" if readonly else "")
+        result = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True, text=True
+        )
+        if result.returncode:
+            why = " ".join(result.stderr.split()) or f"exit code {result.returncode}"
+            pytest.skip(f"needs a tmpfs mount, and `mount -t tmpfs` failed here: {why}")
+        mounted.append(path)
+        return path
+
+    yield mount
+    for path in reversed(mounted):
+        subprocess.run(["umount", "-l", str(path)], check=False)
