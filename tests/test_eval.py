@@ -31,8 +31,12 @@ from mjx_safe_sac.train_cli import main as train_main
 # Writing and reading mp4 starts ffmpeg (fork + exec at once), which JAX's fork hook warns about.
 pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
 
-# Pick the GL backend now, before any test starts JAX's threads: its EGL probe runs a subprocess.
-render.gl_backend()
+# Pick the GL backend now, before any test starts JAX's threads: its EGL probe runs a subprocess. (Where
+# rendering is unavailable or disabled, the video tests skip: see conftest.py.)
+try:
+    render.gl_backend()
+except render.RenderError:
+    pass
 
 ROOT = Path(__file__).resolve().parent.parent
 MAX_STEPS = 40
