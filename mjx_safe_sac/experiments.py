@@ -54,6 +54,7 @@ from mjx_safe_sac.train_cli import (
     _add_field,
     add_protocol_option,
     config_error_message,
+    config_from_args,
     flag,
 )
 
@@ -394,16 +395,9 @@ def base_config(args: argparse.Namespace, exp: Experiment, method: str | None = 
     ``--protocol``'s settings for ``method`` if one is given."""
     method = method or getattr(args, "method", None) or SACConfig().method
     start = protocols.apply(Config(), args.protocol or "default", method)
-    parts = {}
-    for section, cls in SECTIONS:
-        values = dataclasses.asdict(getattr(start, section))
-        for field in dataclasses.fields(cls):
-            own = field.name in OWN_FIELDS | {exp.field} or (exp.per_method and field.name == "method")
-            value = None if own else getattr(args, field.name, None)
-            if value is not None:
-                values[field.name] = tuple(value) if isinstance(value, list) else value
-        parts[section] = cls(**values)
-    return Config(**parts)
+    # The fields the experiment sets itself have no pass-through flag; --total-steps, its own option, is
+    # replaced by each configuration's cap in expand().
+    return config_from_args(args, base=start)
 
 
 def fail(message: str) -> NoReturn:

@@ -198,15 +198,16 @@ def add_protocol_option(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace, base: Config | None = None) -> Config:
     """Build and validate the config from ``base`` (default: the defaults, under ``--protocol`` if given)
-    and the flags given, which win; a ConfigError names the field, which maps back to its flag."""
+    and the flags given, which win; a ConfigError names the field, which maps back to its flag. A field
+    the parser has no flag for (experiments.py leaves out the ones it sets itself) keeps ``base``'s value."""
     if base is None and getattr(args, "protocol", None):
-        method = args.method or SACConfig().method
+        method = getattr(args, "method", None) or SACConfig().method
         base = protocols.apply(Config(), args.protocol, method)
     parts = {}
     for section, cls in SECTIONS:
         values = dataclasses.asdict(getattr(base, section)) if base is not None else {}
         for field in dataclasses.fields(cls):
-            value = getattr(args, field.name)
+            value = getattr(args, field.name, None)
             if value is not None:
                 values[field.name] = tuple(value) if isinstance(value, list) else value
         parts[section] = cls(**values)

@@ -199,7 +199,6 @@ def redness(img: np.ndarray, where: np.ndarray) -> float:
     return float((px[:, 0] - px[:, 1]).mean())
 
 
-@pytest.mark.usefixtures("gl")
 def test_cost_tints_shell_red(
     cfg: config.EnvConfig,
     frames: np.ndarray,
