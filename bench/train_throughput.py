@@ -151,7 +151,11 @@ def main() -> None:
     }
     results: dict = {
         "num_envs": args.num_envs,
-        "config": {k: getattr(tc, k) for k in ("steps_per_iteration", "updates_per_step", "buffer_size")},
+        "config": {
+            "steps_per_iteration": tc.vector_steps_per_iteration,
+            "updates_per_step": tc.updates_per_vector_step,
+            "buffer_size": tc.buffer_size,
+        },
     }
     print(
         f"{args.num_envs} envs, batch {base.sac.batch_size}, hidden {base.sac.hidden_sizes}, buffer {tc.buffer_size:,}"

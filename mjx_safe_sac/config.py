@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,12 @@ OBSTACLE_PHASES = ("start", "random")
 HOME_QPOS = (-1.01957215, -0.74457471, 0.92140712, -1.86004667, -1.57065991, 0.0)
 HOME_EE = (-0.513, 0.626, 0.237)
 GOAL = (-0.110, -0.595, 0.298)
+
+
+# An automatic iteration (steps_per_iteration None) is about this many env steps (16 vector steps at 64 envs).
+ITERATION_ENV_STEPS = 1024
+# ... and at most this many times longer, where the update ratio needs it for a whole number of updates.
+MAX_AUTO_ITERATION_FACTOR = 64
 
 
 class ConfigError(ValueError):
@@ -266,8 +273,14 @@ class TrainConfig:
 
     num_envs: int = 64
     total_steps: int = 3_000_000  # environment steps over all envs
-    steps_per_iteration: int = 16  # vector steps per compiled iteration (x num_envs env steps)
-    updates_per_step: float = 1.0  # gradient updates per vector step (update-to-data ratio x num_envs)
+    # Vector steps per compiled iteration; None: about ITERATION_ENV_STEPS env steps (16 at 64 envs, 1 from
+    # 1,024 envs), so the policy acting is never far behind the learner and iteration counts (log_every,
+    # checkpoint_every) mean the same amount of experience at any env count.
+    steps_per_iteration: int | None = None
+    # Gradient updates per vector step; None: num_envs / env_steps_per_update, the same number of updates
+    # per env step at any env count. A number given here wins over env_steps_per_update.
+    updates_per_step: float | None = None
+    env_steps_per_update: float = 64.0  # one update per 64 env steps over all envs (1 per vector step at 64)
     buffer_size: int = 300_000
     warmup_steps: int = 10_000  # env steps of uniform random actions before the policy acts
     seed: int = 0
@@ -283,19 +296,33 @@ class TrainConfig:
     def validate(self) -> None:
         _check_int(self, "num_envs", 1)
         _check_int(self, "total_steps", 1)
-        _check_int(self, "steps_per_iteration", 1)
-        ups = _check_number(self, "updates_per_step", nonneg=True)
-        _check(
-            float(ups * self.steps_per_iteration).is_integer(),
-            "updates_per_step",
-            f"times steps_per_iteration ({self.steps_per_iteration}) must be a whole number of updates, "
-            f"got {ups}",
-        )
+        _check_number(self, "env_steps_per_update", positive=True)
+        ratio_field = "env_steps_per_update"
+        if self.updates_per_step is not None:
+            _check_number(self, "updates_per_step", nonneg=True)
+            ratio_field = "updates_per_step"
+        ups = self._updates_per_vector_step()
+        if self.steps_per_iteration is not None:
+            steps = _check_int(self, "steps_per_iteration", 1)
+            _check(
+                (ups * steps).denominator == 1,
+                ratio_field,
+                f"gives {float(ups):g} updates per vector step, which times steps_per_iteration ({steps}) "
+                "must be a whole number of updates",
+            )
+        else:
+            steps = self._auto_steps_per_iteration(ups)
+            _check(
+                steps <= MAX_AUTO_ITERATION_FACTOR * max(1, round(ITERATION_ENV_STEPS / self.num_envs)),
+                ratio_field,
+                f"gives {float(ups):g} updates per vector step, which needs {steps} vector steps per iteration "
+                "for a whole number of updates; choose a rounder value or set steps_per_iteration",
+            )
         _check_int(self, "buffer_size", 1)
         _check(
-            self.buffer_size >= self.num_envs * self.steps_per_iteration,
+            self.buffer_size >= self.num_envs * steps,
             "buffer_size",
-            f"must hold at least one iteration of transitions ({self.num_envs * self.steps_per_iteration})",
+            f"must hold at least one iteration of transitions ({self.num_envs * steps})",
         )
         _check_int(self, "warmup_steps", 0)
         _check_int(self, "seed", 0)
@@ -303,13 +330,37 @@ class TrainConfig:
         _check_int(self, "checkpoint_every", 1)
         _check_int(self, "keep_checkpoints", 1)
 
+    def _updates_per_vector_step(self) -> Fraction:
+        # Exact arithmetic (floats are binary fractions), so "a whole number of updates" is decided exactly.
+        if self.updates_per_step is not None:
+            return Fraction(self.updates_per_step)
+        return Fraction(self.num_envs) / Fraction(self.env_steps_per_update)
+
+    def _auto_steps_per_iteration(self, ups: Fraction) -> int:
+        # The smallest multiple of ups' denominator (so the updates are whole) at or above the vector steps
+        # that make ~ITERATION_ENV_STEPS env steps.
+        wanted = max(1, round(ITERATION_ENV_STEPS / self.num_envs))
+        return -(-wanted // ups.denominator) * ups.denominator
+
+    @property
+    def vector_steps_per_iteration(self) -> int:
+        """``steps_per_iteration``, or the automatic choice when it is None."""
+        if self.steps_per_iteration is not None:
+            return self.steps_per_iteration
+        return self._auto_steps_per_iteration(self._updates_per_vector_step())
+
+    @property
+    def updates_per_vector_step(self) -> float:
+        """``updates_per_step``, or ``num_envs / env_steps_per_update`` when it is None."""
+        return float(self._updates_per_vector_step())
+
     @property
     def env_steps_per_iteration(self) -> int:
-        return self.num_envs * self.steps_per_iteration
+        return self.num_envs * self.vector_steps_per_iteration
 
     @property
     def updates_per_iteration(self) -> int:
-        return int(self.updates_per_step * self.steps_per_iteration)
+        return int(self._updates_per_vector_step() * self.vector_steps_per_iteration)
 
     @property
     def num_iterations(self) -> int:
@@ -337,13 +388,13 @@ class Config:
 
         On the "env_steps" clock, ``lambda_learning_rate`` is what it was in the paper's one-env code, with
         one update per env step: lambda then moved ~lr (Adam) per ``lambda_update_every`` env steps. Here
-        one update stands for ``num_envs / updates_per_step`` env steps, so the rate is scaled by that, and
-        lambda moves as far per env step at any env count or update ratio (64 envs, 1 update per vector
-        step: 0.001 x 64). On the "update" clock it is ``lambda_learning_rate`` as given."""
+        one update stands for ``num_envs / updates_per_step`` env steps (``env_steps_per_update``, 64 by
+        default), so the rate is scaled by that, and lambda moves as far per env step at any env count or
+        update ratio (0.001 x 64 by default). On the "update" clock it is ``lambda_learning_rate`` as given."""
         sac, train = self.sac, self.train
-        if sac.lambda_clock == "update" or train.updates_per_step == 0:
+        if sac.lambda_clock == "update" or train.updates_per_vector_step == 0:
             return sac.lambda_learning_rate
-        return sac.lambda_learning_rate * train.num_envs / train.updates_per_step
+        return sac.lambda_learning_rate * train.num_envs / train.updates_per_vector_step
 
     @property
     def log_prob_offset(self) -> float:

@@ -54,11 +54,12 @@ def apply(cfg: Config, protocol: str, method: str | None = None) -> Config:
 Overrides = dict[str, dict[str, Any]]
 
 
-def _factor_utd(fraction: float) -> Any:
-    """Updates per env step = ``fraction`` (1/64 is the default at 64 envs): per vector step, num_envs x it."""
+def _factor_utd(env_steps_per_update: float) -> Any:
+    """One update per ``env_steps_per_update`` env steps (64 by default) at any env count; an explicit
+    ``updates_per_step`` of the base is dropped, or it would win."""
 
     def overrides_for(method: str, base: Config) -> Overrides:
-        return {"train": {"updates_per_step": base.train.num_envs * fraction}}
+        return {"train": {"env_steps_per_update": env_steps_per_update, "updates_per_step": None}}
 
     return overrides_for
 
@@ -68,7 +69,7 @@ def _factor_utd(fraction: float) -> Any:
 ABLATION_FACTORS: dict[str, Any] = {
     "defaults": lambda method, base: {},
     "lambda_clock_update": lambda method, base: {"sac": {"lambda_clock": "update"}},
-    "utd_1_8": _factor_utd(1 / 8),
+    "utd_1_8": _factor_utd(8.0),
     "utd_1_1": _factor_utd(1.0),
     "entropy_joint": lambda method, base: {"sac": {"entropy_units": "joint"}},
     "goal_shell": lambda method, base: {"env": {"goal_tolerance": 0.03, "goal_shell_radius": 0.08}},

@@ -1,7 +1,7 @@
 """The compiled training loop: one ``iteration(train_state) -> (train_state, metrics, episodes)`` under jit.
 
 One iteration, top to bottom:
-  1. collect: a ``lax.scan`` of ``steps_per_iteration`` vectorized env steps with the stochastic policy
+  1. collect: a ``lax.scan`` of ``vector_steps_per_iteration`` vectorized env steps with the stochastic policy
      (uniform random actions until ``warmup_steps`` env steps have been taken);
   2. insert the iteration's transitions into the device replay buffer (a ring);
   3. a ``lax.scan`` of ``updates_per_iteration`` gradient updates on uniform samples of the buffer
@@ -91,7 +91,7 @@ def make_trainer(cfg: Config) -> Trainer:
     them, or vmaps them over seeds first)."""
     env = env_lib.SafeReachEnv(cfg.env)
     sac, tc = cfg.sac, cfg.train
-    n_envs, n_steps, n_updates = tc.num_envs, tc.steps_per_iteration, tc.updates_per_iteration
+    n_envs, n_steps, n_updates = tc.num_envs, tc.vector_steps_per_iteration, tc.updates_per_iteration
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)
     # lambda's rate per lambda step, from its rate per env step (the env-step clock, Config docs).

@@ -51,8 +51,12 @@ HELP = {
     # train
     "num_envs": "parallel environments (one vmapped batch)",
     "total_steps": "environment steps to train for, over all envs",
-    "steps_per_iteration": "vector env steps per compiled iteration",
-    "updates_per_step": "gradient updates per vector env step (x steps-per-iteration must be whole)",
+    "steps_per_iteration": "vector env steps per compiled iteration (auto: about 1,024 env steps, 16 vector "
+    "steps at 64 envs, 1 from 1,024 envs)",
+    "updates_per_step": "gradient updates per vector env step, x steps-per-iteration a whole number (auto: "
+    "num-envs / env-steps-per-update)",
+    "env_steps_per_update": "one gradient update per this many env steps over all envs, at any env count (the "
+    "update-to-data ratio's inverse); --updates-per-step wins when given",
     "buffer_size": "replay buffer capacity (transitions)",
     "warmup_steps": "env steps of uniform random actions before the policy acts and learning starts",
     "seed": "PRNG seed (same seed and config: identical run)",
@@ -108,6 +112,10 @@ HELP = {
 }
 
 SECTIONS = (("train", TrainConfig), ("sac", SACConfig), ("env", EnvConfig))
+# Fields whose None default is chosen from the others (see TrainConfig).
+AUTO_FIELDS = ("steps_per_iteration", "updates_per_step")
+# The flag type of fields whose default is None (automatic or unset); the others are floats.
+OPTIONAL_TYPES = {"steps_per_iteration": int}
 
 
 def flag(name: str) -> str:
@@ -138,6 +146,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default: Any) -> None:
     shown = " ".join(str(v) for v in default) if isinstance(default, tuple) else default
+    shown = "auto" if default is None and field.name in AUTO_FIELDS else shown
     kwargs: dict[str, Any] = {
         "dest": field.name,
         "default": None,
@@ -154,7 +163,7 @@ def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default
         kwargs["type"] = parse_bool
         kwargs["metavar"] = "{true,false}"
     else:
-        kwargs["type"] = float if default is None else type(default)  # an optional number
+        kwargs["type"] = OPTIONAL_TYPES.get(field.name, float) if default is None else type(default)
     group.add_argument(flag(field.name), **kwargs)
 
 
@@ -302,12 +311,18 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
         print(
             f"training {cfg.sac.method} on {tc.num_envs} envs for {tc.total_steps:,} env steps "
             f"({tc.num_iterations} iterations of {tc.env_steps_per_iteration} steps and "
-            f"{tc.updates_per_iteration} updates; lambda's Adam rate {cfg.lambda_learning_rate_per_step:g} per "
+            f"{tc.updates_per_iteration} updates{_update_ratio(tc)}; lambda's Adam rate {cfg.lambda_learning_rate_per_step:g} per "
             f"lambda step on the {cfg.sac.lambda_clock} clock); compiling...",
             flush=True,
         )
     state = jax.jit(trainer.init)(jax.random.PRNGKey(tc.seed))
     return train_loop(cfg, out, trainer, state, tensorboard=tensorboard, quiet=quiet)
+
+
+def _update_ratio(tc: TrainConfig) -> str:
+    if tc.updates_per_iteration == 0:
+        return ""
+    return f", one per {tc.env_steps_per_iteration / tc.updates_per_iteration:g} env steps"
 
 
 def _write_config(out: Path, cfg: Config, atomic_write_bytes: Any) -> None:

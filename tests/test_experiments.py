@@ -265,8 +265,8 @@ def test_ablation_plan_sets_each_factor(tmp_path):
     assert "scalarized-lm_x10" not in configs  # x10 scales LM's lambda term only
     assert configs["lagrangian-lm_x10"].sac.lambda_term_scale == 10.0
     assert configs["scalarized-lambda_clock_update"].sac.lambda_clock == "update"
-    assert configs["scalarized-utd_1_8"].train.updates_per_step == 8.0  # 64 envs: 1 update per 8 env steps
-    assert configs["scalarized-utd_1_1"].train.updates_per_step == 64.0
+    assert configs["scalarized-utd_1_8"].train.updates_per_vector_step == 8.0  # 64 envs: 1 per 8 env steps
+    assert configs["scalarized-utd_1_1"].train.updates_per_vector_step == 64.0
     assert configs["lagrangian-entropy_joint"].sac.entropy_units == "joint"
     assert configs["lagrangian-goal_shell"].env.goal_shell_radius == 0.08
     assert configs["scalarized-phase_random"].env.obstacle_phase == "random"
