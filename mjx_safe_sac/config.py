@@ -284,6 +284,9 @@ class TrainConfig:
     buffer_size: int = 300_000
     warmup_steps: int = 10_000  # env steps of uniform random actions before the policy acts
     seed: int = 0
+    # Devices one run is split over (data parallel): each gets num_envs / devices envs, a replay shard of
+    # buffer_size / devices and batch_size / devices samples per update; gradients are averaged.
+    devices: int = 1
     log_every: int = 1  # iterations between progress lines
     # Iterations between whole-state checkpoints (one more at the end). A save at the default buffer takes
     # ~2 s against ~0.11 s per iteration, so every 1000 costs < 2% (bench/checkpoint_cost.py).
@@ -326,6 +329,10 @@ class TrainConfig:
         )
         _check_int(self, "warmup_steps", 0)
         _check_int(self, "seed", 0)
+        devices = _check_int(self, "devices", 1)
+        for name in ("num_envs", "buffer_size"):
+            value = getattr(self, name)
+            _check(value % devices == 0, name, f"must divide evenly over {devices} devices, got {value}")
         _check_int(self, "log_every", 1)
         _check_int(self, "checkpoint_every", 1)
         _check_int(self, "keep_checkpoints", 1)
@@ -376,6 +383,12 @@ class Config:
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
     def __post_init__(self) -> None:
+        devices = self.train.devices
+        _check(
+            self.sac.batch_size % devices == 0,
+            "batch_size",
+            f"must divide evenly over {devices} devices, got {self.sac.batch_size}",
+        )
         _check(
             self.sac.batch_size <= self.train.buffer_size,
             "batch_size",
@@ -429,7 +442,7 @@ class Config:
 # what an iteration computes, so the continued run stays the run its checkpoint came from.
 RESUMABLE_FIELDS = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints")
 # Fields that set the shapes of the saved training state (the rest change what training computes).
-SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes")
+SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes", "devices")
 
 
 def check_resumable(saved: Config, new: Config, done_env_steps: int) -> None:

@@ -144,9 +144,10 @@ EXPERIMENTS = {
     )
 }
 
-# Options the experiment sets itself, so they are not passed through to the config; and train.py's
-# whole-state checkpoint options, which experiments do not use (each run saves its final params.msgpack).
-OWN_FIELDS = {"seed", "total_steps", "checkpoint_every", "keep_checkpoints"}
+# Options the experiment sets itself, so they are not passed through to the config; train.py's whole-state
+# checkpoint options, which experiments do not use (each run saves its final params.msgpack); and --devices:
+# experiments spread the seeds over the devices instead of splitting one run.
+OWN_FIELDS = {"seed", "total_steps", "checkpoint_every", "keep_checkpoints", "devices"}
 
 
 @dataclasses.dataclass(frozen=True)

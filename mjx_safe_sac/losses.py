@@ -165,14 +165,26 @@ def make_update(
     action_size: int,
     lambda_learning_rate: float | None = None,
     log_prob_offset: float = 0.0,
+    axis_name: str | None = None,
 ) -> Callable[[AgentState, Transition, jax.Array], tuple]:
     """One update: critic step, cost-critic step, soft target update, actor step, and a lambda step on
     every ``lambda_update_every``-th update. Returns ``update(agent, batch, key) -> (agent, metrics)``.
     ``lambda_learning_rate`` overrides the config's (see make_optimizers); ``log_prob_offset`` see
-    make_losses."""
+    make_losses.
+
+    ``axis_name``: run data-parallel over that mapped axis (``shard_map``), each device with an equal share
+    of the batch. The network gradients are averaged over the devices (their losses are batch means, so the
+    average is the whole batch's gradient), lambda's is summed (its loss sums over the batch), and the
+    metrics are averaged; every device then takes the same step, so the parameters stay identical."""
     nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max)
     opts = make_optimizers(cfg, lambda_learning_rate)
     losses = make_losses(cfg, nets, log_prob_offset)
+
+    def mean(tree: Any) -> Any:
+        return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+
+    def total(tree: Any) -> Any:
+        return tree if axis_name is None else jax.lax.psum(tree, axis_name)
 
     def step(opt: optax.GradientTransformation, params: Params, opt_state: Any, grads: Params):
         updates, opt_state = opt.update(grads, opt_state, params)
@@ -184,11 +196,13 @@ def make_update(
         grads, critic_metrics = jax.grad(losses["critic"], has_aux=True)(
             agent.critic_params, agent.critic_target, agent.actor_params, batch, k_critic
         )
+        grads = mean(grads)
         critic_params, critic_opt = step(opts.network, agent.critic_params, agent.critic_opt, grads)
 
         grads, cost_metrics = jax.grad(losses["cost_critic"], has_aux=True)(
             agent.cost_critic_params, agent.cost_critic_target, agent.actor_params, batch, k_cost
         )
+        grads = mean(grads)
         cost_params, cost_opt = step(opts.network, agent.cost_critic_params, agent.cost_critic_opt, grads)
 
         critic_target = optax.incremental_update(critic_params, agent.critic_target, cfg.tau)
@@ -197,11 +211,13 @@ def make_update(
         grads, actor_metrics = jax.grad(losses["actor"], has_aux=True)(
             agent.actor_params, critic_params, cost_params, agent.lagrange_multiplier, batch, k_actor
         )
+        grads = mean(grads)
         actor_params, actor_opt = step(opts.network, agent.actor_params, agent.actor_opt, grads)
 
         grad, lambda_metrics = jax.grad(losses["lambda"], has_aux=True)(
             agent.lagrange_multiplier, cost_params, batch
         )
+        grad = total(grad)
         stepped_multiplier, stepped_lambda_opt = step(
             opts.multiplier, agent.lagrange_multiplier, agent.lambda_opt, grad
         )
@@ -228,7 +244,8 @@ def make_update(
             lambda_opt=lambda_opt,
             update_count=count,
         )
-        metrics = {**critic_metrics, **cost_metrics, **actor_metrics, **lambda_metrics}
+        # lambda's loss is a batch sum like its gradient; the other losses are means.
+        metrics = {**mean({**critic_metrics, **cost_metrics, **actor_metrics}), **total(lambda_metrics)}
         return agent, metrics
 
     return update

@@ -84,26 +84,70 @@ class Trainer(NamedTuple):
     init: Callable[[jax.Array], TrainState]
     iteration: Callable[[TrainState], tuple[TrainState, dict, dict]]
     env: env_lib.SafeReachEnv
+    # None on one device. Split over devices: a TrainState of NamedShardings, for jit's out_shardings and
+    # for placing a restored checkpoint (buffer, env states and keys have a leading device axis).
+    state_sharding: Any = None
+
+
+DEVICE_AXIS = "devices"
+
+
+def device_mesh(num_devices: int) -> jax.sharding.Mesh:
+    """A 1-D mesh of the first ``num_devices`` devices; a ValueError names the shortfall."""
+    import numpy as np
+
+    available = jax.devices()
+    if num_devices > len(available):
+        hint = (
+            f" (on CPU, XLA_FLAGS=--xla_force_host_platform_device_count={num_devices} makes that many host "
+            "devices)"
+            if available[0].platform == "cpu"
+            else ""
+        )
+        raise ValueError(f"{num_devices} devices asked for, {len(available)} available{hint}")
+    return jax.sharding.Mesh(np.asarray(available[:num_devices]), (DEVICE_AXIS,))
 
 
 def make_trainer(cfg: Config) -> Trainer:
     """Build the pure ``init(key)`` and ``iteration(state)`` functions (not yet jitted: the caller jits
-    them, or vmaps them over seeds first)."""
+    them, or vmaps them over seeds first).
+
+    With ``train.devices`` > 1 the run is data parallel under ``shard_map``: each device steps its
+    ``num_envs / devices`` envs, writes its own replay shard, samples ``batch_size / devices`` per update,
+    and the update averages gradients over devices (losses.make_update), so the agent stays replicated.
+    Episode counts and other metrics are summed over devices. ``devices`` = 1 is the plain program."""
     env = env_lib.SafeReachEnv(cfg.env)
     sac, tc = cfg.sac, cfg.train
     n_envs, n_steps, n_updates = tc.num_envs, tc.vector_steps_per_iteration, tc.updates_per_iteration
+    n_devices = tc.devices
+    axis = DEVICE_AXIS if n_devices > 1 else None
+    local_envs, local_capacity = n_envs // n_devices, tc.buffer_size // n_devices
+    local_batch = sac.batch_size // n_devices
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)
     # lambda's rate per lambda step, from its rate per env step (the env-step clock, Config docs).
-    update = make_update(sac, action_size, cfg.lambda_learning_rate_per_step, cfg.log_prob_offset)
+    update = make_update(sac, action_size, cfg.lambda_learning_rate_per_step, cfg.log_prob_offset, axis)
     learning_starts = max(tc.warmup_steps, sac.batch_size)
+
+    def total(x: Any) -> Any:  # over devices (identity on one)
+        return x if axis is None else jax.lax.psum(x, axis)
+
+    def mean(x: Any) -> Any:
+        return x if axis is None else jax.lax.pmean(x, axis)
 
     def init(key: jax.Array) -> TrainState:
         k_agent, k_env, k_next = jax.random.split(key, 3)
+        # The envs start as the one-device run's do, whatever the device count.
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, n_envs))
+        buffer = replay.init_buffer(local_capacity, obs_size, action_size)
+        if axis is not None:  # a leading device axis on what each device keeps for itself
+            env_state = jax.tree.map(lambda x: x.reshape((n_devices, local_envs) + x.shape[1:]), env_state)
+            buffer = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_devices,) + x.shape), buffer)
+            k_next = jax.random.split(k_next, n_devices)
         return TrainState(
             agent=init_agent(sac, obs_size, action_size, k_agent),
-            buffer=replay.init_buffer(tc.buffer_size, obs_size, action_size),
-            env_state=jax.vmap(env.reset)(jax.random.split(k_env, n_envs)),
+            buffer=buffer,
+            env_state=env_state,
             key=k_next,
             env_steps=jnp.zeros((), jnp.int32),
             iteration=jnp.zeros((), jnp.int32),
@@ -135,12 +179,13 @@ def make_trainer(cfg: Config) -> Trainer:
     ) -> tuple[AgentState, dict]:
         def one_update(agent: AgentState, key: jax.Array) -> tuple[AgentState, dict]:
             k_sample, k_update = jax.random.split(key)
-            batch = replay.sample(buffer, k_sample, sac.batch_size)
+            batch = replay.sample(buffer, k_sample, local_batch)
             return update(agent, batch, k_update)
 
         return jax.lax.scan(one_update, agent, jax.random.split(key, n_updates))
 
-    def iteration(ts: TrainState) -> tuple[TrainState, dict, dict]:
+    def local_iteration(ts: TrainState) -> tuple[TrainState, dict, dict]:
+        """One iteration on one device's share (all of it on one device)."""
         key, k_collect, k_update = jax.random.split(ts.key, 3)
 
         # 1. Collect: transitions and episode records have leaves (n_steps, n_envs, ...).
@@ -150,8 +195,8 @@ def make_trainer(cfg: Config) -> Trainer:
             jax.random.split(k_collect, n_steps),
         )
 
-        # 2. Insert, flattening (steps, envs) into one batch of n_steps * n_envs.
-        flat = jax.tree.map(lambda x: x.reshape((n_steps * n_envs,) + x.shape[2:]), transitions)
+        # 2. Insert, flattening (steps, envs) into one batch of n_steps * local_envs.
+        flat = jax.tree.map(lambda x: x.reshape((n_steps * local_envs,) + x.shape[2:]), transitions)
         buffer = replay.insert(ts.buffer, flat)
 
         # 3. Updates, once the buffer holds enough to learn from.
@@ -159,7 +204,9 @@ def make_trainer(cfg: Config) -> Trainer:
             return agent, {k: jnp.zeros((n_updates,), jnp.float32) for k in UPDATE_METRIC_KEYS}
 
         if n_updates > 0:
-            ready = buffer.size >= learning_starts
+            # Every shard holds the same count; pmin makes that one value for all devices' lax.cond.
+            filled = buffer.size if axis is None else jax.lax.pmin(buffer.size, axis)
+            ready = filled * n_devices >= learning_starts
             agent, update_metrics = jax.lax.cond(ready, run_updates, skip, ts.agent, buffer, k_update)
         else:
             ready = jnp.zeros((), bool)
@@ -167,11 +214,11 @@ def make_trainer(cfg: Config) -> Trainer:
 
         # 4. Metrics of this iteration, reduced on the device.
         done = episodes["done"]
-        n_done = jnp.sum(done)
-        per_episode = lambda x: jnp.sum(x * done) / jnp.maximum(n_done, 1.0)  # noqa: E731
-        collisions = jnp.sum(episodes["collided"] * done)
-        goals = jnp.sum(episodes["reached_goal"] * done)
-        violation_steps = jnp.sum(transitions.cost)
+        n_done = total(jnp.sum(done))
+        per_episode = lambda x: total(jnp.sum(x * done)) / jnp.maximum(n_done, 1.0)  # noqa: E731
+        collisions = total(jnp.sum(episodes["collided"] * done))
+        goals = total(jnp.sum(episodes["reached_goal"] * done))
+        violation_steps = total(jnp.sum(transitions.cost))
         totals = {
             "episodes": ts.totals["episodes"] + n_done,
             "violations": ts.totals["violations"] + violation_steps,
@@ -185,11 +232,11 @@ def make_trainer(cfg: Config) -> Trainer:
             "episodes": n_done,
             "episode_return": per_episode(episodes["episode_return"]),
             "episode_length": per_episode(episodes["episode_length"]),
-            "avg_reward_per_step": jnp.mean(transitions.reward),
+            "avg_reward_per_step": mean(jnp.mean(transitions.reward)),
             "violation_steps": violation_steps,
             "collisions": collisions,
             "goals": goals,
-            "violation_free_episodes": jnp.sum(done * (episodes["episode_violations"] == 0)),
+            "violation_free_episodes": total(jnp.sum(done * (episodes["episode_violations"] == 0))),
             "cum_episodes": totals["episodes"],
             "cum_violations": totals["violations"],
             "cum_collisions": totals["collisions"],
@@ -216,7 +263,35 @@ def make_trainer(cfg: Config) -> Trainer:
         )
         return new_state, metrics, episodes
 
-    return Trainer(init=init, iteration=iteration, env=env)
+    if axis is None:
+        return Trainer(init=init, iteration=local_iteration, env=env)
+
+    # Split over devices: what each device keeps for itself (buffer, envs, key) has a leading device
+    # axis, sharded; the agent, counters and totals are replicated.
+    P = jax.sharding.PartitionSpec
+    specs = TrainState(
+        agent=P(), buffer=P(axis), env_state=P(axis), key=P(axis), env_steps=P(), iteration=P(), totals=P()
+    )
+    mesh = device_mesh(n_devices)
+    own_fields = ("buffer", "env_state", "key")
+
+    def per_device(ts: TrainState) -> tuple[TrainState, dict, dict]:
+        # shard_map hands each device a leading axis of 1 on its own fields: drop it, and put it back.
+        ts = ts.replace(**{f: jax.tree.map(lambda x: x[0], getattr(ts, f)) for f in own_fields})
+        ts, metrics, episodes = local_iteration(ts)
+        ts = ts.replace(**{f: jax.tree.map(lambda x: x[None], getattr(ts, f)) for f in own_fields})
+        return ts, metrics, episodes
+
+    # Episode records (n_steps, local_envs) per device join on the env axis, in global env order. The
+    # replication checker is off: MJX's zero-size arrays lose their device-varying type inside its step
+    # (the agent, counters and metrics are replicated by construction: pmean'd gradients, psum'd counts).
+    iteration = jax.shard_map(
+        per_device, mesh=mesh, in_specs=(specs,), out_specs=(specs, P(), P(None, axis)), check_vma=False
+    )
+    sharding = jax.tree.map(
+        lambda spec: jax.sharding.NamedSharding(mesh, spec), specs, is_leaf=lambda x: isinstance(x, P)
+    )
+    return Trainer(init=init, iteration=iteration, env=env, state_sharding=sharding)
 
 
 def completed_episodes(episodes: dict, env_steps_before: int, num_envs: int) -> list[dict[str, float]]:

@@ -60,6 +60,8 @@ HELP = {
     "buffer_size": "replay buffer capacity (transitions)",
     "warmup_steps": "env steps of uniform random actions before the policy acts and learning starts",
     "seed": "PRNG seed (same seed and config: identical run)",
+    "devices": "devices to split one run over (data parallel: envs, replay and batch split evenly, gradients "
+    "averaged); on CPU, XLA host devices (see README)",
     "log_every": "iterations between progress lines",
     "checkpoint_every": "iterations between whole-state checkpoints (one more is written at the end)",
     "keep_checkpoints": "how many of the newest checkpoints to keep",
@@ -255,6 +257,18 @@ def prepare_run_dir(out: Path) -> None:
     _check_writable(out, "--out")
 
 
+def check_devices(cfg: Config) -> None:
+    """Refuse, before anything is written, a --devices this machine does not have."""
+    if cfg.train.devices == 1:
+        return
+    from mjx_safe_sac.train import device_mesh
+
+    try:
+        device_mesh(cfg.train.devices)
+    except ValueError as exc:
+        fail(f"--devices: {exc}")
+
+
 def read_run_config(run_dir: Path) -> Config:
     """The config.json of an existing run, validated like flags are."""
     path = run_dir / CONFIG_FILE
@@ -289,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
             args.out
             or Path("runs") / f"{cfg.sac.method}-seed{cfg.train.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         )
+        check_devices(cfg)
         prepare_run_dir(out)
         return run(cfg, out, tensorboard=not args.no_tensorboard, quiet=args.quiet)
     except KeyboardInterrupt:
@@ -308,6 +323,7 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
     trainer = make_trainer(cfg)
     tc = cfg.train
     if not quiet:
+        print(f"devices: {_devices_line(tc.devices)}", flush=True)
         print(
             f"training {cfg.sac.method} on {tc.num_envs} envs for {tc.total_steps:,} env steps "
             f"({tc.num_iterations} iterations of {tc.env_steps_per_iteration} steps and "
@@ -315,8 +331,17 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
             f"lambda step on the {cfg.sac.lambda_clock} clock); compiling...",
             flush=True,
         )
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(tc.seed))
+    state = jax.jit(trainer.init, out_shardings=trainer.state_sharding)(jax.random.PRNGKey(tc.seed))
     return train_loop(cfg, out, trainer, state, tensorboard=tensorboard, quiet=quiet)
+
+
+def _devices_line(used: int) -> str:
+    import jax
+
+    devices = jax.devices()
+    kinds = sorted({d.device_kind for d in devices[:used]})
+    split = f", the run split over {used}" if used > 1 else ""
+    return f"{used} of {len(devices)} {jax.default_backend()} device(s) ({', '.join(kinds)}){split}"
 
 
 def _update_ratio(tc: TrainConfig) -> str:
@@ -346,6 +371,7 @@ def resume(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         fail(config_error_message(exc))
     _check_writable(run_dir, "--resume")
+    check_devices(cfg)
 
     import jax
 
@@ -375,6 +401,8 @@ def resume(args: argparse.Namespace) -> int:
         trainer = make_trainer(cfg)
         template = jax.eval_shape(trainer.init, jax.random.PRNGKey(cfg.train.seed))
         state = checkpoint.restore_checkpoint(run_dir, step, template, meta)
+        if trainer.state_sharding is not None:  # a run split over devices: each gets its shard back
+            state = jax.device_put(state, trainer.state_sharding)
     except (checkpoint.CheckpointError, metrics.RunFilesError) as exc:
         fail(str(exc))
     if (int(state.iteration), int(state.env_steps)) != (step, meta["env_steps"]):
