@@ -4,14 +4,18 @@ Each measurement runs in a fresh process, since XLA reads ``--xla_force_host_pla
 the device counts alternate over ``--repeats`` rounds and the medians are reported, so a load change on
 this shared machine hits both sides alike.
 
-- ``single_run``: one training run (64 envs, the default iteration: 16 vector steps + 16 updates at batch
-  256), iterations per second after compiling, with 1 or N host devices present. The run itself uses one
-  device either way (a data-parallel run over devices is not built yet): this shows whether merely
-  having N devices costs a single run anything.
+- ``devices``: one training run (64 envs, the default iteration: 16 vector steps + 16 updates at batch
+  256) on 1 device, and split over all N devices (``--devices N``: 64 / N envs, a replay shard and a
+  256 / N batch share per device, gradients averaged), env steps and updates per second after compiling.
+- ``half_batch``: the same run on 1 device with batch 256 / N: what one device of the split run computes
+  per update, so the split run's gap to it is the cost of splitting (collectives, synchronisation).
+- ``split_one_thread``: the split run with ``--xla_cpu_multi_thread_eigen=false``, so each device's ops
+  run on one thread and two devices do not share cores.
 - ``experiment``: ``--seeds`` seeds of that run as one vmapped program, sharded over the devices when there
   are N (experiments.py's path), seconds per iteration.
 
 ``python bench/scaling.py --json scaling.json`` prints a table and writes the medians and every repeat.
+Several processes (``jax.distributed``) are not built yet, so there is no ``processes`` entry.
 """
 
 from __future__ import annotations
@@ -29,15 +33,18 @@ CHILD = r"""
 import json, sys, time
 import mjx_safe_sac
 import jax, jax.numpy as jnp
-from mjx_safe_sac.config import Config, TrainConfig
+from mjx_safe_sac.config import Config, SACConfig, TrainConfig
 from mjx_safe_sac.experiments import seed_sharding
 from mjx_safe_sac.train import make_trainer
 
 mode, seeds, iters = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-cfg = Config(train=TrainConfig(warmup_steps=1024))  # learning from the second iteration on
+n = jax.device_count()
+train = TrainConfig(warmup_steps=1024, devices=n if mode.startswith("split") else 1)  # learning from iteration 2 on
+sac = SACConfig(batch_size=256 // n if mode == "half_batch" else 256)
+cfg = Config(train=train, sac=sac)
 trainer = make_trainer(cfg)
-init = jax.jit(trainer.init)
-if mode == "single":
+init = jax.jit(trainer.init, out_shardings=trainer.state_sharding)
+if mode != "experiment":
     state = init(jax.random.PRNGKey(0))
     step = jax.jit(trainer.iteration, donate_argnums=0)
 else:
@@ -63,7 +70,10 @@ print(json.dumps({"devices": jax.local_device_count(), "seconds_per_iteration": 
 
 
 def measure(devices: int, mode: str, seeds: int, iterations: int) -> dict:
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+    flags = f"--xla_force_host_platform_device_count={devices}"
+    if mode == "split_one_thread":  # each device's ops on one thread, so two devices do not share cores
+        flags += " --xla_cpu_multi_thread_eigen=false"
+    env = {**os.environ, "XLA_FLAGS": flags}
     proc = subprocess.run(
         [sys.executable, "-c", CHILD, mode, str(seeds), str(iterations)],
         env=env, capture_output=True, text=True, timeout=1200,
@@ -89,11 +99,18 @@ def main() -> None:
         parser.error("--devices: must be >= 2 to compare with 1")
 
     counts = (1, args.devices)
-    raw: dict[str, dict[str, list[dict]]] = {"single_run": {}, "experiment": {}}
+    # (case, device count, child mode): each case's two sides alternate within a round.
+    cases = {
+        "devices": [(1, "single"), (args.devices, "split")],
+        "half_batch": [(args.devices, "half_batch")],
+        "split_one_thread": [(args.devices, "split_one_thread")],
+        "experiment": [(1, "experiment"), (args.devices, "experiment")],
+    }
+    raw: dict[str, dict[str, list[dict]]] = {key: {} for key in cases}
     load_before = os.getloadavg()
     for r in range(args.repeats):
-        for mode, key in (("single", "single_run"), ("experiment", "experiment")):
-            for d in counts if r % 2 == 0 else counts[::-1]:
+        for key, sides in cases.items():
+            for d, mode in sides if r % 2 == 0 else sides[::-1]:
                 raw[key].setdefault(str(d), []).append(measure(d, mode, args.seeds, args.iterations))
     med = {
         key: {
@@ -103,25 +120,37 @@ def main() -> None:
         for key, by in raw.items()
     }
     one, many = str(counts[0]), str(counts[1])
+    dev, half, exp = med["devices"], med["half_batch"][many], med["experiment"]
+    one_thread = med["split_one_thread"][many]
     result = {
-        "single_run": med["single_run"],
-        "experiment": {d: {"seconds": v["seconds_per_iteration"]} for d, v in med["experiment"].items()},
+        "devices": {d: {k: v[k] for k in ("env_steps_per_s", "updates_per_s")} for d, v in dev.items()},
+        "half_batch_one_device": {k: half[k] for k in ("env_steps_per_s", "updates_per_s")},
+        "split_one_thread_per_device": {k: one_thread[k] for k in ("env_steps_per_s", "updates_per_s")},
+        "experiment": {d: {"seconds": v["seconds_per_iteration"]} for d, v in exp.items()},
         "ratios": {
-            "single_run_updates_per_s": med["single_run"][many]["updates_per_s"]
-            / med["single_run"][one]["updates_per_s"],
-            "experiment_speedup": med["experiment"][one]["seconds_per_iteration"]
-            / med["experiment"][many]["seconds_per_iteration"],
+            "split_run_updates_per_s": dev[many]["updates_per_s"] / dev[one]["updates_per_s"],
+            "split_run_vs_half_batch": dev[many]["updates_per_s"] / half["updates_per_s"],
+            "experiment_speedup": exp[one]["seconds_per_iteration"] / exp[many]["seconds_per_iteration"],
         },
         "seeds": args.seeds,
         "load_average_before_after": [load_before, os.getloadavg()],
         "when": time.strftime("%Y-%m-%d %H:%M:%S"),
         "repeats": raw,
     }
-    print(f"| case | 1 device | {args.devices} devices | ratio |")
+    n = args.devices
+    print(f"| case | 1 device | {n} devices | ratio |")
     print("| --- | --- | --- | --- |")
-    s1, s2 = med["single_run"][one]["updates_per_s"], med["single_run"][many]["updates_per_s"]
-    print(f"| one run, 64 envs: updates/s | {s1:.1f} | {s2:.1f} | {s2 / s1:.2f} |")
-    e1, e2 = med["experiment"][one]["seconds_per_iteration"], med["experiment"][many]["seconds_per_iteration"]
+    s1, s2 = dev[one]["updates_per_s"], dev[many]["updates_per_s"]
+    print(f"| one run, 64 envs, batch 256: updates/s | {s1:.1f} | {s2:.1f} (split) | {s2 / s1:.2f} |")
+    h = half["updates_per_s"]
+    print(
+        f"| one device at batch {256 // n} (a split device's share): updates/s | {h:.1f} | | split / it: {s2 / h:.2f} |"
+    )
+    t = one_thread["updates_per_s"]
+    print(
+        f"| split, one thread per device (--xla_cpu_multi_thread_eigen=false): updates/s | | {t:.1f} | {t / s1:.2f} |"
+    )
+    e1, e2 = exp[one]["seconds_per_iteration"], exp[many]["seconds_per_iteration"]
     print(f"| {args.seeds} seeds vmapped: s per iteration | {e1:.3f} | {e2:.3f} | {e1 / e2:.2f}x faster |")
     print(f"load average before {load_before}, after {os.getloadavg()}")
     if args.json:

@@ -13,7 +13,9 @@ Figures written to ``--out``:
   lambda.png      the Lagrange multiplier against env steps
   alpha.png       mean total violations / collisions per alpha (Table 2), when the groups differ in alpha
   cost_limit.png  cumulative violations and collisions per cost limit d (Fig. 5), when they differ in d
-and ``summary.md`` (printed too): per-group and per-seed totals, and the alpha table in markdown.
+  scaling.png     collisions per episode against the env count, and against wall-clock (safe_scaling)
+and ``summary.md`` (printed too): per-group and per-seed totals, and the alpha, ablation and scaling
+tables where the runs are those experiments' (``tables.py``).
 
 Unequal lengths: every run is cut to the same number of episodes, so all totals are comparable: the
 experiment's ``--episodes`` target when every run reached it (no message), else the shortest run's count,
@@ -35,7 +37,6 @@ from typing import Any, NoReturn
 import numpy as np
 
 from mjx_safe_sac.metrics import EPISODE_COLUMNS, EPISODES_FILE, METRICS_FILE
-from mjx_safe_sac.protocols import ABLATION_FACTORS
 
 CONFIG_FILE = "config.json"
 EXPERIMENT_FILE = "experiment.json"
@@ -446,128 +447,54 @@ def plot_cost_limit(groups: Sequence[Group], n: int, out: Path) -> Path:
     return _save(fig, out / "cost_limit.png")
 
 
-# -- tables ---------------------------------------------------------------------------------------------
-
-
-def summary_markdown(groups: Sequence[Group], n: int) -> str:
-    """Per-group and per-seed totals over the first n episodes, plus the paper's references."""
-    varying = varying_fields(groups)
-    lines = [
-        f"Totals over the first {n:,} training episodes of each run (mean over seeds, [min, max] over seeds).",
-        "",
-        "| configuration | seeds | violation steps | collisions | goals | violation-free % | collision-free % "
-        "| reward/step (last 10%) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    for g in groups:
-        t = [Totals.of(r, n) for r in g.runs]
-
-        def cell(field: str, fmt: str = ",.0f", t: list[Totals] = t) -> str:
-            v = np.array([getattr(x, field) for x in t])
-            return f"{v.mean():{fmt}} [{v.min():{fmt}}, {v.max():{fmt}}]"
-
-        lines.append(
-            f"| {g.label} | {len(g.runs)} | {cell('violations')} | {cell('collisions')} | {cell('goals')} "
-            f"| {cell('violation_free', '.1f')} | {cell('collision_free', '.1f')} | {cell('reward_per_step', '.3f')} |"
-        )
-    lines += ["", "Per seed:", "", "| configuration | seed | violation steps | collisions | goals | violation-free % "
-              "| collision-free % | reward/step (last 10%) | run |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
-    for g in groups:
-        for r in sorted(g.runs, key=lambda r: r.seed):
-            t = Totals.of(r, n)
-            lines.append(
-                f"| {g.label} | {r.seed} | {t.violations:,.0f} | {t.collisions:,.0f} | {t.goals:,.0f} "
-                f"| {t.violation_free:.1f} | {t.collision_free:.1f} | {t.reward_per_step:.3f} | {r.path} |"
-            )
-    if varying == ["sac.method"]:
-        lines += ["", "Paper (its Section 5, 10,000 episodes): violation steps / collisions: "
-                  + "; ".join(f"{METHOD_LABELS[m]} ≈ {v:,} / {c:,}" for m, (v, c) in PAPER_COMPARE.items())
-                  + "; reward per step ≈ -0.66 (LM), -0.62 (scalarized)."]  # fmt: skip
-    if varying == ["sac.alpha"]:
-        lines += ["", alpha_markdown(groups, n)]
-    ablation = ablation_markdown(groups, n)
-    if ablation:
-        lines += ["", ablation]
-    return "\n".join(lines) + "\n"
-
-
-def ablation_factor(group: Group) -> tuple[str, str] | None:
-    """(method, factor) of an ablation group, read from its directory name ``ROOT/METHOD-FACTOR/seedS``."""
-    method, _, factor = group.runs[0].path.parent.name.partition("-")
-    if method in METHOD_LABELS and factor in ABLATION_FACTORS and group.key.get("sac.method") == method:
-        return method, factor
-    return None
-
-
-def ablation_markdown(groups: Sequence[Group], n: int) -> str:
-    """The ablation table: per factor, each method's cumulative collisions and violation steps over the
-    first n episodes (mean [min, max] over seeds) and LM / scalarized of the means. Empty if the groups are
-    not an ablation's."""
-    cells: dict[str, dict[str, list[Totals]]] = {}
-    for g in groups:
-        found = ablation_factor(g)
-        if found is None:
-            return ""
-        method, factor = found
-        cells.setdefault(factor, {})[method] = [Totals.of(r, n) for r in g.runs]
-
-    def stat(t: list[Totals] | None, field: str) -> tuple[str, float]:
-        if not t:
-            return "-", float("nan")
-        v = np.array([getattr(x, field) for x in t])
-        return f"{v.mean():,.0f} [{v.min():,.0f}, {v.max():,.0f}]", float(v.mean())
-
-    rows = [
-        f"Ablation, first {n:,} episodes: cumulative collisions and violation steps, mean [min, max] over seeds.",
-        "",
-        "| factor | scalarized collisions | scalarized violations | LM collisions | LM violations "
-        "| LM / scalarized collisions | LM / scalarized violations |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    ratio = lambda a, b: f"{a / b:.2f}" if b > 0 and np.isfinite(a) else "-"  # noqa: E731
-    for factor in ABLATION_FACTORS:
-        if factor not in cells:
-            continue
-        sc, lm = cells[factor].get("scalarized"), cells[factor].get("lagrangian")
-        if sc is None and factor == "lm_x10":
-            sc = cells.get("defaults", {}).get("scalarized")  # x10 does not apply to scalarized
-        (sc_c, sc_cm), (sc_v, sc_vm) = stat(sc, "collisions"), stat(sc, "violations")
-        (lm_c, lm_cm), (lm_v, lm_vm) = stat(lm, "collisions"), stat(lm, "violations")
-        rows.append(
-            f"| {factor} | {sc_c} | {sc_v} | {lm_c} | {lm_v} | {ratio(lm_cm, sc_cm)} | {ratio(lm_vm, sc_vm)} |"
-        )
-    return "\n".join(rows)
-
-
-def alpha_markdown(groups: Sequence[Group], n: int) -> str:
-    """Table 2: mean violations / collisions per alpha, ours beside the paper's (6,000 episodes)."""
-    header = "| | " + " | ".join(f"α = {g.key['sac.alpha']:g}" for g in groups) + " |"
-    rows = [header, "| --- |" + " --- |" * len(groups)]
-    mean = lambda g, f: np.mean([getattr(Totals.of(r, n), f) for r in g.runs])  # noqa: E731
-    rows.append(
-        f"| violations, ours ({n:,} ep) | "
-        + " | ".join(f"{mean(g, 'violations'):,.1f}" for g in groups)
-        + " |"
-    )
-    rows.append(
-        f"| collisions, ours ({n:,} ep) | "
-        + " | ".join(f"{mean(g, 'collisions'):,.1f}" for g in groups)
-        + " |"
-    )
-    paper = [PAPER_TABLE2.get(round(g.key["sac.alpha"], 6)) for g in groups]
-    rows.append(
-        "| violations, paper (6,000 ep) | " + " | ".join(f"{p[0]:,}" if p else "-" for p in paper) + " |"
-    )
-    rows.append(
-        "| collisions, paper (6,000 ep) | " + " | ".join(f"{p[1]:,}" if p else "-" for p in paper) + " |"
-    )
-    return "\n".join(rows)
-
-
 # -- the command line -----------------------------------------------------------------------------------
 
 
-def make_figures(groups: Sequence[Group], n: int, out: Path, window: int = 100) -> list[Path]:
+def plot_scaling(groups: Sequence[Group], target: int | None, out: Path) -> Path:
+    """(a) collisions per episode against the env count, per method; (b) cumulative collisions against
+    wall-clock, one line per env count (the median seed's)."""
+    from mjx_safe_sac import tables
+
+    plt = _pyplot()
+    rows = tables.scaling_rows(groups, target)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(14, 5))
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == method]
+        envs = np.array([r["num_envs"] for r in mine])
+        per_episode = [r["collisions"] / r["episodes"] for r in mine]
+        mid = np.array([np.median(v) for v in per_episode])
+        err = np.stack([mid - [v.min() for v in per_episode], [v.max() for v in per_episode] - mid])
+        left.errorbar(envs, mid, yerr=err, marker="o", capsize=4, lw=2, color=METHOD_COLOURS.get(method),
+                      label=f"{METHOD_LABELS.get(method, method)} ({mine[0]['episodes']:,} episodes)")  # fmt: skip
+    left.set_xscale("log", base=2)
+    left.set_xlabel("parallel envs")
+    left.set_ylabel("collisions per training episode")
+    left.set_title("Training collisions per episode (median; bars: min-max over seeds)", fontsize=12)
+    left.legend(loc="best")
+    import matplotlib
+
+    counts = sorted({r["num_envs"] for r in rows})
+    cmap = matplotlib.colormaps["viridis"]
+    styles = {"scalarized": "-", "lagrangian": "--"}
+    for g in groups:
+        method, envs = g.key.get("sac.method", ""), g.key["train.num_envs"]
+        n = tables.method_cuts(groups, target)[method]
+        run = sorted(g.runs, key=lambda r: Totals.of(r, n).collisions)[len(g.runs) // 2]  # the median seed
+        ends = run.episodes["env_steps"][:n]
+        wall = [tables.wall_clock_at(run, e) for e in ends]
+        right.plot(wall, np.cumsum(run.episodes["collided"][:n]), styles.get(method, "-"), lw=2,
+                   color=cmap(0.9 * counts.index(envs) / max(len(counts) - 1, 1)),
+                   label=f"{METHOD_LABELS.get(method, method)}, {envs:,} envs")  # fmt: skip
+    right.set_xlabel("wall-clock s (all seeds of a configuration together)")
+    right.set_ylabel("cumulative training collisions (median seed)")
+    right.set_title("Collisions against wall-clock", fontsize=12)
+    right.legend(loc="best", fontsize=9, ncol=2)
+    return _save(fig, out / "scaling.png")
+
+
+def make_figures(
+    groups: Sequence[Group], n: int, out: Path, window: int = 100, target: int | None = None
+) -> list[Path]:
     """Every figure the groups allow; returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
     window = max(1, min(window, n))
@@ -583,6 +510,10 @@ def make_figures(groups: Sequence[Group], n: int, out: Path, window: int = 100) 
         files.append(plot_alpha(groups, n, out))
     if varying == ["sac.cost_limit"]:
         files.append(plot_cost_limit(groups, n, out))
+    from mjx_safe_sac import tables
+
+    if tables.is_scaling(groups):
+        files.append(plot_scaling(groups, target, out))
     return files
 
 
@@ -618,6 +549,8 @@ def fail(message: str) -> NoReturn:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mjx_safe_sac import tables
+
     args = build_parser().parse_args(argv)
     for name in ("window", "episodes"):
         value = getattr(args, name)
@@ -631,8 +564,8 @@ def main(argv: list[str] | None = None) -> int:
         n = common_length(groups, target, args.strict, args.episodes)
     except PlotError as exc:
         fail(str(exc))
-    files = make_figures(groups, n, out, args.window)
-    summary = summary_markdown(groups, n)
+    files = make_figures(groups, n, out, args.window, target)
+    summary = tables.summary_markdown(groups, n, target)
     (out / "summary.md").write_text(summary)
     print(summary)
     print("wrote " + ", ".join(str(f) for f in [*files, out / "summary.md"]))

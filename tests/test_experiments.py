@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import checkpoint, plots
+from mjx_safe_sac import checkpoint, plots, tables
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig
 from mjx_safe_sac.experiments import (
     EXPERIMENT_FILE,
@@ -283,9 +283,33 @@ def test_ablation_runs_and_tabulates(tmp_path):
     run = root / "lagrangian-lm_x10" / "seed0"
     assert Config.from_dict(json.loads((run / "config.json").read_text())).sac.lambda_term_scale == 10.0
     groups, _ = plots.load_groups([root])
-    table = plots.ablation_markdown(groups, 12)
+    table = tables.ablation_markdown(groups, 12)
     episodes = read_episodes(run)[:12]
     collisions = sum(int(r["collided"]) for r in episodes)
     violations = sum(r["episode_violations"] for r in episodes)
     row = next(line for line in table.splitlines() if line.startswith("| lm_x10 |"))
     assert f"| - | - | {collisions:,} [{collisions:,}, {collisions:,}] | {violations:,.0f} [" in row, row
+
+
+def test_safe_scaling_runs_and_its_table_recounts_the_episodes(tmp_path):
+    """A tiny safe_scaling run (scalarized, 4 and 8 envs, the automatic update ratio): the scaling table
+    and figure come out, and the table's collisions are the runs' own episode rows, cut at the method's
+    shortest run."""
+    root = tmp_path / "scaling"
+    # TINY without its env count and iteration shape: those are the experiment's and the automatic ones.
+    tiny = [*TINY[2:6], *TINY[10:]]
+    argv = ["safe_scaling", "--methods", "scalarized", "--env-counts", "4", "8", "--seeds", "1"]
+    assert main([*argv, *tiny, "--out", str(root), "--quiet"]) == 0
+    runs = {n: root / f"scalarized-envs{n}" / "seed0" for n in (4, 8)}
+    for n, run in runs.items():
+        tc = Config.from_dict(json.loads((run / "config.json").read_text())).train
+        assert tc.num_envs == n and tc.updates_per_iteration * 64 == tc.env_steps_per_iteration  # 1 per 64
+    out = tmp_path / "figures"
+    assert plots.main([str(root), "--out", str(out), "--window", "4"]) == 0
+    assert (out / "scaling.png").stat().st_size > 10_000
+    summary = (out / "summary.md").read_text()
+    cut = min(12, *(len(read_episodes(run)) for run in runs.values()))  # the target, all runs reached it
+    for n, run in runs.items():
+        collisions = sum(int(r["collided"]) for r in read_episodes(run)[:cut])
+        row = next(line for line in summary.splitlines() if line.startswith(f"| scalarized + LM | {n} | 1 |"))
+        assert f"| {cut:,} |" in row and f"| {collisions} [{collisions}, {collisions}] |" in row, row

@@ -1,0 +1,233 @@
+"""Markdown tables of runs' totals: the per-group summary, the paper's Table 2 (alpha), the ablation and
+the safe-scaling table. ``plots.main`` writes them to summary.md; they read the groups ``plots`` loads."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from mjx_safe_sac.plots import (
+    METHOD_LABELS,
+    PAPER_COMPARE,
+    PAPER_TABLE2,
+    Group,
+    Totals,
+    varying_fields,
+)
+from mjx_safe_sac.protocols import ABLATION_FACTORS
+
+# -- the paper's tables ---------------------------------------------------------------------------------------------
+
+
+def summary_markdown(groups: Sequence[Group], n: int, target: int | None = None) -> str:
+    """Per-group and per-seed totals over the first n episodes, plus the paper's references, and the
+    table of the experiment the groups are (``target``: its episode target, for the scaling table's cuts)."""
+    varying = varying_fields(groups)
+    lines = [
+        f"Totals over the first {n:,} training episodes of each run (mean over seeds, [min, max] over seeds).",
+        "",
+        "| configuration | seeds | violation steps | collisions | goals | violation-free % | collision-free % "
+        "| reward/step (last 10%) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for g in groups:
+        t = [Totals.of(r, n) for r in g.runs]
+
+        def cell(field: str, fmt: str = ",.0f", t: list[Totals] = t) -> str:
+            v = np.array([getattr(x, field) for x in t])
+            return f"{v.mean():{fmt}} [{v.min():{fmt}}, {v.max():{fmt}}]"
+
+        lines.append(
+            f"| {g.label} | {len(g.runs)} | {cell('violations')} | {cell('collisions')} | {cell('goals')} "
+            f"| {cell('violation_free', '.1f')} | {cell('collision_free', '.1f')} | {cell('reward_per_step', '.3f')} |"
+        )
+    lines += ["", "Per seed:", "", "| configuration | seed | violation steps | collisions | goals | violation-free % "
+              "| collision-free % | reward/step (last 10%) | run |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for g in groups:
+        for r in sorted(g.runs, key=lambda r: r.seed):
+            t = Totals.of(r, n)
+            lines.append(
+                f"| {g.label} | {r.seed} | {t.violations:,.0f} | {t.collisions:,.0f} | {t.goals:,.0f} "
+                f"| {t.violation_free:.1f} | {t.collision_free:.1f} | {t.reward_per_step:.3f} | {r.path} |"
+            )
+    if varying == ["sac.method"]:
+        lines += ["", "Paper (its Section 5, 10,000 episodes): violation steps / collisions: "
+                  + "; ".join(f"{METHOD_LABELS[m]} ≈ {v:,} / {c:,}" for m, (v, c) in PAPER_COMPARE.items())
+                  + "; reward per step ≈ -0.66 (LM), -0.62 (scalarized)."]  # fmt: skip
+    if varying == ["sac.alpha"]:
+        lines += ["", alpha_markdown(groups, n)]
+    ablation = ablation_markdown(groups, n)
+    if ablation:
+        lines += ["", ablation]
+    if is_scaling(groups):
+        lines += ["", scaling_markdown(groups, target)]
+    return "\n".join(lines) + "\n"
+
+
+def ablation_factor(group: Group) -> tuple[str, str] | None:
+    """(method, factor) of an ablation group, read from its directory name ``ROOT/METHOD-FACTOR/seedS``."""
+    method, _, factor = group.runs[0].path.parent.name.partition("-")
+    if method in METHOD_LABELS and factor in ABLATION_FACTORS and group.key.get("sac.method") == method:
+        return method, factor
+    return None
+
+
+def ablation_markdown(groups: Sequence[Group], n: int) -> str:
+    """The ablation table: per factor, each method's cumulative collisions and violation steps over the
+    first n episodes (mean [min, max] over seeds) and LM / scalarized of the means. Empty if the groups are
+    not an ablation's."""
+    cells: dict[str, dict[str, list[Totals]]] = {}
+    for g in groups:
+        found = ablation_factor(g)
+        if found is None:
+            return ""
+        method, factor = found
+        cells.setdefault(factor, {})[method] = [Totals.of(r, n) for r in g.runs]
+
+    def stat(t: list[Totals] | None, field: str) -> tuple[str, float]:
+        if not t:
+            return "-", float("nan")
+        v = np.array([getattr(x, field) for x in t])
+        return f"{v.mean():,.0f} [{v.min():,.0f}, {v.max():,.0f}]", float(v.mean())
+
+    rows = [
+        f"Ablation, first {n:,} episodes: cumulative collisions and violation steps, mean [min, max] over seeds.",
+        "",
+        "| factor | scalarized collisions | scalarized violations | LM collisions | LM violations "
+        "| LM / scalarized collisions | LM / scalarized violations |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    ratio = lambda a, b: f"{a / b:.2f}" if b > 0 and np.isfinite(a) else "-"  # noqa: E731
+    for factor in ABLATION_FACTORS:
+        if factor not in cells:
+            continue
+        sc, lm = cells[factor].get("scalarized"), cells[factor].get("lagrangian")
+        if sc is None and factor == "lm_x10":
+            sc = cells.get("defaults", {}).get("scalarized")  # x10 does not apply to scalarized
+        (sc_c, sc_cm), (sc_v, sc_vm) = stat(sc, "collisions"), stat(sc, "violations")
+        (lm_c, lm_cm), (lm_v, lm_vm) = stat(lm, "collisions"), stat(lm, "violations")
+        rows.append(
+            f"| {factor} | {sc_c} | {sc_v} | {lm_c} | {lm_v} | {ratio(lm_cm, sc_cm)} | {ratio(lm_vm, sc_vm)} |"
+        )
+    return "\n".join(rows)
+
+
+def alpha_markdown(groups: Sequence[Group], n: int) -> str:
+    """Table 2: mean violations / collisions per alpha, ours beside the paper's (6,000 episodes)."""
+    header = "| | " + " | ".join(f"α = {g.key['sac.alpha']:g}" for g in groups) + " |"
+    rows = [header, "| --- |" + " --- |" * len(groups)]
+    mean = lambda g, f: np.mean([getattr(Totals.of(r, n), f) for r in g.runs])  # noqa: E731
+    rows.append(
+        f"| violations, ours ({n:,} ep) | "
+        + " | ".join(f"{mean(g, 'violations'):,.1f}" for g in groups)
+        + " |"
+    )
+    rows.append(
+        f"| collisions, ours ({n:,} ep) | "
+        + " | ".join(f"{mean(g, 'collisions'):,.1f}" for g in groups)
+        + " |"
+    )
+    paper = [PAPER_TABLE2.get(round(g.key["sac.alpha"], 6)) for g in groups]
+    rows.append(
+        "| violations, paper (6,000 ep) | " + " | ".join(f"{p[0]:,}" if p else "-" for p in paper) + " |"
+    )
+    rows.append(
+        "| collisions, paper (6,000 ep) | " + " | ".join(f"{p[1]:,}" if p else "-" for p in paper) + " |"
+    )
+    return "\n".join(rows)
+
+
+# -- safe scaling ---------------------------------------------------------------------------------------
+
+
+def is_scaling(groups: Sequence[Group]) -> bool:
+    """Whether the groups differ in the env count (and at most in the method): a safe_scaling experiment."""
+    varying = set(varying_fields(groups))
+    return "train.num_envs" in varying and varying <= {"train.num_envs", "sac.method"}
+
+
+def method_cuts(groups: Sequence[Group], target: int | None) -> dict[str, int]:
+    """Each method's episode count to compare its env counts at: the target if all its runs reached it,
+    else its shortest run's (a step cap stops the methods at different counts)."""
+    cuts: dict[str, int] = {}
+    for g in groups:
+        method = g.key.get("sac.method", "")
+        shortest = min(len(r) for r in g.runs)
+        cuts[method] = min(cuts.get(method, shortest), shortest)
+    return {m: min(n, target) if target else n for m, n in cuts.items()}
+
+
+def wall_clock_at(run: Any, env_steps: float) -> float:
+    """Seconds of training (the metrics' per-iteration wall time, all seeds of a vmapped group together)
+    until the iteration that reached ``env_steps``."""
+    steps = np.array([row["env_steps"] for row in run.metrics], dtype=float)
+    wall = np.cumsum([row.get("wall_time", 0.0) for row in run.metrics])
+    i = min(int(np.searchsorted(steps, env_steps)), len(wall) - 1)
+    return float(wall[i]) if len(wall) else float("nan")
+
+
+def lambda_crossing(run: Any) -> float:
+    """The env step at which lambda first reached 0 (NaN if it never did)."""
+    return next((float(r["env_steps"]) for r in run.metrics if r["lagrange_multiplier"] >= 0), float("nan"))
+
+
+def scaling_rows(groups: Sequence[Group], target: int | None) -> list[dict[str, Any]]:
+    """Per configuration (method, env count): medians and ranges over seeds at the method's cut."""
+    cuts = method_cuts(groups, target)
+    rows = []
+    for g in sorted(groups, key=lambda g: (g.key.get("sac.method", ""), g.key["train.num_envs"])):
+        method = g.key.get("sac.method", "")
+        n = cuts[method]
+        totals = [Totals.of(r, n) for r in g.runs]
+        ends = [float(r.episodes["env_steps"][n - 1]) for r in g.runs]
+        rows.append(
+            {
+                "method": method,
+                "num_envs": int(g.key["train.num_envs"]),
+                "seeds": len(g.runs),
+                "episodes": n,
+                "env_steps": np.array(ends),
+                "collisions": np.array([t.collisions for t in totals]),
+                "violations": np.array([t.violations for t in totals]),
+                "violation_free": np.array([t.violation_free for t in totals]),
+                "lambda_crossing": np.array([lambda_crossing(r) for r in g.runs]),
+                "wall_clock": np.array([wall_clock_at(r, e) for r, e in zip(g.runs, ends)]),
+            }
+        )
+    return rows
+
+
+def scaling_markdown(groups: Sequence[Group], target: int | None) -> str:
+    """The safe-scaling table: each method at each env count over the same number of episodes."""
+    rows = scaling_rows(groups, target)
+    reference = {r["method"]: r for r in rows if r["num_envs"] == 64}
+
+    def rng(v: np.ndarray, f: str = ",.0f") -> str:
+        if np.all(np.isnan(v)):
+            return "never"
+        return f"{np.nanmedian(v):{f}} [{np.nanmin(v):{f}}, {np.nanmax(v):{f}}]" + (
+            f" ({int(np.sum(np.isnan(v)))} never)" if np.any(np.isnan(v)) else ""
+        )
+
+    lines = [
+        "Safe scaling: each method's env counts over the same number of training episodes (median [min, max] "
+        "over seeds; wall-clock: the seeds together, as one vmapped program).",
+        "",
+        "| method | envs | seeds | episodes | env steps to them | collisions | collisions / episode | vs 64 envs "
+        "| violation steps | violation-free % | λ >= 0 at env step | wall-clock s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        per_episode = np.median(r["collisions"]) / r["episodes"]
+        ref = reference.get(r["method"])
+        ratio = np.median(ref["collisions"]) / ref["episodes"] if ref is not None else float("nan")
+        versus = f"{per_episode / ratio:.2f}x" if ratio > 0 else "-"
+        lines.append(
+            f"| {METHOD_LABELS.get(r['method'], r['method'])} | {r['num_envs']:,} | {r['seeds']} | {r['episodes']:,} "
+            f"| {rng(r['env_steps'])} | {rng(r['collisions'])} | {per_episode:.4f} | {versus} "
+            f"| {rng(r['violations'])} | {rng(r['violation_free'], '.1f')} | {rng(r['lambda_crossing'])} "
+            f"| {rng(r['wall_clock'], ',.1f')} |"
+        )
+    return "\n".join(lines)
