@@ -21,7 +21,7 @@ import pytest
 from conftest import gl_failure
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac import checkpoint, evaluate, render, task
+from mjx_safe_sac import checkpoint, eval_cli, evaluate, render, task
 from mjx_safe_sac import env as env_lib
 from mjx_safe_sac.config import GOAL, HOME_EE, Config
 from mjx_safe_sac.losses import init_agent
@@ -75,7 +75,7 @@ def evaluated(tiny_run: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
     if gl_failure() is None:  # without a GL library the video tests skip (conftest.py), the rest still run
         argv += ["--video", str(video), "--video-episodes", str(VIDEO_EPISODES), "--frame-stride", str(STRIDE),
                  "--video-size", str(W), str(H), "--still", str(still)]  # fmt: skip
-    assert evaluate.main(argv) == 0
+    assert eval_cli.main(argv) == 0
     summary = json.loads((tiny_run / "eval" / "summary.json").read_text())
     return {"summary": summary, "rows": evaluate.read_episodes(tiny_run), "video": video, "still": still}
 
@@ -116,7 +116,7 @@ def compared(tiny_run: Path, crash_run: Path, evaluated: dict) -> str:
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert evaluate.main(["--compare", str(tiny_run), str(crash_run), *EVAL]) == 0
+        assert eval_cli.main(["--compare", str(tiny_run), str(crash_run), *EVAL]) == 0
     return buf.getvalue()
 
 
@@ -446,7 +446,7 @@ BAD = [
 def test_bad_run_is_one_line_exit_2(tiny_run: Path, tmp_path: Path, capsys, make_bad) -> None:
     run, expected = make_bad(tiny_run, tmp_path)
     with pytest.raises(SystemExit) as exc:
-        evaluate.main([str(run), *EVAL])
+        eval_cli.main([str(run), *EVAL])
     assert exc.value.code == 2
     captured = capsys.readouterr()
     err = captured.err.strip()
@@ -468,7 +468,7 @@ BAD_FLAGS = [
 @pytest.mark.parametrize("args,flag", BAD_FLAGS, ids=[" ".join(a) for a, _ in BAD_FLAGS])
 def test_bad_flags_are_one_line_exit_2(tiny_run: Path, capsys, args, flag) -> None:
     with pytest.raises(SystemExit) as exc:
-        evaluate.main([str(tiny_run), *EVAL, *args])
+        eval_cli.main([str(tiny_run), *EVAL, *args])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and flag in err, err

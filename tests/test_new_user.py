@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac import checkpoint, evaluate, experiments, plots
+from mjx_safe_sac import checkpoint, eval_cli, experiments, plots
 from mjx_safe_sac.metrics import read_metrics
 from mjx_safe_sac.train_cli import build_parser
 from mjx_safe_sac.train_cli import main as train_main
@@ -52,7 +52,7 @@ def test_default_relative_out_checkpoints_and_resumes(tmp_path: Path, monkeypatc
     [
         (build_parser, ["--control", "0.1"], "--control"),  # a prefix of --control-dt
         (build_parser, ["--lambda-learning", "0.1"], "--lambda-learning"),
-        (evaluate.build_parser, ["run", "--episode", "3"], "--episode"),  # a prefix of --episodes
+        (eval_cli.build_parser, ["run", "--episode", "3"], "--episode"),  # a prefix of --episodes
         (experiments.build_parser, ["compare", "--seed", "1"], "--seed"),  # a prefix of --seeds
         (plots.build_parser, ["runs", "--wind", "3"], "--wind"),  # a prefix of --window
     ],
