@@ -296,11 +296,13 @@ def checksums(tree: dict[str, Any]) -> dict[str, int]:
 def make_meta(host: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
     """What a resume checks before it trusts a checkpoint: the config it was written under, the counts of
     rows the run's metrics.jsonl and episodes.csv held when it was written, and the arrays' checksums."""
+    # A vmapped state (experiments: a leading seed axis) shares its counters; its episodes are per seed.
+    episodes = np.asarray(host["totals"]["episodes"])
     return {
         "format": CHECKPOINT_FORMAT,
-        "iteration": int(host["iteration"]),
-        "env_steps": int(host["env_steps"]),
-        "episodes": int(host["totals"]["episodes"]),
+        "iteration": int(np.asarray(host["iteration"]).flat[0]),
+        "env_steps": int(np.asarray(host["env_steps"]).flat[0]),
+        "episodes": int(episodes) if episodes.ndim == 0 else [int(e) for e in episodes],
         "config": config,
         "checksums": checksums(host),
     }

@@ -39,6 +39,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -325,6 +326,8 @@ EXPERIMENT_HELP = {
     "dry_run": "print the expanded runs and exit; nothing is written",
     "tensorboard": "also write TensorBoard scalars in each run directory (off: 1 writer per seed is slow)",
     "quiet": "no progress lines",
+    "checkpoint_every": "iterations between checkpoints of a configuration's whole vmapped state, so that "
+    "--resume continues it (the newest is kept; removed when the configuration is done) (default: 1000)",
 }
 
 
@@ -378,6 +381,9 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
     g.add_argument("--out", type=Path, default=None, help=EXPERIMENT_HELP["out"])
     add_protocol_option(g)
     g.add_argument("--dry-run", action="store_true", help=EXPERIMENT_HELP["dry_run"])
+    g.add_argument(
+        "--checkpoint-every", type=int, default=1000, metavar="N", help=EXPERIMENT_HELP["checkpoint_every"]
+    )
     g.add_argument("--tensorboard", action="store_true", help=EXPERIMENT_HELP["tensorboard"])
     g.add_argument("--quiet", action="store_true", help=EXPERIMENT_HELP["quiet"])
     # Every other TrainConfig/SACConfig/EnvConfig field passes through, with train.py's flags and help.
@@ -406,9 +412,9 @@ def fail(message: str) -> NoReturn:
     raise SystemExit(2)
 
 
-def plan_from_args(args: argparse.Namespace) -> Plan:
+def plan_from_args(args: argparse.Namespace, resuming: bool = False) -> Plan:
     exp = EXPERIMENTS[args.experiment]
-    for name in ("episodes", "total_steps"):
+    for name in ("episodes", "total_steps", "checkpoint_every"):
         value = getattr(args, name)
         if value is not None and value < 1:
             fail(f"{flag(name)}: must be >= 1, got {value}")
@@ -424,7 +430,7 @@ def plan_from_args(args: argparse.Namespace) -> Plan:
         plan = expand(
             exp, base, out, seeds, args.values, args.episodes, args.total_steps, methods, base_for_method
         )
-        if not args.dry_run:
+        if not args.dry_run and not resuming:
             check_root(plan)
     except PlanError as exc:
         fail(str(exc))
@@ -433,18 +439,61 @@ def plan_from_args(args: argparse.Namespace) -> Plan:
     return plan
 
 
-def main(argv: list[str] | None = None) -> int:
+def resume_args(root: Path) -> tuple[argparse.Namespace, dict[str, Any]]:
+    """The arguments an experiment was started with (from ROOT/experiment.json), with ``--out ROOT``."""
+    path = root / EXPERIMENT_FILE
+    if not path.is_file():
+        fail(f"--resume {root}: not an experiment root (no {EXPERIMENT_FILE})")
+    try:
+        record = json.loads(path.read_text())
+        argv = list(record["command"][1:])
+        record["configurations"][0]["status"]
+    except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
+        fail(f"{path}: unreadable ({type(exc).__name__}: {exc})")
+    if record.get("status") == "done":
+        fail(f"--resume {root}: the experiment is already done")
     args = build_parser().parse_args(argv)
-    plan = plan_from_args(args)
+    args.out = root
+    return args, record
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    record = None
+    if argv[:1] == ["--resume"]:
+        extra = [a for a in argv[2:] if a not in ("--quiet", "--tensorboard")]
+        if len(argv) < 2 or extra:
+            fail(
+                "--resume ROOT takes only --quiet and --tensorboard: the rest comes from ROOT/experiment.json"
+            )
+        args, record = resume_args(Path(argv[1]))
+        args.quiet, args.tensorboard = "--quiet" in argv, "--tensorboard" in argv
+        command = record["command"]
+    else:
+        args = build_parser().parse_args(argv)
+        command = [PROG, *argv]
+    plan = plan_from_args(args, resuming=record is not None)
     if args.dry_run:
         print(describe(plan))
         return 0
-    command = [PROG, *(sys.argv[1:] if argv is None else argv)]
+    if record is not None and [c["name"] for c in record["configurations"]] != [g.name for g in plan.groups]:
+        fail(
+            f"--resume {plan.root}: {EXPERIMENT_FILE} lists other configurations than its command expands to"
+        )
     try:
-        return run_plan(plan, command=command, tensorboard=args.tensorboard, quiet=args.quiet)
+        return run_plan(
+            plan,
+            command=command,
+            tensorboard=args.tensorboard,
+            quiet=args.quiet,
+            checkpoint_every=args.checkpoint_every,
+            record=record,
+        )
     except NonFiniteError as exc:
         print(f"{PROG}: error: {exc}; stopped (runs so far are kept)", file=sys.stderr)
         return 1
+    except PlanError as exc:  # an unusable checkpoint or run file met by --resume
+        fail(str(exc))
 
 
 # -- running --------------------------------------------------------------------------------------------
@@ -497,23 +546,41 @@ def experiment_record(plan: Plan, command: list[str]) -> dict[str, Any]:
 
 
 def run_plan(
-    plan: Plan, command: list[str] | None = None, tensorboard: bool = False, quiet: bool = False
+    plan: Plan,
+    command: list[str] | None = None,
+    tensorboard: bool = False,
+    quiet: bool = False,
+    checkpoint_every: int = 1000,
+    record: dict[str, Any] | None = None,
 ) -> int:
-    """Train every configuration of the plan in turn, recording each one's wall-clock time."""
+    """Train every configuration of the plan in turn, recording each one's wall-clock time. With the
+    ``record`` of an earlier, stopped session (``--resume``), finished configurations are skipped and the
+    others continue from their checkpoints."""
     plan.root.mkdir(parents=True, exist_ok=True)
-    record = experiment_record(plan, command or [])
+    resuming = record is not None
+    if record is None:
+        record = experiment_record(plan, command or [])
+    earlier_s = float(record.get("wall_clock_s", 0.0)) if resuming else 0.0
+    record["status"] = "running"
     path = plan.root / EXPERIMENT_FILE
     _write_json(path, record)
     t0 = time.perf_counter()
     try:
         for i, group in enumerate(plan.groups):
             entry = record["configurations"][i]
+            if entry["status"] == "done":
+                continue
             entry["status"] = "running"
             _write_json(path, record)
             label = f"{plan.experiment.name} {group.name} ({i + 1}/{len(plan.groups)})"
-            entry.update(run_group(group, plan, label, tensorboard=tensorboard, quiet=quiet))
+            entry.update(
+                run_group(
+                    group, plan, label, tensorboard=tensorboard, quiet=quiet,
+                    checkpoint_every=checkpoint_every, resume=resuming,
+                )
+            )  # fmt: skip
             entry["status"] = "done"
-            record["wall_clock_s"] = time.perf_counter() - t0
+            record["wall_clock_s"] = earlier_s + time.perf_counter() - t0
             _write_json(path, record)
         record["status"] = "done"
     except KeyboardInterrupt:
@@ -523,7 +590,7 @@ def run_plan(
         record["status"] = "failed"
         raise
     finally:
-        record["wall_clock_s"] = time.perf_counter() - t0
+        record["wall_clock_s"] = earlier_s + time.perf_counter() - t0
         _write_json(path, record)
     if not quiet:
         print(f"done: {plan.root} ({record['wall_clock_s']:.0f} s)", flush=True)
@@ -550,22 +617,49 @@ def seed_sharding(num_seeds: int) -> tuple[int, Any]:
     return slots, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
 
 
-def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, quiet: bool = False) -> dict:
-    """Train all seeds of one configuration as one vmapped, jitted program; write one run dir per seed."""
+def _start_afresh(group: Group, dirs: list[Path]) -> None:
+    """Each seed's run directory with its config.json and nothing else of an earlier, unfinished session."""
+    from mjx_safe_sac import metrics as metrics_lib
+
+    for seed, d in zip(group.seeds, dirs):
+        d.mkdir(parents=True, exist_ok=True)
+        for name in (metrics_lib.METRICS_FILE, metrics_lib.EPISODES_FILE):
+            (d / name).unlink(missing_ok=True)
+        shutil.rmtree(d / "tensorboard", ignore_errors=True)
+        _write_json(d / CONFIG_FILE, group.seed_config(seed).to_dict())
+
+
+def run_group(
+    group: Group,
+    plan: Plan,
+    label: str,
+    tensorboard: bool = False,
+    quiet: bool = False,
+    checkpoint_every: int = 1000,
+    resume: bool = False,
+) -> dict:
+    """Train all seeds of one configuration as one vmapped, jitted program; write one run dir per seed.
+
+    Every ``checkpoint_every`` iterations the whole vmapped state is checkpointed in ROOT/CONFIG/checkpoints
+    (the newest kept, all removed once the configuration is done). With ``resume``, a configuration with a
+    checkpoint continues from it, its seeds' rows cut back to it; one without starts afresh."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from mjx_safe_sac import checkpoint
+    from mjx_safe_sac import metrics as metrics_lib
     from mjx_safe_sac.metrics import RunLogger
     from mjx_safe_sac.train import completed_episodes, make_trainer
 
     t_start = time.perf_counter()
     tc = group.config.train
     dirs = [group.run_dir(plan.root, s) for s in group.seeds]
-    for seed, d in zip(group.seeds, dirs):
-        d.mkdir(parents=True, exist_ok=True)
-        _write_json(d / CONFIG_FILE, group.seed_config(seed).to_dict())
+    group_dir = plan.root / group.name
+    saved = checkpoint.checkpoint_steps(group_dir) if resume else []
+    if not saved:
+        shutil.rmtree(checkpoint.checkpoint_dir(group_dir), ignore_errors=True)
+        _start_afresh(group, dirs)
 
     trainer = make_trainer(group.config)
     # init runs once, so it need not be vmapped: jit(vmap(init)) takes ~5x longer to compile (batched
@@ -574,9 +668,32 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
     init = jax.jit(trainer.init)
     slots, sharding = seed_sharding(len(group.seeds))
     padding = (group.seeds[-1],) * (slots - len(group.seeds))  # computed, never written
-    states = [init(jax.random.PRNGKey(s)) for s in (*group.seeds, *padding)]
-    state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
-    del states
+    seeds = (*group.seeds, *padding)
+    done_iterations, earlier_train_s = 0, 0.0
+    if saved:
+        step = saved[-1]
+        try:
+            meta = checkpoint.read_meta(group_dir, step)
+            template = jax.eval_shape(
+                lambda: jax.tree.map(
+                    lambda *xs: jnp.stack(xs), *[trainer.init(jax.random.PRNGKey(s)) for s in seeds]
+                )
+            )
+            state = checkpoint.restore_checkpoint(group_dir, step, template, meta)
+            for s, d in enumerate(dirs):
+                keep_metrics = metrics_lib.metrics_rows_to_keep(d, step)
+                keep_episodes = metrics_lib.episode_rows_to_keep(d, meta["env_steps"], meta["episodes"][s])
+                metrics_lib.truncate(d / metrics_lib.METRICS_FILE, keep_metrics)
+                metrics_lib.truncate(d / metrics_lib.EPISODES_FILE, keep_episodes)
+        except (checkpoint.CheckpointError, metrics_lib.RunFilesError) as exc:
+            raise PlanError(f"--resume: {exc}") from None
+        done_iterations, earlier_train_s = step, float(meta["config"].get("train_s", 0.0))
+        if not quiet:
+            print(f"[{label}] resuming from its checkpoint at iteration {step:,}", flush=True)
+    else:
+        states = [init(jax.random.PRNGKey(s)) for s in seeds]
+        state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+        del states
     if sharding is not None:
         state = jax.device_put(state, sharding)
     if not quiet:
@@ -591,13 +708,15 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
     iteration = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, **shardings).lower(state).compile()
     compile_s = time.perf_counter() - t_compile
 
-    loggers = [RunLogger(d, tensorboard=tensorboard) for d in dirs]
+    purge = done_iterations * tc.env_steps_per_iteration + 1 if done_iterations else None
+    loggers = [RunLogger(d, tensorboard=tensorboard, purge_step=purge) for d in dirs]
     progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet)
-    steps, done_iterations, reached = 0, 0, None if plan.episodes is None else False
+    steps, reached = done_iterations * tc.env_steps_per_iteration, None if plan.episodes is None else False
     rates: list[tuple[float, float]] = []
+    manager = checkpoint.open_manager(group_dir, keep=1)
     try:
         t_train = t_last = time.perf_counter()
-        for _ in range(tc.num_iterations):
+        for _ in range(done_iterations, tc.num_iterations):
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get((metrics, episodes))
             if padding:  # the padded slots are copies of the last seed: drop them
@@ -621,7 +740,12 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
             if plan.episodes is not None and np.min(metrics["cum_episodes"]) >= plan.episodes:
                 reached = True
                 break
-        train_s = time.perf_counter() - t_train
+            if done_iterations % checkpoint_every == 0 and done_iterations < tc.num_iterations:
+                for logger in loggers:
+                    logger.sync()  # the rows a checkpoint vouches for are on disk before it is
+                so_far = earlier_train_s + time.perf_counter() - t_train
+                checkpoint.save_checkpoint(manager, state, {"group": group.name, "train_s": so_far})
+        train_s = earlier_train_s + time.perf_counter() - t_train
         if not quiet:
             print(
                 f"[{label}] done: {done_iterations:,} iterations, {steps:,} env steps per seed, episodes per "
@@ -634,8 +758,11 @@ def run_group(group: Group, plan: Plan, label: str, tensorboard: bool = False, q
             # The env steps it ran: the config then says how long this run trained.
             _write_json(d / CONFIG_FILE, group.seed_config(group.seeds[s], total_steps=steps).to_dict())
     finally:
+        manager.close()
         for logger in loggers:
             logger.close()
+    # Finished: its run directories hold everything; the checkpoint (the whole buffer of every seed) goes.
+    shutil.rmtree(checkpoint.checkpoint_dir(group_dir), ignore_errors=True)
     learning_rates = [r for r in rates if r[1] > 0] or rates
     return {
         "wall_clock_s": time.perf_counter() - t_start,

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -313,3 +314,58 @@ def test_safe_scaling_runs_and_its_table_recounts_the_episodes(tmp_path):
         collisions = sum(int(r["collided"]) for r in read_episodes(run)[:cut])
         row = next(line for line in summary.splitlines() if line.startswith(f"| scalarized + LM | {n} | 1 |"))
         assert f"| {cut:,} |" in row and f"| {collisions} [{collisions}, {collisions}] |" in row, row
+
+
+def _rows_without_timing(path: Path) -> list[dict]:
+    return [{k: v for k, v in json.loads(line).items() if k not in TIMING_KEYS} for line in path.open()]
+
+
+def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path, capsys):
+    """SIGKILL once the second configuration has checkpointed, then --resume ROOT: the finished first
+    configuration is skipped, the second continues from its checkpoint, and every run's rows, episodes and
+    parameters equal an uninterrupted experiment's; the checkpoints are gone once it is done."""
+    argv = [
+        "compare",
+        "--methods",
+        "scalarized",
+        "lagrangian",
+        "--seeds",
+        "2",
+        *TINY,
+        "--checkpoint-every",
+        "2",
+    ]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert main([*argv, "--out", str(whole), "--quiet"]) == 0
+    cmd = [sys.executable, "-m", "mjx_safe_sac.experiments", *argv, "--out", str(part), "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoints = part / "lagrangian" / "checkpoints"
+    deadline = time.monotonic() + 600
+    while not (checkpoints.is_dir() and any(p.name.isdigit() for p in checkpoints.iterdir())):
+        assert proc.poll() is None and time.monotonic() < deadline, "the run ended before a checkpoint"
+        time.sleep(0.02)
+    proc.kill()
+    proc.wait()
+    record = json.loads((part / EXPERIMENT_FILE).read_text())
+    assert [c["status"] for c in record["configurations"]] == ["done", "running"]
+    assert main(["--resume", str(part), "--quiet"]) == 0
+    record = json.loads((part / EXPERIMENT_FILE).read_text())
+    assert record["status"] == "done" and [c["status"] for c in record["configurations"]] == ["done", "done"]
+    assert not checkpoints.exists()
+    for method in ("scalarized", "lagrangian"):
+        for seed in (0, 1):
+            a, b = whole / method / f"seed{seed}", part / method / f"seed{seed}"
+            assert _rows_without_timing(a / "metrics.jsonl") == _rows_without_timing(b / "metrics.jsonl")
+            assert (a / "episodes.csv").read_text() == (b / "episodes.csv").read_text()
+            assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
+    # A done experiment, or other flags beside --resume, are refused in one line.
+    for bad, message in (
+        (["--resume", str(part)], "already done"),
+        (["--resume", str(part), "--seeds", "3"], "takes only --quiet and --tensorboard"),
+        (["--resume", str(tmp_path)], "not an experiment root"),
+    ):
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exc:
+            main(bad)
+        err = capsys.readouterr().err.strip()
+        assert exc.value.code == 2 and message in err and "\n" not in err, (bad, err)
