@@ -34,7 +34,7 @@ import json, sys, time
 import mjx_safe_sac
 import jax, jax.numpy as jnp
 from mjx_safe_sac.config import Config, SACConfig, TrainConfig
-from mjx_safe_sac.experiments import seed_sharding
+from mjx_safe_sac.experiment_runner import seed_sharding
 from mjx_safe_sac.train import make_trainer
 
 mode, seeds, iters = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])

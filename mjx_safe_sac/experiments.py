@@ -34,12 +34,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
 import math
 import os
-import platform
-import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -48,6 +45,7 @@ from typing import Any, NoReturn
 
 from mjx_safe_sac import protocols
 from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
+from mjx_safe_sac.experiment_runner import EXPERIMENT_FILE, NonFiniteError, ResumeError, run_plan
 from mjx_safe_sac.train_cli import (
     CONFIG_FILE,
     SECTIONS,
@@ -59,7 +57,6 @@ from mjx_safe_sac.train_cli import (
     flag,
 )
 
-EXPERIMENT_FILE = "experiment.json"
 PROG = "python -m mjx_safe_sac.experiments"
 
 
@@ -180,10 +177,6 @@ class Plan:
 
     def run_dirs(self) -> list[Path]:
         return [g.run_dir(self.root, s) for g in self.groups for s in g.seeds]
-
-
-class NonFiniteError(RuntimeError):
-    """A seed's losses or parameters went NaN/Inf (train.py's guard flag, ``all_finite``)."""
 
 
 class PlanError(ValueError):
@@ -492,331 +485,8 @@ def main(argv: list[str] | None = None) -> int:
     except NonFiniteError as exc:
         print(f"{PROG}: error: {exc}; stopped (runs so far are kept)", file=sys.stderr)
         return 1
-    except PlanError as exc:  # an unusable checkpoint or run file met by --resume
+    except ResumeError as exc:  # an unusable checkpoint or run file met by --resume
         fail(str(exc))
-
-
-# -- running --------------------------------------------------------------------------------------------
-
-
-def machine_info() -> dict[str, Any]:
-    import jax
-
-    return {
-        "host": platform.node(),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()],
-        "local_devices": jax.local_device_count(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
-
-
-def _write_json(path: Path, value: dict[str, Any]) -> None:
-    from mjx_safe_sac import checkpoint
-
-    checkpoint.atomic_write_bytes(path, (json.dumps(value, indent=2) + "\n").encode())
-
-
-def experiment_record(plan: Plan, command: list[str]) -> dict[str, Any]:
-    return {
-        "experiment": plan.experiment.name,
-        "description": plan.experiment.description,
-        "command": command,
-        "created": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "status": "running",
-        "field": f"{plan.experiment.section}.{plan.experiment.field}".lstrip("."),
-        "seeds": list(plan.groups[0].seeds),
-        "stop": {"episodes": plan.episodes, "total_steps": plan.total_steps},
-        "machine": machine_info(),
-        "configurations": [
-            {
-                "name": g.name,
-                "value": g.value,
-                "runs": [str(g.run_dir(plan.root, s).relative_to(plan.root)) for s in g.seeds],
-                "status": "pending",
-            }
-            for g in plan.groups
-        ],
-    }
-
-
-def run_plan(
-    plan: Plan,
-    command: list[str] | None = None,
-    tensorboard: bool = False,
-    quiet: bool = False,
-    checkpoint_every: int = 1000,
-    record: dict[str, Any] | None = None,
-) -> int:
-    """Train every configuration of the plan in turn, recording each one's wall-clock time. With the
-    ``record`` of an earlier, stopped session (``--resume``), finished configurations are skipped and the
-    others continue from their checkpoints."""
-    plan.root.mkdir(parents=True, exist_ok=True)
-    resuming = record is not None
-    if record is None:
-        record = experiment_record(plan, command or [])
-    earlier_s = float(record.get("wall_clock_s", 0.0)) if resuming else 0.0
-    record["status"] = "running"
-    path = plan.root / EXPERIMENT_FILE
-    _write_json(path, record)
-    t0 = time.perf_counter()
-    try:
-        for i, group in enumerate(plan.groups):
-            entry = record["configurations"][i]
-            if entry["status"] == "done":
-                continue
-            entry["status"] = "running"
-            _write_json(path, record)
-            label = f"{plan.experiment.name} {group.name} ({i + 1}/{len(plan.groups)})"
-            entry.update(
-                run_group(
-                    group, plan, label, tensorboard=tensorboard, quiet=quiet,
-                    checkpoint_every=checkpoint_every, resume=resuming,
-                )
-            )  # fmt: skip
-            entry["status"] = "done"
-            record["wall_clock_s"] = earlier_s + time.perf_counter() - t0
-            _write_json(path, record)
-        record["status"] = "done"
-    except KeyboardInterrupt:
-        record["status"] = "interrupted"
-        raise
-    except Exception:
-        record["status"] = "failed"
-        raise
-    finally:
-        record["wall_clock_s"] = earlier_s + time.perf_counter() - t0
-        _write_json(path, record)
-    if not quiet:
-        print(f"done: {plan.root} ({record['wall_clock_s']:.0f} s)", flush=True)
-    return 0
-
-
-def _seed_slice(tree: Any, i: int) -> Any:
-    import jax
-
-    return jax.tree.map(lambda x: x[i], tree)
-
-
-def seed_sharding(num_seeds: int) -> tuple[int, Any]:
-    """How many seed slots to run (``num_seeds`` padded to a multiple of the devices used) and the sharding
-    of the seed axis over the local devices (None on one device: today's single-device program)."""
-    import jax
-    import numpy as np
-
-    devices = jax.local_devices()[: min(jax.local_device_count(), num_seeds)]
-    if len(devices) <= 1:
-        return num_seeds, None
-    slots = -(-num_seeds // len(devices)) * len(devices)
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("seeds",))
-    return slots, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
-
-
-def _start_afresh(group: Group, dirs: list[Path]) -> None:
-    """Each seed's run directory with its config.json and nothing else of an earlier, unfinished session."""
-    from mjx_safe_sac import metrics as metrics_lib
-
-    for seed, d in zip(group.seeds, dirs):
-        d.mkdir(parents=True, exist_ok=True)
-        for name in (metrics_lib.METRICS_FILE, metrics_lib.EPISODES_FILE):
-            (d / name).unlink(missing_ok=True)
-        shutil.rmtree(d / "tensorboard", ignore_errors=True)
-        _write_json(d / CONFIG_FILE, group.seed_config(seed).to_dict())
-
-
-def run_group(
-    group: Group,
-    plan: Plan,
-    label: str,
-    tensorboard: bool = False,
-    quiet: bool = False,
-    checkpoint_every: int = 1000,
-    resume: bool = False,
-) -> dict:
-    """Train all seeds of one configuration as one vmapped, jitted program; write one run dir per seed.
-
-    Every ``checkpoint_every`` iterations the whole vmapped state is checkpointed in ROOT/CONFIG/checkpoints
-    (the newest kept, all removed once the configuration is done). With ``resume``, a configuration with a
-    checkpoint continues from it, its seeds' rows cut back to it; one without starts afresh."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from mjx_safe_sac import checkpoint
-    from mjx_safe_sac import metrics as metrics_lib
-    from mjx_safe_sac.metrics import RunLogger
-    from mjx_safe_sac.train import completed_episodes, make_trainer
-
-    t_start = time.perf_counter()
-    tc = group.config.train
-    dirs = [group.run_dir(plan.root, s) for s in group.seeds]
-    group_dir = plan.root / group.name
-    saved = checkpoint.checkpoint_steps(group_dir) if resume else []
-    if not saved:
-        shutil.rmtree(checkpoint.checkpoint_dir(group_dir), ignore_errors=True)
-        _start_afresh(group, dirs)
-
-    trainer = make_trainer(group.config)
-    # init runs once, so it need not be vmapped: jit(vmap(init)) takes ~5x longer to compile (batched
-    # network initialisers) than jit(init), and stacking per-seed states makes them bit-identical to
-    # train.py's initial states by construction.
-    init = jax.jit(trainer.init)
-    slots, sharding = seed_sharding(len(group.seeds))
-    padding = (group.seeds[-1],) * (slots - len(group.seeds))  # computed, never written
-    seeds = (*group.seeds, *padding)
-    done_iterations, earlier_train_s = 0, 0.0
-    if saved:
-        step = saved[-1]
-        try:
-            meta = checkpoint.read_meta(group_dir, step)
-            template = jax.eval_shape(
-                lambda: jax.tree.map(
-                    lambda *xs: jnp.stack(xs), *[trainer.init(jax.random.PRNGKey(s)) for s in seeds]
-                )
-            )
-            state = checkpoint.restore_checkpoint(group_dir, step, template, meta)
-            for s, d in enumerate(dirs):
-                keep_metrics = metrics_lib.metrics_rows_to_keep(d, step)
-                keep_episodes = metrics_lib.episode_rows_to_keep(d, meta["env_steps"], meta["episodes"][s])
-                metrics_lib.truncate(d / metrics_lib.METRICS_FILE, keep_metrics)
-                metrics_lib.truncate(d / metrics_lib.EPISODES_FILE, keep_episodes)
-        except (checkpoint.CheckpointError, metrics_lib.RunFilesError) as exc:
-            raise PlanError(f"--resume: {exc}") from None
-        done_iterations, earlier_train_s = step, float(meta["config"].get("train_s", 0.0))
-        if not quiet:
-            print(f"[{label}] resuming from its checkpoint at iteration {step:,}", flush=True)
-    else:
-        states = [init(jax.random.PRNGKey(s)) for s in seeds]
-        state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
-        del states
-    if sharding is not None:
-        state = jax.device_put(state, sharding)
-    if not quiet:
-        where = f" over {len(sharding.mesh.devices)} devices" if sharding is not None else ""
-        print(
-            f"[{label}] {len(dirs)} seeds x {tc.num_envs} envs as one program{where}; compiling...",
-            flush=True,
-        )
-    # Donating the state lets XLA update the replay buffers in place instead of copying them.
-    t_compile = time.perf_counter()
-    shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
-    iteration = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, **shardings).lower(state).compile()
-    compile_s = time.perf_counter() - t_compile
-
-    purge = done_iterations * tc.env_steps_per_iteration + 1 if done_iterations else None
-    loggers = [RunLogger(d, tensorboard=tensorboard, purge_step=purge) for d in dirs]
-    progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet)
-    steps, reached = done_iterations * tc.env_steps_per_iteration, None if plan.episodes is None else False
-    rates: list[tuple[float, float]] = []
-    manager = checkpoint.open_manager(group_dir, keep=1)
-    try:
-        t_train = t_last = time.perf_counter()
-        for _ in range(done_iterations, tc.num_iterations):
-            state, metrics, episodes = iteration(state)
-            metrics, episodes = jax.device_get((metrics, episodes))
-            if padding:  # the padded slots are copies of the last seed: drop them
-                metrics, episodes = jax.tree.map(lambda x: x[: len(dirs)], (metrics, episodes))
-            now = time.perf_counter()
-            dt, t_last = now - t_last, now
-            learning = bool(metrics["learning"][0])
-            rate = (tc.env_steps_per_iteration / dt, tc.updates_per_iteration / dt if learning else 0.0)
-            rates.append(rate)
-            for s, logger in enumerate(loggers):
-                row = {k: v[s] for k, v in metrics.items()}
-                row.update(env_steps_per_s=rate[0], updates_per_s=rate[1], wall_time=dt)
-                logger.log(row, completed_episodes(_seed_slice(episodes, s), steps, tc.num_envs))
-            steps += tc.env_steps_per_iteration
-            done_iterations += 1
-            if "all_finite" in metrics and not np.all(metrics["all_finite"]):
-                bad = [seed for seed, ok in zip(group.seeds, metrics["all_finite"]) if not ok]
-                raise NonFiniteError(f"{label}: seeds {bad} went non-finite at iteration {done_iterations}")
-            if done_iterations % tc.log_every == 0:
-                progress.line(metrics, rate)
-            if plan.episodes is not None and np.min(metrics["cum_episodes"]) >= plan.episodes:
-                reached = True
-                break
-            if done_iterations % checkpoint_every == 0 and done_iterations < tc.num_iterations:
-                for logger in loggers:
-                    logger.sync()  # the rows a checkpoint vouches for are on disk before it is
-                so_far = earlier_train_s + time.perf_counter() - t_train
-                checkpoint.save_checkpoint(manager, state, {"group": group.name, "train_s": so_far})
-        train_s = earlier_train_s + time.perf_counter() - t_train
-        if not quiet:
-            print(
-                f"[{label}] done: {done_iterations:,} iterations, {steps:,} env steps per seed, episodes per "
-                f"seed {[int(e) for e in metrics['cum_episodes']]}, {train_s:.0f} s training + "
-                f"{compile_s:.0f} s compiling",
-                flush=True,
-            )
-        for s, d in enumerate(dirs):
-            checkpoint.save_params(d / checkpoint.PARAMS_FILE, _seed_slice(state.agent, s))
-            # The env steps it ran: the config then says how long this run trained.
-            _write_json(d / CONFIG_FILE, group.seed_config(group.seeds[s], total_steps=steps).to_dict())
-    finally:
-        manager.close()
-        for logger in loggers:
-            logger.close()
-    # Finished: its run directories hold everything; the checkpoint (the whole buffer of every seed) goes.
-    shutil.rmtree(checkpoint.checkpoint_dir(group_dir), ignore_errors=True)
-    learning_rates = [r for r in rates if r[1] > 0] or rates
-    return {
-        "wall_clock_s": time.perf_counter() - t_start,
-        "devices": 1 if sharding is None else len(sharding.mesh.devices),
-        "seed_slots": slots,
-        "compile_s": compile_s,
-        "train_s": train_s,
-        "iterations": done_iterations,
-        "env_steps_per_seed": steps,
-        "episodes_per_seed": [int(e) for e in metrics["cum_episodes"]],
-        "reached_episodes": reached,
-        # Each seed's own rate: the seeds run side by side, so the machine did len(seeds) times this.
-        "env_steps_per_s_per_seed": steps / train_s,
-        "updates_per_s_per_seed": float(np.median([r[1] for r in learning_rates])),
-    }
-
-
-def _duration(seconds: float) -> str:
-    h, rem = divmod(int(max(seconds, 0)), 3600)
-    return f"{h}h{rem // 60:02d}m{rem % 60:02d}s" if h else f"{rem // 60}m{rem % 60:02d}s"
-
-
-class GroupProgress:
-    """The progress line of a vmapped configuration: means over seeds, the slowest seed's episodes."""
-
-    def __init__(self, label: str, episodes: int | None, total_steps: int, quiet: bool) -> None:
-        self.label, self.episodes, self.total_steps, self.quiet = label, episodes, total_steps, quiet
-        self._t0 = time.perf_counter()
-
-    def line(self, metrics: dict, rate: tuple[float, float]) -> str:
-        import numpy as np
-
-        elapsed = time.perf_counter() - self._t0
-        steps = int(metrics["env_steps"][0])
-        episodes = int(np.min(metrics["cum_episodes"]))
-        # Episodes get shorter as the policy learns, so an episode-based ETA is only a rough guide.
-        if self.episodes:
-            frac = min(max(episodes / self.episodes, steps / self.total_steps), 1.0)
-            goal = f"ep {episodes:,}/{self.episodes:,} (slowest seed)"
-        else:
-            frac = steps / self.total_steps
-            goal = f"ep {episodes:,} (slowest seed)"
-        eta = elapsed * (1 - frac) / frac if frac > 0 else float("inf")
-        mean = lambda k: float(np.mean(metrics[k]))  # noqa: E731
-        text = (
-            f"[{self.label}] [{100 * frac:5.1f}%] steps {steps:,}/seed | {goal}"
-            f" | R/step {mean('avg_reward_per_step'):.3f} | viol {mean('cum_violations'):,.0f}"
-            f" | coll {mean('cum_collisions'):,.0f} | goal {mean('cum_goals'):,.0f}"
-            f" | lambda {mean('lagrange_multiplier'):.2f} | per seed {rate[0]:,.0f} steps/s {rate[1]:,.0f} upd/s"
-            f" | ETA {_duration(eta) if math.isfinite(eta) else '?'}"
-        )
-        if not self.quiet:
-            print(text, flush=True)
-        return text
 
 
 if __name__ == "__main__":
