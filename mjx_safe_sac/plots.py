@@ -467,6 +467,9 @@ def plot_scaling(groups: Sequence[Group], target: int | None, out: Path) -> Path
         left.errorbar(envs, mid, yerr=err, marker="o", capsize=4, lw=2, color=METHOD_COLOURS.get(method),
                       label=f"{METHOD_LABELS.get(method, method)} ({mine[0]['episodes']:,} episodes)")  # fmt: skip
     left.set_xscale("log", base=2)
+    every = sorted({r["num_envs"] for r in rows})
+    left.set_xticks(every, [f"{n:,}" for n in every])
+    left.minorticks_off()
     left.set_xlabel("parallel envs")
     left.set_ylabel("collisions per training episode")
     left.set_title("Training collisions per episode (median; bars: min-max over seeds)", fontsize=12)
