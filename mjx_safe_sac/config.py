@@ -172,6 +172,9 @@ LAMBDA_CLOCKS = ("env_steps", "update")
 # "action": log pi of the [-1, 1] action; "joint": of the joint increment it is scaled to (the original
 # code's units: log pi - action_size * log(action_scale), ~15.97 nats more at the default scale).
 ENTROPY_UNITS = ("action", "joint")
+# How lambda moves (mjx_safe_sac/penalizers.py): "gradient", Adam on its loss (the paper); "pid", the PID
+# Lagrangian on the batch's cost rate.
+MULTIPLIER_RULES = ("gradient", "pid")
 # "default": flax's lecun-normal weights; "xavier": Xavier-uniform weights (the original code). Zero biases.
 NETWORK_INITS = ("default", "xavier")
 
@@ -192,6 +195,13 @@ class SACConfig:
     lambda_signal: str = "cost"  # "cost": sampled c - d (the code); "qc": Q_c(s, a) - d (the paper's text)
     lambda_term_scale: float = 1.0  # the original LM code multiplied the lambda term by 10
     lambda_min: float | None = None  # a floor lambda is clipped to after each step (None: no floor)
+    multiplier: str = "gradient"  # see MULTIPLIER_RULES; the pid_* fields are the "pid" rule's
+    pid_kp: float = 10.0  # on the smoothed error J - d
+    pid_ki: float = 1.0  # integral gain per lambda step
+    pid_kd: float = 0.0  # on the rise of the smoothed cost over pid_delay lambda steps
+    pid_delay: int = 10
+    pid_smoothing: float = 0.95  # EMA weight of the P and D terms' inputs
+    pid_lambda_max: float = 1000.0  # lambda's cap
     softplus_beta: float = 0.5
     learning_rate: float = 1e-4  # actor, critics, cost critic
     tau: float = 0.005
@@ -223,6 +233,17 @@ class SACConfig:
             "entropy_units",
             f"unknown units {self.entropy_units!r}, expected one of {ENTROPY_UNITS}",
         )
+        _check(
+            self.multiplier in MULTIPLIER_RULES,
+            "multiplier",
+            f"unknown rule {self.multiplier!r}, expected one of {MULTIPLIER_RULES}",
+        )
+        for name in ("pid_kp", "pid_ki", "pid_kd"):
+            _check_number(self, name, nonneg=True)
+        _check_int(self, "pid_delay", 1)
+        smoothing = _check_number(self, "pid_smoothing")
+        _check(0 <= smoothing < 1, "pid_smoothing", f"must be in [0, 1), got {smoothing}")
+        _check_number(self, "pid_lambda_max", positive=True)
         _check(
             self.network_init in NETWORK_INITS,
             "network_init",

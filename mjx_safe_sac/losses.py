@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from mjx_safe_sac import penalizers
 from mjx_safe_sac.config import SACConfig
 from mjx_safe_sac.networks import Networks, make_networks, sample_action
 from mjx_safe_sac.replay import Transition
@@ -80,6 +81,9 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
         critic_target = nets.critic.init(k_target, obs, action)
         cost_critic_target = nets.cost_critic.init(k_cost_target, obs, action)
     multiplier = jnp.asarray(cfg.lambda_init, jnp.float32)
+    lambda_opt = opts.multiplier.init(multiplier)
+    if cfg.multiplier == "pid":  # the rule's own state takes the optimizer's place
+        multiplier, lambda_opt = penalizers.pid_initial_multiplier(cfg), penalizers.pid_init(cfg)
     return AgentState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -90,7 +94,7 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
         critic_opt=opts.network.init(critic_params),
         cost_critic_opt=opts.network.init(cost_critic_params),
         lagrange_multiplier=multiplier,
-        lambda_opt=opts.multiplier.init(multiplier),
+        lambda_opt=lambda_opt,
         update_count=jnp.zeros((), jnp.int32),
     )
 
@@ -217,10 +221,19 @@ def make_update(
         grad, lambda_metrics = jax.grad(losses["lambda"], has_aux=True)(
             agent.lagrange_multiplier, cost_params, batch
         )
-        grad = total(grad)
-        stepped_multiplier, stepped_lambda_opt = step(
-            opts.multiplier, agent.lagrange_multiplier, agent.lambda_opt, grad
-        )
+        if cfg.multiplier == "pid":
+            signal = (
+                batch.cost
+                if cfg.lambda_signal == "cost"
+                else nets.cost_critic.apply(cost_params, batch.obs, batch.action)
+            )
+            cost_rate = mean(jnp.mean(signal))  # the whole batch's, over devices
+            stepped_multiplier, stepped_lambda_opt = penalizers.pid_step(cfg, agent.lambda_opt, cost_rate)
+        else:
+            grad = total(grad)
+            stepped_multiplier, stepped_lambda_opt = step(
+                opts.multiplier, agent.lagrange_multiplier, agent.lambda_opt, grad
+            )
         if cfg.lambda_min is not None:  # projected gradient step: lambda stays at or above its floor
             stepped_multiplier = jnp.maximum(stepped_multiplier, cfg.lambda_min)
         count = agent.update_count + 1

@@ -1,0 +1,56 @@
+"""How the Lagrange multiplier moves: each rule a small state and a pure update, chosen by ``multiplier``.
+
+- ``gradient`` (the default, the paper's): Adam on lambda's loss ``-softplus_beta(lambda) sum_batch(c - d)``
+  (``losses.make_update``; its state is the Adam state). lambda starts at ``lambda_init`` (-10) and is raw:
+  below 0 it rewards cost.
+- ``pid``: the PID Lagrangian (Stooke, Achiam & Abbeel 2020, "Responsive Safety in Reinforcement Learning
+  by PID Lagrangian Methods"), on the sampled batch's cost rate ``J = mean_batch(c)`` (or ``mean Q_c`` with
+  ``lambda_signal = "qc"``), once per lambda step:
+
+      e      = J - d
+      I      = max(0, I + k_i e)                         integral, never negative
+      e_p    = a_p e_p + (1 - a_p) e                     smoothed error, the P term's input
+      J_d    = a_d J_d + (1 - a_d) J                     smoothed cost, the D term's input
+      D      = max(0, J_d - J_d[delay steps ago])        only a rising cost pushes lambda up
+      lambda = clip(k_p e_p + I + k_d D, 0, lambda_max)
+
+  lambda starts at 0 and never rewards cost. The gains are in these units (a cost rate in [0, 1] against
+  d = 0.001, and lambda weighting Q_c, a discounted cost of up to 1 / (1 - gamma) = 100); they are untuned.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_safe_sac.config import SACConfig
+
+
+class PIDState(struct.PyTreeNode):
+    integral: jax.Array  # ()
+    smoothed_error: jax.Array  # () e_p
+    smoothed_cost: jax.Array  # () J_d
+    history: jax.Array  # (pid_delay,) the last pid_delay values of J_d, oldest first
+
+
+def pid_init(cfg: SACConfig) -> PIDState:
+    zero = jnp.zeros((), jnp.float32)
+    return PIDState(zero, zero, zero, jnp.zeros((cfg.pid_delay,), jnp.float32))
+
+
+def pid_initial_multiplier(cfg: SACConfig) -> jax.Array:
+    return jnp.asarray(0.0, jnp.float32)
+
+
+def pid_step(cfg: SACConfig, state: PIDState, cost_rate: jax.Array) -> tuple[jax.Array, PIDState]:
+    """One PID step on the batch's cost rate; returns (lambda, new state)."""
+    error = cost_rate - cfg.cost_limit
+    integral = jnp.maximum(0.0, state.integral + cfg.pid_ki * error)
+    smoothed_error = cfg.pid_smoothing * state.smoothed_error + (1.0 - cfg.pid_smoothing) * error
+    smoothed_cost = cfg.pid_smoothing * state.smoothed_cost + (1.0 - cfg.pid_smoothing) * cost_rate
+    derivative = jnp.maximum(0.0, smoothed_cost - state.history[0])
+    raw = cfg.pid_kp * smoothed_error + integral + cfg.pid_kd * derivative
+    multiplier = jnp.clip(raw, 0.0, cfg.pid_lambda_max)
+    history = jnp.concatenate([state.history[1:], smoothed_cost[None]])
+    return multiplier, PIDState(integral, smoothed_error, smoothed_cost, history)

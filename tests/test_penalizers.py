@@ -1,0 +1,105 @@
+"""The multiplier rules: the PID Lagrangian against a hand computation, and wired into training."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
+from mjx_safe_sac import penalizers
+from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig, TrainConfig
+from mjx_safe_sac.losses import init_agent, make_update
+from mjx_safe_sac.replay import Transition
+
+PID = SACConfig(multiplier="pid", pid_kp=2.0, pid_ki=0.5, pid_kd=3.0, pid_delay=2, pid_smoothing=0.5,
+                pid_lambda_max=1.0, cost_limit=0.1)  # fmt: skip
+
+
+def by_hand(rates: list[float]) -> list[float]:
+    """The PID equations of penalizers.py, step by step in plain Python."""
+    integral = e_p = j_d = 0.0
+    history = [0.0, 0.0]  # pid_delay = 2
+    out = []
+    for j in rates:
+        e = j - 0.1
+        integral = max(0.0, integral + 0.5 * e)
+        e_p = 0.5 * e_p + 0.5 * e
+        j_d = 0.5 * j_d + 0.5 * j
+        d = max(0.0, j_d - history[0])
+        out.append(min(max(2.0 * e_p + integral + 3.0 * d, 0.0), 1.0))
+        history = history[1:] + [j_d]
+    return out
+
+
+def test_pid_steps_match_a_hand_computation() -> None:
+    # Rising, then zero cost: the integral winds up and back down (never below 0), the derivative term
+    # only acts while the smoothed cost rises, and the cap holds at 1.
+    rates = [0.3, 0.5, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.9, 0.9]
+    state, got = penalizers.pid_init(PID), []
+    for j in rates:
+        lam, state = penalizers.pid_step(PID, state, jnp.asarray(j, jnp.float32))
+        got.append(float(lam))
+    np.testing.assert_allclose(got, by_hand(rates), rtol=1e-6, atol=1e-7)
+    assert max(got) == 1.0 and min(got) == 0.0  # the clip at both ends was exercised
+    assert float(state.integral) >= 0.0
+
+
+def _batch(cost: float) -> Transition:
+    n, k = 64, jax.random.split(jax.random.PRNGKey(0), 4)
+    return Transition(
+        obs=jax.random.normal(k[0], (n, 48)), action=jax.random.uniform(k[1], (n, 6), minval=-1, maxval=1),
+        reward=jax.random.normal(k[2], (n,)), cost=jnp.where(jnp.arange(n) < cost * n, 1.0, 0.0),
+        next_obs=jax.random.normal(k[3], (n, 48)), terminal=jnp.zeros((n,)),
+    )  # fmt: skip
+
+
+def test_the_update_takes_pid_steps_on_the_batch_cost_rate() -> None:
+    cfg = dataclasses.replace(PID, hidden_sizes=(16, 16), batch_size=64, lambda_update_every=1)
+    agent = init_agent(cfg, 48, 6, jax.random.PRNGKey(1))
+    assert float(agent.lagrange_multiplier) == 0.0  # PID's lambda starts at 0, not at lambda_init
+    update = jax.jit(make_update(cfg, 6))
+    lams = []
+    for step, rate in enumerate((0.25, 0.5, 0.0)):
+        agent, _ = update(agent, _batch(rate), jax.random.PRNGKey(step))
+        lams.append(float(agent.lagrange_multiplier))
+    np.testing.assert_allclose(lams, by_hand([0.25, 0.5, 0.0]), rtol=1e-6, atol=1e-7)
+
+
+def test_the_gradient_rule_is_the_default() -> None:
+    assert SACConfig().multiplier == "gradient"
+    agent = init_agent(SACConfig(hidden_sizes=(8,)), 48, 6, jax.random.PRNGKey(0))
+    assert float(agent.lagrange_multiplier) == -10.0  # lambda_init, Adam's state beside it
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [({"multiplier": "augmented"}, "multiplier"), ({"pid_delay": 0}, "pid_delay"),
+     ({"pid_smoothing": 1.0}, "pid_smoothing"), ({"pid_ki": -1.0}, "pid_ki"),
+     ({"pid_lambda_max": 0.0}, "pid_lambda_max")],
+)  # fmt: skip
+def test_bad_pid_settings_name_their_field(kwargs: dict, field: str) -> None:
+    with pytest.raises(ConfigError, match=f"^{field}: "):
+        SACConfig(**kwargs)
+
+
+def test_a_pid_run_trains() -> None:
+    """A few real iterations with the PID rule: lambda stays in [0, cap] and training stays finite."""
+    from mjx_safe_sac.train import make_trainer
+
+    cfg = Config(
+        env=EnvConfig(max_episode_steps=40),
+        sac=SACConfig(multiplier="pid", hidden_sizes=(16, 16), batch_size=64),
+        train=TrainConfig(num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096,
+                          warmup_steps=128),
+    )  # fmt: skip
+    trainer = make_trainer(cfg)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    iteration = jax.jit(trainer.iteration)
+    for _ in range(6):
+        state, metrics, _ = iteration(state)
+    assert float(metrics["learning"]) == 1.0 and float(metrics["all_finite"]) == 1.0
+    assert 0.0 <= float(metrics["lagrange_multiplier"]) <= cfg.sac.pid_lambda_max
