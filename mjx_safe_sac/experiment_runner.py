@@ -163,6 +163,34 @@ def _start_afresh(group: Group, dirs: list[Path]) -> None:
         _write_json(d / CONFIG_FILE, group.seed_config(seed).to_dict())
 
 
+def _check_same_configs(group: Group, dirs: list[Path]) -> None:
+    """Refuse to continue a configuration whose seeds' config.json (written when it started) differs from
+    what the experiment expands to now (a changed default, an edited file): the run would not be the one
+    its checkpoint came from. Fields the file lacks read as their defaults, as everywhere."""
+    import dataclasses
+
+    from mjx_safe_sac.config import Config, ConfigError
+
+    for seed, d in zip(group.seeds, dirs):
+        path = d / CONFIG_FILE
+        try:
+            written = Config.from_dict(json.loads(path.read_text()))
+        except (OSError, ValueError, ConfigError, TypeError) as exc:
+            raise ResumeError(f"--resume: {path}: unreadable ({exc})") from None
+        now = group.seed_config(seed)
+        for section in ("env", "sac", "train"):
+            for f in dataclasses.fields(getattr(now, section)):
+                was, value = (
+                    getattr(getattr(written, section), f.name),
+                    getattr(getattr(now, section), f.name),
+                )
+                if was != value and f.name != "total_steps":  # rewritten to the steps run once done
+                    raise ResumeError(
+                        f"--resume: {path}: {section}.{f.name} was {was!r} when the run started, the "
+                        f"experiment now gives {value!r}; the run would not be the checkpointed one"
+                    )
+
+
 def run_group(
     group: Group,
     plan: Plan,
@@ -205,6 +233,7 @@ def run_group(
     seeds = (*group.seeds, *padding)
     done_iterations, earlier_train_s = 0, 0.0
     if saved:
+        _check_same_configs(group, dirs)
         step = saved[-1]
         try:
             meta = checkpoint.read_meta(group_dir, step)

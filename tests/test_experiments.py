@@ -348,6 +348,20 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path, capsy
     proc.wait()
     record = json.loads((part / EXPERIMENT_FILE).read_text())
     assert [c["status"] for c in record["configurations"]] == ["done", "running"]
+    # A seed whose config.json no longer matches what the experiment expands to is refused, untouched.
+    config_file = part / "lagrangian" / "seed1" / "config.json"
+    original = config_file.read_text()
+    edited = json.loads(original)
+    edited["sac"]["alpha"] = 0.3
+    config_file.write_text(json.dumps(edited))
+    rows_before = (part / "lagrangian" / "seed1" / "metrics.jsonl").read_bytes()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["--resume", str(part), "--quiet"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "sac.alpha was 0.3" in err, err
+    assert (part / "lagrangian" / "seed1" / "metrics.jsonl").read_bytes() == rows_before
+    config_file.write_text(original)
     assert main(["--resume", str(part), "--quiet"]) == 0
     record = json.loads((part / EXPERIMENT_FILE).read_text())
     assert record["status"] == "done" and [c["status"] for c in record["configurations"]] == ["done", "done"]
