@@ -299,7 +299,8 @@ class TrainConfig:
     # checkpoint_every) mean the same amount of experience at any env count.
     steps_per_iteration: int | None = None
     # Gradient updates per vector step; None: num_envs / env_steps_per_update, the same number of updates
-    # per env step at any env count. A number given here wins over env_steps_per_update.
+    # per env step at any env count (with steps_per_iteration given, the nearest whole number of updates
+    # per iteration, at least one). A number given here wins over env_steps_per_update.
     updates_per_step: float | None = None
     env_steps_per_update: float = 64.0  # one update per 64 env steps over all envs (1 per vector step at 64)
     buffer_size: int = 300_000
@@ -321,13 +322,15 @@ class TrainConfig:
         _check_int(self, "num_envs", 1)
         _check_int(self, "total_steps", 1)
         _check_number(self, "env_steps_per_update", positive=True)
+        if self.steps_per_iteration is not None:
+            _check_int(self, "steps_per_iteration", 1)
         ratio_field = "env_steps_per_update"
         if self.updates_per_step is not None:
             _check_number(self, "updates_per_step", nonneg=True)
             ratio_field = "updates_per_step"
         ups = self._updates_per_vector_step()
         if self.steps_per_iteration is not None:
-            steps = _check_int(self, "steps_per_iteration", 1)
+            steps = self.steps_per_iteration
             _check(
                 (ups * steps).denominator == 1,
                 ratio_field,
@@ -362,7 +365,12 @@ class TrainConfig:
         # Exact arithmetic (floats are binary fractions), so "a whole number of updates" is decided exactly.
         if self.updates_per_step is not None:
             return Fraction(self.updates_per_step)
-        return Fraction(self.num_envs) / Fraction(self.env_steps_per_update)
+        ratio = Fraction(self.num_envs) / Fraction(self.env_steps_per_update)
+        if self.steps_per_iteration is None:
+            return ratio  # the automatic iteration is sized to make its updates whole
+        # A given iteration length: the whole number of updates nearest the ratio's, at least one.
+        steps = self.steps_per_iteration
+        return Fraction(max(1, round(ratio * steps)), steps)
 
     def _auto_steps_per_iteration(self, ups: Fraction) -> int:
         # The smallest multiple of ups' denominator (so the updates are whole) at or above the vector steps

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from fractions import Fraction
 
 import pytest
@@ -26,10 +27,11 @@ def test_defaults_at_64_envs_are_the_runs_before_the_automatic_ratio() -> None:
 def test_one_update_per_64_env_steps_at_any_env_count(num_envs: int) -> None:
     tc = train(num_envs=num_envs)
     assert Fraction(tc.updates_per_iteration, tc.env_steps_per_iteration) == Fraction(1, 64)
-    # An iteration is about ITERATION_ENV_STEPS env steps: at least one vector step, and no more vector
-    # steps than a whole number of updates needs beyond that.
-    assert tc.env_steps_per_iteration >= min(ITERATION_ENV_STEPS, num_envs) * 0.5
-    assert tc.vector_steps_per_iteration <= max(1, round(ITERATION_ENV_STEPS / num_envs)) + 64
+    # An iteration is about ITERATION_ENV_STEPS env steps: the smallest multiple of 64 / gcd(num_envs, 64)
+    # vector steps (what makes num_envs x steps / 64 whole) at or above the ~1,024-env-step length.
+    wanted = max(1, round(ITERATION_ENV_STEPS / num_envs))
+    step = 64 // math.gcd(num_envs, 64)
+    assert tc.vector_steps_per_iteration == -(-wanted // step) * step
     # lambda's rate per lambda step is the same, so it moves as far per env step at any env count.
     assert Config(train=tc).lambda_learning_rate_per_step == pytest.approx(0.064)
 
@@ -44,12 +46,25 @@ def test_the_ratio_is_a_field_and_explicit_values_win() -> None:
 
 
 @pytest.mark.parametrize(
+    ("num_envs", "steps", "updates"),
+    [(2, 16, 1), (4, 5, 1), (64, 3, 3), (100, 16, 25), (96, 1, 2), (8, 8, 1)],
+)
+def test_a_given_iteration_length_gets_the_nearest_whole_number_of_updates(num_envs, steps, updates) -> None:
+    """A tiny run (2 envs, 16 vector steps: 32 env steps, half an update at 1 per 64) still trains: the
+    iteration's updates are rounded to the nearest whole number, at least one, and lambda's rate follows
+    the ratio actually used."""
+    tc = train(num_envs=num_envs, steps_per_iteration=steps)
+    assert (tc.vector_steps_per_iteration, tc.updates_per_iteration) == (steps, updates)
+    env_steps_per_update = num_envs * steps / updates
+    assert Config(train=tc).lambda_learning_rate_per_step == pytest.approx(0.001 * env_steps_per_update)
+
+
+@pytest.mark.parametrize(
     ("kwargs", "field"),
     [
         ({"env_steps_per_update": 0.0}, "env_steps_per_update"),
         ({"env_steps_per_update": 0.3}, "env_steps_per_update"),  # no whole number of updates in sight
         ({"updates_per_step": 0.3}, "updates_per_step"),
-        ({"num_envs": 4, "steps_per_iteration": 5}, "env_steps_per_update"),  # 5 x 4 / 64 is not whole
         ({"updates_per_step": -1.0}, "updates_per_step"),
         ({"steps_per_iteration": 0}, "steps_per_iteration"),
     ],
