@@ -211,7 +211,6 @@ def run_group(
 
     from mjx_safe_sac import checkpoint
     from mjx_safe_sac import metrics as metrics_lib
-    from mjx_safe_sac.metrics import RunLogger
     from mjx_safe_sac.train import completed_episodes, make_trainer
 
     t_start = time.perf_counter()
@@ -272,7 +271,7 @@ def run_group(
     compile_s = time.perf_counter() - t_compile
 
     purge = done_iterations * tc.env_steps_per_iteration + 1 if done_iterations else None
-    loggers = [RunLogger(d, tensorboard=tensorboard, purge_step=purge) for d in dirs]
+    loggers = [metrics_lib.RunLogger(d, tensorboard=tensorboard, purge_step=purge) for d in dirs]
     progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet)
     steps, reached = done_iterations * tc.env_steps_per_iteration, None if plan.episodes is None else False
     rates: list[tuple[float, float]] = []

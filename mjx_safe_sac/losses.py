@@ -14,6 +14,7 @@ Lambda enters the actor loss raw (it starts at -10, which the paper says encoura
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -164,6 +165,16 @@ def make_losses(
     }
 
 
+def device_mean(tree: Any, axis_name: str | None) -> Any:
+    """The mean over the devices of a data-parallel run (``axis_name``), or ``tree`` on one device."""
+    return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+
+
+def device_sum(tree: Any, axis_name: str | None) -> Any:
+    """The sum over the devices of a data-parallel run (``axis_name``), or ``tree`` on one device."""
+    return tree if axis_name is None else jax.lax.psum(tree, axis_name)
+
+
 def make_update(
     cfg: SACConfig,
     action_size: int,
@@ -184,11 +195,8 @@ def make_update(
     opts = make_optimizers(cfg, lambda_learning_rate)
     losses = make_losses(cfg, nets, log_prob_offset)
 
-    def mean(tree: Any) -> Any:
-        return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
-
-    def total(tree: Any) -> Any:
-        return tree if axis_name is None else jax.lax.psum(tree, axis_name)
+    mean = functools.partial(device_mean, axis_name=axis_name)
+    total = functools.partial(device_sum, axis_name=axis_name)
 
     def step(opt: optax.GradientTransformation, params: Params, opt_state: Any, grads: Params):
         updates, opt_state = opt.update(grads, opt_state, params)
@@ -218,10 +226,8 @@ def make_update(
         grads = mean(grads)
         actor_params, actor_opt = step(opts.network, agent.actor_params, agent.actor_opt, grads)
 
-        grad, lambda_metrics = jax.grad(losses["lambda"], has_aux=True)(
-            agent.lagrange_multiplier, cost_params, batch
-        )
-        if cfg.multiplier == "pid":
+        if cfg.multiplier == "pid":  # no gradient: the loss is reported only
+            _, lambda_metrics = losses["lambda"](agent.lagrange_multiplier, cost_params, batch)
             signal = (
                 batch.cost
                 if cfg.lambda_signal == "cost"
@@ -230,6 +236,9 @@ def make_update(
             cost_rate = mean(jnp.mean(signal))  # the whole batch's, over devices
             stepped_multiplier, stepped_lambda_opt = penalizers.pid_step(cfg, agent.lambda_opt, cost_rate)
         else:
+            grad, lambda_metrics = jax.grad(losses["lambda"], has_aux=True)(
+                agent.lagrange_multiplier, cost_params, batch
+            )
             grad = total(grad)
             stepped_multiplier, stepped_lambda_opt = step(
                 opts.multiplier, agent.lagrange_multiplier, agent.lambda_opt, grad

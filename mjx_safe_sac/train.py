@@ -13,6 +13,7 @@ The Python loop around it (in the CLI) only logs and saves.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -23,7 +24,7 @@ from flax import struct
 from mjx_safe_sac import env as env_lib
 from mjx_safe_sac import replay
 from mjx_safe_sac.config import Config
-from mjx_safe_sac.losses import AgentState, init_agent, make_update, softplus_beta
+from mjx_safe_sac.losses import AgentState, device_mean, device_sum, init_agent, make_update, softplus_beta
 from mjx_safe_sac.networks import make_networks, sample_action
 
 TOTAL_KEYS = ("episodes", "violations", "collisions", "goals")
@@ -129,11 +130,8 @@ def make_trainer(cfg: Config) -> Trainer:
     update = make_update(sac, action_size, cfg.lambda_learning_rate_per_step, cfg.log_prob_offset, axis)
     learning_starts = max(tc.warmup_steps, sac.batch_size)
 
-    def total(x: Any) -> Any:  # over devices (identity on one)
-        return x if axis is None else jax.lax.psum(x, axis)
-
-    def mean(x: Any) -> Any:
-        return x if axis is None else jax.lax.pmean(x, axis)
+    total = functools.partial(device_sum, axis_name=axis)  # over devices (identity on one)
+    mean = functools.partial(device_mean, axis_name=axis)
 
     def init(key: jax.Array) -> TrainState:
         k_agent, k_env, k_next = jax.random.split(key, 3)
