@@ -13,9 +13,10 @@ this shared machine hits both sides alike.
   run on one thread and two devices do not share cores.
 - ``experiment``: ``--seeds`` seeds of that run as one vmapped program, sharded over the devices when there
   are N (experiments.py's path), seconds per iteration.
+- ``processes``: the split run over N processes of one host device each (``jax.distributed``, gloo
+  collectives over TCP on 127.0.0.1), the multi-host path run on one machine.
 
 ``python bench/scaling.py --json scaling.json`` prints a table and writes the medians and every repeat.
-Several processes (``jax.distributed``) are not built yet, so there is no ``processes`` entry.
 """
 
 from __future__ import annotations
@@ -38,8 +39,12 @@ from mjx_safe_sac.experiment_runner import seed_sharding
 from mjx_safe_sac.train import make_trainer
 
 mode, seeds, iters = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+if mode == "processes":  # argv[4:]: coordinator, process count, this process's id
+    from mjx_safe_sac import distributed
+    distributed.initialize(sys.argv[4], int(sys.argv[5]), int(sys.argv[6]))
 n = jax.device_count()
-train = TrainConfig(warmup_steps=1024, devices=n if mode.startswith("split") else 1)  # learning from iteration 2 on
+split = mode.startswith("split") or mode == "processes"
+train = TrainConfig(warmup_steps=1024, devices=n if split else 1)  # learning from iteration 2 on
 sac = SACConfig(batch_size=256 // n if mode == "half_batch" else 256)
 cfg = Config(train=train, sac=sac)
 trainer = make_trainer(cfg)
@@ -64,7 +69,7 @@ for _ in range(iters):
 jax.block_until_ready(state)
 dt = (time.perf_counter() - t) / iters
 tc = cfg.train
-print(json.dumps({"devices": jax.local_device_count(), "seconds_per_iteration": dt,
+print(json.dumps({"devices": jax.device_count(), "seconds_per_iteration": dt,
                   "env_steps_per_s": tc.env_steps_per_iteration / dt, "updates_per_s": tc.updates_per_iteration / dt}))
 """
 
@@ -83,6 +88,32 @@ def measure(devices: int, mode: str, seeds: int, iterations: int) -> dict:
             f"scaling.py: error: the {mode} child with {devices} devices failed: {proc.stderr[-500:]}"
         )
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def measure_processes(processes: int, iterations: int) -> dict:
+    """The split run over ``processes`` processes of one device each; process 0's figures."""
+    import socket
+
+    with socket.socket() as probe:  # a free port for the coordinator
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    args = ["processes", "1", str(iterations), f"127.0.0.1:{port}", str(processes)]
+    children = [
+        subprocess.Popen(
+            [sys.executable, "-c", CHILD, *args, str(i)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for i in range(processes)
+    ]
+    outputs = [c.communicate(timeout=1200) for c in children]
+    for i, (c, (_, err)) in enumerate(zip(children, outputs)):
+        if c.returncode != 0:
+            raise SystemExit(f"scaling.py: error: process {i} of {processes} failed: {err[-500:]}")
+    return json.loads(outputs[0][0].strip().splitlines()[-1])
 
 
 def main() -> None:
@@ -105,13 +136,18 @@ def main() -> None:
         "half_batch": [(args.devices, "half_batch")],
         "split_one_thread": [(args.devices, "split_one_thread")],
         "experiment": [(1, "experiment"), (args.devices, "experiment")],
+        "processes": [(args.devices, "processes")],
     }
     raw: dict[str, dict[str, list[dict]]] = {key: {} for key in cases}
     load_before = os.getloadavg()
     for r in range(args.repeats):
         for key, sides in cases.items():
             for d, mode in sides if r % 2 == 0 else sides[::-1]:
-                raw[key].setdefault(str(d), []).append(measure(d, mode, args.seeds, args.iterations))
+                if mode == "processes":
+                    row = measure_processes(d, args.iterations)
+                else:
+                    row = measure(d, mode, args.seeds, args.iterations)
+                raw[key].setdefault(str(d), []).append(row)
     med = {
         key: {
             d: {m: statistics.median(x[m] for x in rows) for m in rows[0] if m != "devices"}
@@ -122,8 +158,10 @@ def main() -> None:
     one, many = str(counts[0]), str(counts[1])
     dev, half, exp = med["devices"], med["half_batch"][many], med["experiment"]
     one_thread = med["split_one_thread"][many]
+    procs = med["processes"][many]
     result = {
         "devices": {d: {k: v[k] for k in ("env_steps_per_s", "updates_per_s")} for d, v in dev.items()},
+        "processes": {many: {k: procs[k] for k in ("env_steps_per_s", "updates_per_s")}},
         "half_batch_one_device": {k: half[k] for k in ("env_steps_per_s", "updates_per_s")},
         "split_one_thread_per_device": {k: one_thread[k] for k in ("env_steps_per_s", "updates_per_s")},
         "experiment": {d: {"seconds": v["seconds_per_iteration"]} for d, v in exp.items()},
@@ -131,6 +169,7 @@ def main() -> None:
             "split_run_updates_per_s": dev[many]["updates_per_s"] / dev[one]["updates_per_s"],
             "split_run_vs_half_batch": dev[many]["updates_per_s"] / half["updates_per_s"],
             "experiment_speedup": exp[one]["seconds_per_iteration"] / exp[many]["seconds_per_iteration"],
+            "processes_updates_per_s": procs["updates_per_s"] / dev[one]["updates_per_s"],
         },
         "seeds": args.seeds,
         "load_average_before_after": [load_before, os.getloadavg()],
@@ -150,6 +189,8 @@ def main() -> None:
     print(
         f"| split, one thread per device (--xla_cpu_multi_thread_eigen=false): updates/s | | {t:.1f} | {t / s1:.2f} |"
     )
+    p = procs["updates_per_s"]
+    print(f"| split over {n} processes (jax.distributed, gloo): updates/s | | {p:.1f} | {p / s1:.2f} |")
     e1, e2 = exp[one]["seconds_per_iteration"], exp[many]["seconds_per_iteration"]
     print(f"| {args.seeds} seeds vmapped: s per iteration | {e1:.3f} | {e2:.3f} | {e1 / e2:.2f}x faster |")
     print(f"load average before {load_before}, after {os.getloadavg()}")

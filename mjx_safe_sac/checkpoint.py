@@ -260,7 +260,14 @@ def open_manager(run_dir: Path, keep: int | None = None) -> Any:
     # then raises; it is reported here as a one-line CheckpointError instead.
     absl_logging.set_verbosity(absl_logging.FATAL)
     _quiet_orbax_aftermath()
+    # A multi-process run: process 0 writes alone, from a host copy of the whole state, and each process
+    # reads alone on resume; so orbax's world is this process (no barriers with the others).
+    me = jax.process_index()
+    solo = ocp.options.MultiprocessingOptions(
+        primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"process{me}"
+    )
     options = ocp.CheckpointManagerOptions(
+        multiprocessing_options=solo if jax.process_count() > 1 else ocp.options.MultiprocessingOptions(),
         max_to_keep=keep,
         enable_async_checkpointing=False,
         create=keep is not None,
@@ -382,7 +389,7 @@ def restore_checkpoint(run_dir: Path, step: int, template: Any, meta: dict[str, 
         raise CheckpointError(f"{where}: unreadable checkpoint (its array index state/_METADATA is missing)")
     stored = _flatten_tree(dict(getattr(index, "tree", index)))
     _check_stored_arrays(where, stored, wanted)
-    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     target = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), state_tree(template)
     )

@@ -50,14 +50,17 @@ class SafeReachEnv:
         self.cfg = cfg or EnvConfig()
         self.mj_model = mujoco.MjModel.from_xml_path(self.cfg.model_file)
         self.index = task.model_index(self.mj_model)
-        self.model = mjx.put_model(self.mj_model)
+        # This process's own device: MJX's default, jax.devices()[0], belongs to process 0 in a
+        # multi-process run, and a constant on it cannot be compiled into the others' programs.
+        device = jax.local_devices()[0]
+        self.model = mjx.put_model(self.mj_model, device=device)
 
         # The home pose never changes: compute its kinematics once with MuJoCo C, so an auto-reset is a
         # select instead of a second MJX kinematics pass per step.
         home = mujoco.MjData(self.mj_model)
         home.qpos[:] = self.cfg.home_qpos
         mujoco.mj_kinematics(self.mj_model, home)
-        self.home_data = mjx.put_data(self.mj_model, home)
+        self.home_data = mjx.put_data(self.mj_model, home, device=device)
         self._home_points = jnp.asarray(
             task.link_points(home.xipos, home.site_xpos, self.index, np), dtype=jnp.float32
         )

@@ -15,6 +15,7 @@ Lambda enters the actor loss raw (it starts at -10, which the paper says encoura
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -165,14 +166,30 @@ def make_losses(
     }
 
 
+def _all_reduce(tree: Any, reduce: Callable[[jax.Array, str], jax.Array], axis_name: str) -> Any:
+    """One collective for the whole tree: its float32 leaves travel as one flat vector. Across processes
+    each collective is a network round trip, so a network's gradient in one costs one trip, not one per
+    layer; the sums are the same, element by element."""
+    leaves, treedef = jax.tree.flatten(tree)
+    if len(leaves) < 2 or any(jnp.asarray(x).dtype != jnp.float32 for x in leaves):
+        return reduce(tree, axis_name)
+    flat = reduce(jnp.concatenate([jnp.ravel(x) for x in leaves]), axis_name)
+    out, start = [], 0
+    for x in leaves:
+        size = math.prod(jnp.shape(x))
+        out.append(flat[start : start + size].reshape(jnp.shape(x)))
+        start += size
+    return jax.tree.unflatten(treedef, out)
+
+
 def device_mean(tree: Any, axis_name: str | None) -> Any:
     """The mean over the devices of a data-parallel run (``axis_name``), or ``tree`` on one device."""
-    return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+    return tree if axis_name is None else _all_reduce(tree, jax.lax.pmean, axis_name)
 
 
 def device_sum(tree: Any, axis_name: str | None) -> Any:
     """The sum over the devices of a data-parallel run (``axis_name``), or ``tree`` on one device."""
-    return tree if axis_name is None else jax.lax.psum(tree, axis_name)
+    return tree if axis_name is None else _all_reduce(tree, jax.lax.psum, axis_name)
 
 
 def make_update(

@@ -278,13 +278,16 @@ def make_trainer(cfg: Config) -> Trainer:
         ts = ts.replace(**{f: jax.tree.map(lambda x: x[0], getattr(ts, f)) for f in own_fields})
         ts, metrics, episodes = local_iteration(ts)
         ts = ts.replace(**{f: jax.tree.map(lambda x: x[None], getattr(ts, f)) for f in own_fields})
+        # Episode records (n_steps, local_envs) per device join on the env axis, in global env order, on
+        # every device: the host logs them, and in a multi-process run a process sees only its own devices.
+        episodes = jax.tree.map(lambda x: jax.lax.all_gather(x, axis, axis=1, tiled=True), episodes)
         return ts, metrics, episodes
 
-    # Episode records (n_steps, local_envs) per device join on the env axis, in global env order. The
-    # replication checker is off: MJX's zero-size arrays lose their device-varying type inside its step
-    # (the agent, counters and metrics are replicated by construction: pmean'd gradients, psum'd counts).
+    # The replication checker is off: MJX's zero-size arrays lose their device-varying type inside its step
+    # (the agent, counters, metrics and episodes are replicated by construction: pmean'd gradients, psum'd
+    # counts, gathered records).
     iteration = jax.shard_map(
-        per_device, mesh=mesh, in_specs=(specs,), out_specs=(specs, P(), P(None, axis)), check_vma=False
+        per_device, mesh=mesh, in_specs=(specs,), out_specs=(specs, P(), P()), check_vma=False
     )
     sharding = jax.tree.map(
         lambda spec: jax.sharding.NamedSharding(mesh, spec), specs, is_leaf=lambda x: isinstance(x, P)

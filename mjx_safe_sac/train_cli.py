@@ -195,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
         f"{', '.join(flag(f) for f in RESUMABLE_FIELDS)})",
     )
     add_protocol_option(parser)
+    add_process_options(parser)
     parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard scalars")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     for section, cls in SECTIONS:
@@ -214,6 +215,33 @@ def add_protocol_option(parser: argparse.ArgumentParser) -> None:
         "x10, entropy in joint units, its goal region and time limits, no warm-up, 3 x 128 Xavier networks, "
         "lambda on the env-step clock; see README)",
     )
+
+
+def add_process_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group(
+        "multi-process options (one run over several processes or hosts; all three together, see README)"
+    )
+    group.add_argument("--coordinator", metavar="HOST:PORT", default=None, help="process 0's address")
+    group.add_argument("--num-processes", type=int, default=None, help="processes in the run")
+    group.add_argument("--process-id", type=int, default=None, help="this process's index, 0 writes the run")
+
+
+def join_processes(args: argparse.Namespace) -> None:
+    """Start or join a multi-process run if the flags ask for one; before any JAX computation."""
+    from mjx_safe_sac import distributed
+
+    try:
+        wanted = distributed.check_flags(args.coordinator, args.num_processes, args.process_id)
+    except distributed.DistributedError as exc:
+        fail(str(exc))
+    if not wanted:
+        return
+    if args.resume is None and args.out is None:  # a default name holds the time, which differs
+        fail("--out: a multi-process run needs it (every process must name the same run directory)")
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except Exception as exc:  # jax raises RuntimeError/XlaRuntimeError with a long status text
+        fail(f"--coordinator {args.coordinator}: cannot join the run ({str(exc).splitlines()[0]})")
 
 
 def config_from_args(args: argparse.Namespace, base: Config | None = None) -> Config:
@@ -267,7 +295,15 @@ def prepare_run_dir(out: Path) -> None:
 
 
 def check_devices(cfg: Config) -> None:
-    """Refuse, before anything is written, a --devices this machine does not have."""
+    """Refuse, before anything is written, a --devices this machine does not have; a multi-process run
+    uses every process's devices (each process steps its own share)."""
+    import jax
+
+    if jax.process_count() > 1 and cfg.train.devices != jax.device_count():
+        fail(
+            f"--devices: a run over {jax.process_count()} processes uses all {jax.device_count()} of their "
+            f"devices, got {cfg.train.devices}"
+        )
     if cfg.train.devices == 1:
         return
     from mjx_safe_sac.train import device_mesh
@@ -312,8 +348,10 @@ def main(argv: list[str] | None = None) -> int:
             args.out
             or Path("runs") / f"{cfg.sac.method}-seed{cfg.train.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         )
+        join_processes(args)
         check_devices(cfg)
-        prepare_run_dir(out)
+        if _is_main_process():
+            prepare_run_dir(out)
         return run(cfg, out, tensorboard=not args.no_tensorboard, quiet=args.quiet)
     except KeyboardInterrupt:
         where = args.resume or args.out
@@ -321,17 +359,26 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"interrupted{hint}", EXIT_INTERRUPTED)
 
 
+def _is_main_process() -> bool:
+    from mjx_safe_sac import distributed
+
+    return distributed.is_main_process()
+
+
 def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -> int:
-    """Train from scratch into ``out`` (which must exist). JAX is imported only here, after validation."""
+    """Train from scratch into ``out`` (which must exist on process 0). JAX computes only from here on,
+    after validation."""
     import jax
 
     from mjx_safe_sac.checkpoint import atomic_write_bytes
     from mjx_safe_sac.train import make_trainer
 
-    _write_config(out, cfg, atomic_write_bytes)
+    main_process = _is_main_process()
+    if main_process:
+        _write_config(out, cfg, atomic_write_bytes)
     trainer = make_trainer(cfg)
     tc = cfg.train
-    if not quiet:
+    if not quiet and main_process:
         print(f"devices: {_devices_line(tc.devices)}", flush=True)
         print(
             f"training {cfg.sac.method} on {tc.num_envs} envs for {tc.total_steps:,} env steps "
@@ -350,7 +397,10 @@ def _devices_line(used: int) -> str:
     devices = jax.devices()
     kinds = sorted({d.device_kind for d in devices[:used]})
     split = f", the run split over {used}" if used > 1 else ""
-    return f"{used} of {len(devices)} {jax.default_backend()} device(s) ({', '.join(kinds)}){split}"
+    processes = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    return (
+        f"{used} of {len(devices)} {jax.default_backend()} device(s){processes} ({', '.join(kinds)}){split}"
+    )
 
 
 def _update_ratio(tc: TrainConfig) -> str:
@@ -379,12 +429,15 @@ def resume(args: argparse.Namespace) -> int:
         cfg = config_from_args(args, base=read_run_config(run_dir))
     except ConfigError as exc:
         fail(config_error_message(exc))
-    _check_writable(run_dir, "--resume")
+    join_processes(args)
+    main_process = _is_main_process()
+    if main_process:
+        _check_writable(run_dir, "--resume")
     check_devices(cfg)
 
     import jax
 
-    from mjx_safe_sac import checkpoint, metrics
+    from mjx_safe_sac import checkpoint, distributed, metrics
     from mjx_safe_sac.train import make_trainer
 
     try:
@@ -411,17 +464,19 @@ def resume(args: argparse.Namespace) -> int:
         template = jax.eval_shape(trainer.init, jax.random.PRNGKey(cfg.train.seed))
         state = checkpoint.restore_checkpoint(run_dir, step, template, meta)
         if trainer.state_sharding is not None:  # a run split over devices: each gets its shard back
-            state = jax.device_put(state, trainer.state_sharding)
+            state = distributed.place(state, trainer.state_sharding)
     except (checkpoint.CheckpointError, metrics.RunFilesError) as exc:
         fail(str(exc))
     if (int(state.iteration), int(state.env_steps)) != (step, meta["env_steps"]):
         fail(f"{where}: holds iteration {int(state.iteration)}, its metadata says {step}")
 
-    # Everything checked: from here on the run directory changes.
-    _write_config(run_dir, cfg, checkpoint.atomic_write_bytes)
-    metrics.truncate(run_dir / metrics.METRICS_FILE, keep_metrics)
-    metrics.truncate(run_dir / metrics.EPISODES_FILE, keep_episodes)
-    if not args.quiet:
+    # Everything checked: from here on the run directory changes (process 0 alone writes it).
+    if main_process:
+        _write_config(run_dir, cfg, checkpoint.atomic_write_bytes)
+        metrics.truncate(run_dir / metrics.METRICS_FILE, keep_metrics)
+        metrics.truncate(run_dir / metrics.EPISODES_FILE, keep_episodes)
+    if not args.quiet and main_process:
+        print(f"devices: {_devices_line(cfg.train.devices)}", flush=True)
         print(
             f"resuming {run_dir} from checkpoint {step} ({meta['env_steps']:,} env steps) to "
             f"{cfg.train.total_steps:,} env steps; compiling...",
@@ -452,7 +507,7 @@ def train_loop(
     checkpoint every ``checkpoint_every`` and at the end, then write params.msgpack."""
     import jax
 
-    from mjx_safe_sac import checkpoint
+    from mjx_safe_sac import checkpoint, distributed
     from mjx_safe_sac.metrics import Progress, RunLogger
     from mjx_safe_sac.train import completed_episodes, nonfinite_quantities
 
@@ -460,9 +515,14 @@ def train_loop(
     # Donating the state lets XLA update the replay buffer in place instead of copying it each iteration.
     iteration = jax.jit(trainer.iteration, donate_argnums=0)
     saved_config = cfg.to_dict()
+    # In a multi-process run the others compute, take part in gathering each checkpoint, and write nothing.
+    main_process = distributed.is_main_process()
+    quiet = quiet or not main_process
+    manager, logger = _NoWrites(), _NoWrites()
     try:
-        manager = checkpoint.open_manager(out, keep=tc.keep_checkpoints)
-        logger = RunLogger(out, tensorboard=tensorboard, purge_step=purge_step)
+        if main_process:
+            manager = checkpoint.open_manager(out, keep=tc.keep_checkpoints)
+            logger = RunLogger(out, tensorboard=tensorboard, purge_step=purge_step)
     except (checkpoint.CheckpointError, OSError) as exc:
         fail(str(exc), EXIT_WRITE_FAILED)
     last_saved = manager.latest_step()
@@ -491,10 +551,13 @@ def train_loop(
             row = logger.log(row, completed_episodes(episodes, steps_before, tc.num_envs))
             if i % tc.checkpoint_every == 0 or i == tc.num_iterations:
                 logger.sync()  # the rows a checkpoint vouches for are on disk before it is
-                last_saved = checkpoint.save_checkpoint(manager, state, saved_config)
+                host_state = distributed.host_copy(state)  # on every process: it gathers the shards
+                if main_process:
+                    last_saved = checkpoint.save_checkpoint(manager, host_state, saved_config)
             if not quiet and (i % tc.log_every == 0 or i == tc.num_iterations):
                 progress.line(row, row["env_steps_per_s"], row["updates_per_s"])
-        checkpoint.save_params(out / checkpoint.PARAMS_FILE, state.agent)
+        if main_process:
+            checkpoint.save_params(out / checkpoint.PARAMS_FILE, state.agent)
         logger.close()
     except checkpoint.CheckpointError as exc:
         fail(str(exc), EXIT_WRITE_FAILED)
@@ -506,6 +569,22 @@ def train_loop(
     if not quiet:
         print(f"done: {out}", flush=True)
     return 0
+
+
+class _NoWrites:
+    """The logger and checkpoint manager of a process other than 0: it writes nothing."""
+
+    def log(self, row: dict, episodes: list) -> dict:
+        return row
+
+    def sync(self) -> None:
+        pass
+
+    def latest_step(self) -> None:
+        return None
+
+    def close(self) -> None:
+        pass
 
 
 def _close_quietly(logger: Any) -> None:

@@ -1,11 +1,12 @@
 """One run split over two devices (``--devices 2``): gradients averaged, lambda's signal summed, the agent
-replicated, the replay buffer sharded, checkpoints and resume exact. Two XLA host devices need a fresh
+replicated, the replay buffer sharded, checkpoints and resume exact, and the same run as two processes. Two XLA host devices need a fresh
 process (tests/data_parallel_worker.py and train.py subprocesses); this process keeps its one device."""
 
 from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -40,8 +41,9 @@ def test_worker_had_two_devices(worker) -> None:
 
 def test_gradients_are_averaged_over_devices(worker) -> None:
     # Both devices on the same half batch and key: the mean of two equal gradients is that gradient, so
-    # every network and target steps exactly as a single device does on that batch.
-    assert worker["same_batch_network_diff"] == 0.0
+    # every network and target steps as a single device does on that batch (to float32 rounding: XLA fuses
+    # the program around the one flat all-reduce differently; a wrong mean would be off by O(1e-3)).
+    assert worker["same_batch_network_diff"] < 1e-8
     a, b = worker["same_batch_lambda"]
     assert a == pytest.approx(b, abs=1e-6)
 
@@ -65,24 +67,94 @@ def _rows(path: Path) -> list[dict]:
     return [{k: v for k, v in json.loads(line).items() if k not in TIMING} for line in path.open()]
 
 
-def test_a_split_run_resumes_exactly(tmp_path) -> None:
+TRAIN = [sys.executable, str(ROOT / "train.py")]
+
+
+def _train(*args: str, env: dict | None = None) -> None:
+    proc = subprocess.run(
+        [*TRAIN, *args], env=env or TWO_DEVICES, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
+def _same_run(a: Path, b: Path) -> None:
+    assert _rows(a / "metrics.jsonl") == _rows(b / "metrics.jsonl")
+    assert (a / "episodes.csv").read_text() == (b / "episodes.csv").read_text()
+    assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
+
+
+@pytest.fixture(scope="module")
+def whole_run(tmp_path_factory) -> Path:
+    """The uninterrupted 2-device run in one process, which the resumed and multi-process runs must equal."""
+    out = tmp_path_factory.mktemp("data_parallel") / "whole"
+    _train(*TINY, "--total-steps", "1536", "--out", str(out))
+    return out
+
+
+def test_a_split_run_resumes_exactly(whole_run, tmp_path) -> None:
     """Stopped at its checkpoint and resumed, a 2-device run gives the uninterrupted run's rows, episodes
     and parameters (the sharded buffer, envs and keys restored onto their devices)."""
-    train = [sys.executable, str(ROOT / "train.py")]
-
-    def run(*args: str) -> None:
-        proc = subprocess.run([*train, *args], env=TWO_DEVICES, capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, proc.stderr
-
-    run(*TINY, "--total-steps", "1536", "--out", str(tmp_path / "whole"))
-    run(*TINY, "--total-steps", "1024", "--out", str(tmp_path / "part"))
-    run("--resume", str(tmp_path / "part"), "--total-steps", "1536", "--quiet", "--no-tensorboard")
-    whole, part = tmp_path / "whole", tmp_path / "part"
-    assert _rows(part / "metrics.jsonl") == _rows(whole / "metrics.jsonl")
-    assert (part / "episodes.csv").read_text() == (whole / "episodes.csv").read_text()
-    assert (part / "params.msgpack").read_bytes() == (whole / "params.msgpack").read_bytes()
-    config = json.loads((whole / "config.json").read_text())
+    part = tmp_path / "part"
+    _train(*TINY, "--total-steps", "1024", "--out", str(part))
+    _train("--resume", str(part), "--total-steps", "1536", "--quiet", "--no-tensorboard")
+    _same_run(part, whole_run)
+    config = json.loads((whole_run / "config.json").read_text())
     assert config["train"]["devices"] == 2
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _two_processes(*args: str) -> list[str]:
+    """``train.py ARGS`` as processes 0 and 1 of one run, one host device each; their stdouts."""
+    one_device = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    join = ["--coordinator", f"127.0.0.1:{_free_port()}", "--num-processes", "2"]
+    procs = [
+        subprocess.Popen(
+            [*TRAIN, *args, *join, "--process-id", str(i)],
+            env=one_device,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    outputs = [p.communicate(timeout=600) for p in procs]
+    for i, (p, (_, err)) in enumerate(zip(procs, outputs)):
+        assert p.returncode == 0, f"process {i}: {err[-2000:]}"
+    return [out for out, _ in outputs]
+
+
+def test_two_processes_reproduce_the_two_device_run_and_resume(whole_run, tmp_path) -> None:
+    """Two processes of one device each (jax.distributed, gloo collectives) run the one-process 2-device
+    program: stopped at a checkpoint and resumed as two processes, their run equals it bit for bit.
+    Process 0 alone writes the run directory."""
+    part = tmp_path / "part"
+    _two_processes(*TINY, "--total-steps", "1024", "--out", str(part))
+    resumed = _two_processes("--resume", str(part), "--total-steps", "1536", "--no-tensorboard")
+    assert "in 2 processes" in resumed[0] and "done" in resumed[0]
+    assert "resuming" not in resumed[1] and "steps" not in resumed[1]  # process 1 reports nothing
+    _same_run(part, whole_run)
+
+
+def test_multi_process_flags_go_together_and_need_an_out(tmp_path, capsys) -> None:
+    for extra, message in (
+        (["--coordinator", "127.0.0.1:1"], "--coordinator, --num-processes and --process-id go together"),
+        (["--coordinator", "nowhere", "--num-processes", "2", "--process-id", "0", "--out", "x"],
+         "--coordinator: expected HOST:PORT"),
+        (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2", "--out", "x"],
+         "--process-id: must be in [0, 2)"),
+        (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "0"],
+         "--out: a multi-process run needs it"),
+    ):  # fmt: skip
+        with pytest.raises(SystemExit) as exc:
+            train_cli.main([*TINY, *extra])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"train.py: error: {message}") and "\n" not in err, err
 
 
 def test_more_devices_than_there_are_is_one_line_and_writes_nothing(tmp_path, capsys) -> None:
