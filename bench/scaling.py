@@ -13,6 +13,8 @@ this shared machine hits both sides alike.
   run on one thread and two devices do not share cores.
 - ``experiment``: ``--seeds`` seeds of that run as one vmapped program, sharded over the devices when there
   are N (experiments.py's path), seconds per iteration.
+- ``one_of_n``: the 1-device run in a process that has N host devices (does merely having them cost the
+  one-device run anything?).
 - ``processes``: the split run over N processes of one host device each (``jax.distributed``, gloo
   collectives over TCP on 127.0.0.1), the multi-host path run on one machine.
 
@@ -137,6 +139,7 @@ def main() -> None:
         "split_one_thread": [(args.devices, "split_one_thread")],
         "experiment": [(1, "experiment"), (args.devices, "experiment")],
         "processes": [(args.devices, "processes")],
+        "one_of_n": [(args.devices, "single")],
     }
     raw: dict[str, dict[str, list[dict]]] = {key: {} for key in cases}
     load_before = os.getloadavg()
@@ -159,9 +162,11 @@ def main() -> None:
     dev, half, exp = med["devices"], med["half_batch"][many], med["experiment"]
     one_thread = med["split_one_thread"][many]
     procs = med["processes"][many]
+    one_of_n = med["one_of_n"][many]
     result = {
         "devices": {d: {k: v[k] for k in ("env_steps_per_s", "updates_per_s")} for d, v in dev.items()},
         "processes": {many: {k: procs[k] for k in ("env_steps_per_s", "updates_per_s")}},
+        "one_device_of_n": {k: one_of_n[k] for k in ("env_steps_per_s", "updates_per_s")},
         "half_batch_one_device": {k: half[k] for k in ("env_steps_per_s", "updates_per_s")},
         "split_one_thread_per_device": {k: one_thread[k] for k in ("env_steps_per_s", "updates_per_s")},
         "experiment": {d: {"seconds": v["seconds_per_iteration"]} for d, v in exp.items()},
@@ -170,6 +175,7 @@ def main() -> None:
             "split_run_vs_half_batch": dev[many]["updates_per_s"] / half["updates_per_s"],
             "experiment_speedup": exp[one]["seconds_per_iteration"] / exp[many]["seconds_per_iteration"],
             "processes_updates_per_s": procs["updates_per_s"] / dev[one]["updates_per_s"],
+            "one_device_of_n_updates_per_s": one_of_n["updates_per_s"] / dev[one]["updates_per_s"],
         },
         "seeds": args.seeds,
         "load_average_before_after": [load_before, os.getloadavg()],
@@ -189,6 +195,8 @@ def main() -> None:
     print(
         f"| split, one thread per device (--xla_cpu_multi_thread_eigen=false): updates/s | | {t:.1f} | {t / s1:.2f} |"
     )
+    o = one_of_n["updates_per_s"]
+    print(f"| one run on 1 of {n} host devices: updates/s | | {o:.1f} | {o / s1:.2f} |")
     p = procs["updates_per_s"]
     print(f"| split over {n} processes (jax.distributed, gloo): updates/s | | {p:.1f} | {p / s1:.2f} |")
     e1, e2 = exp[one]["seconds_per_iteration"], exp[many]["seconds_per_iteration"]

@@ -173,8 +173,8 @@ LAMBDA_CLOCKS = ("env_steps", "update")
 # code's units: log pi - action_size * log(action_scale), ~15.97 nats more at the default scale).
 ENTROPY_UNITS = ("action", "joint")
 # How lambda moves (mjx_safe_sac/penalizers.py): "gradient", Adam on its loss (the paper); "pid", the PID
-# Lagrangian on the batch's cost rate.
-MULTIPLIER_RULES = ("gradient", "pid")
+# Lagrangian on the batch's cost rate; "augmented", the augmented Lagrangian's multiplier step.
+MULTIPLIER_RULES = ("gradient", "pid", "augmented")
 # "default": flax's lecun-normal weights; "xavier": Xavier-uniform weights (the original code). Zero biases.
 NETWORK_INITS = ("default", "xavier")
 
@@ -202,6 +202,9 @@ class SACConfig:
     pid_delay: int = 10
     pid_smoothing: float = 0.95  # EMA weight of the P and D terms' inputs
     pid_lambda_max: float = 1000.0  # lambda's cap
+    augmented_penalty: float = 1.0  # the "augmented" rule's starting penalty c
+    augmented_penalty_growth: float = 1.0001  # c's factor per lambda step
+    augmented_penalty_max: float = 100.0  # c's cap
     softplus_beta: float = 0.5
     learning_rate: float = 1e-4  # actor, critics, cost critic
     tau: float = 0.005
@@ -244,6 +247,10 @@ class SACConfig:
         smoothing = _check_number(self, "pid_smoothing")
         _check(0 <= smoothing < 1, "pid_smoothing", f"must be in [0, 1), got {smoothing}")
         _check_number(self, "pid_lambda_max", positive=True)
+        _check_number(self, "augmented_penalty", positive=True)
+        growth = _check_number(self, "augmented_penalty_growth")
+        _check(growth >= 1, "augmented_penalty_growth", f"must be >= 1, got {growth}")
+        _check_number(self, "augmented_penalty_max", positive=True)
         _check(
             self.network_init in NETWORK_INITS,
             "network_init",

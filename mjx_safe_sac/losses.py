@@ -86,6 +86,8 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
     lambda_opt = opts.multiplier.init(multiplier)
     if cfg.multiplier == "pid":  # the rule's own state takes the optimizer's place
         multiplier, lambda_opt = penalizers.pid_initial_multiplier(cfg), penalizers.pid_init(cfg)
+    elif cfg.multiplier == "augmented":
+        multiplier, lambda_opt = jnp.zeros((), jnp.float32), penalizers.augmented_init(cfg)
     return AgentState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -243,7 +245,7 @@ def make_update(
         grads = mean(grads)
         actor_params, actor_opt = step(opts.network, agent.actor_params, agent.actor_opt, grads)
 
-        if cfg.multiplier == "pid":  # no gradient: the loss is reported only
+        if cfg.multiplier in ("pid", "augmented"):  # no gradient: the loss is reported only
             _, lambda_metrics = losses["lambda"](agent.lagrange_multiplier, cost_params, batch)
             signal = (
                 batch.cost
@@ -251,7 +253,12 @@ def make_update(
                 else nets.cost_critic.apply(cost_params, batch.obs, batch.action)
             )
             cost_rate = mean(jnp.mean(signal))  # the whole batch's, over devices
-            stepped_multiplier, stepped_lambda_opt = penalizers.pid_step(cfg, agent.lambda_opt, cost_rate)
+            if cfg.multiplier == "pid":
+                stepped_multiplier, stepped_lambda_opt = penalizers.pid_step(cfg, agent.lambda_opt, cost_rate)
+            else:
+                stepped_multiplier, stepped_lambda_opt = penalizers.augmented_step(
+                    cfg, agent.lagrange_multiplier, agent.lambda_opt, cost_rate
+                )
         else:
             grad, lambda_metrics = jax.grad(losses["lambda"], has_aux=True)(
                 agent.lagrange_multiplier, cost_params, batch

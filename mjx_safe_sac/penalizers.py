@@ -16,6 +16,17 @@
 
   lambda starts at 0 and never rewards cost. The gains are in these units (a cost rate in [0, 1] against
   d = 0.001, and lambda weighting Q_c, a discounted cost of up to 1 / (1 - gamma) = 100); they are untuned.
+- ``augmented``: the augmented Lagrangian (method of multipliers; Nocedal & Wright 2006, eq. 17.65, the form
+  lasgroup/safe-learning's penalizers use) for the constraint ``J <= d``. Its penalised objective adds
+  ``psi(g) = -lambda g + c g^2 / 2`` for ``g = d - J`` while ``lambda - c g > 0``, else ``-lambda^2 / (2c)``;
+  its gradient in J is ``max(0, lambda + c (J - d))`` times J's, which is the multiplier the step below
+  gives the actor. Once per lambda step:
+
+      lambda = max(0, lambda + c (J - d))                the multiplier step, never negative
+      c      = min(c * growth, c_max)                    the penalty grows, so the step lengthens
+
+  lambda starts at 0. With c fixed this is projected gradient ascent on lambda with step c; what the
+  penalty adds is a step that grows over training. Untuned, like the PID gains.
 """
 
 from __future__ import annotations
@@ -54,3 +65,20 @@ def pid_step(cfg: SACConfig, state: PIDState, cost_rate: jax.Array) -> tuple[jax
     multiplier = jnp.clip(raw, 0.0, cfg.pid_lambda_max)
     history = jnp.concatenate([state.history[1:], smoothed_cost[None]])
     return multiplier, PIDState(integral, smoothed_error, smoothed_cost, history)
+
+
+class AugmentedState(struct.PyTreeNode):
+    penalty: jax.Array  # () c
+
+
+def augmented_init(cfg: SACConfig) -> AugmentedState:
+    return AugmentedState(jnp.asarray(cfg.augmented_penalty, jnp.float32))
+
+
+def augmented_step(
+    cfg: SACConfig, multiplier: jax.Array, state: AugmentedState, cost_rate: jax.Array
+) -> tuple[jax.Array, AugmentedState]:
+    """One multiplier step of the augmented Lagrangian on the batch's cost rate; returns (lambda, state)."""
+    new_multiplier = jnp.maximum(0.0, multiplier + state.penalty * (cost_rate - cfg.cost_limit))
+    penalty = jnp.minimum(state.penalty * cfg.augmented_penalty_growth, cfg.augmented_penalty_max)
+    return new_multiplier, AugmentedState(penalty)

@@ -82,13 +82,17 @@ HELP = {
     "lambda_term_scale": "scale of the lambda term in the actor loss (the original LM code used 10)",
     "lambda_min": "floor the multiplier is clipped to after each step, e.g. 0: lambda never rewards cost",
     "multiplier": f"how lambda moves: one of {', '.join(MULTIPLIER_RULES)} (gradient: Adam on its loss, the "
-    "paper's; pid: the PID Lagrangian on the batch's cost rate, see mjx_safe_sac/penalizers.py)",
+    "paper's; pid: the PID Lagrangian on the batch's cost rate; augmented: the augmented Lagrangian's "
+    "multiplier step; see mjx_safe_sac/penalizers.py)",
     "pid_kp": "pid rule: gain on the smoothed error (cost rate - d)",
     "pid_ki": "pid rule: integral gain per lambda step",
     "pid_kd": "pid rule: gain on the rise of the smoothed cost over --pid-delay lambda steps",
     "pid_delay": "pid rule: lambda steps the derivative looks back",
     "pid_smoothing": "pid rule: EMA weight of the P and D terms' inputs, in [0, 1)",
     "pid_lambda_max": "pid rule: lambda's cap",
+    "augmented_penalty": "augmented rule: starting penalty c (lambda += c (cost rate - d) per lambda step)",
+    "augmented_penalty_growth": "augmented rule: c's factor per lambda step, >= 1",
+    "augmented_penalty_max": "augmented rule: c's cap",
     "softplus_beta": "beta of softplus applied to lambda in its loss",
     "learning_rate": "Adam learning rate of actor and critics",
     "tau": "soft target update rate",

@@ -1,4 +1,5 @@
-"""The multiplier rules: the PID Lagrangian against a hand computation, and wired into training."""
+"""The multiplier rules: the PID and augmented Lagrangians against hand computations, and wired into
+training."""
 
 from __future__ import annotations
 
@@ -77,22 +78,62 @@ def test_the_gradient_rule_is_the_default() -> None:
 
 @pytest.mark.parametrize(
     ("kwargs", "field"),
-    [({"multiplier": "augmented"}, "multiplier"), ({"pid_delay": 0}, "pid_delay"),
+    [({"multiplier": "newton"}, "multiplier"), ({"pid_delay": 0}, "pid_delay"),
      ({"pid_smoothing": 1.0}, "pid_smoothing"), ({"pid_ki": -1.0}, "pid_ki"),
-     ({"pid_lambda_max": 0.0}, "pid_lambda_max")],
+     ({"pid_lambda_max": 0.0}, "pid_lambda_max"), ({"augmented_penalty": 0.0}, "augmented_penalty"),
+     ({"augmented_penalty_growth": 0.5}, "augmented_penalty_growth"),
+     ({"augmented_penalty_max": -1.0}, "augmented_penalty_max")],
 )  # fmt: skip
-def test_bad_pid_settings_name_their_field(kwargs: dict, field: str) -> None:
+def test_bad_multiplier_settings_name_their_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ConfigError, match=f"^{field}: "):
         SACConfig(**kwargs)
 
 
-def test_a_pid_run_trains() -> None:
-    """A few real iterations with the PID rule: lambda stays in [0, cap] and training stays finite."""
+AUGMENTED = SACConfig(multiplier="augmented", augmented_penalty=2.0, augmented_penalty_growth=1.5,
+                      augmented_penalty_max=4.0, cost_limit=0.1)  # fmt: skip
+
+
+def augmented_by_hand(rates: list[float]) -> list[float]:
+    lam, c, out = 0.0, 2.0, []
+    for j in rates:
+        lam = max(0.0, lam + c * (j - 0.1))
+        c = min(c * 1.5, 4.0)
+        out.append(lam)
+    return out
+
+
+def test_augmented_steps_match_a_hand_computation() -> None:
+    # Cost above the limit pushes lambda up by a lengthening step (c 2, 3, 4, then capped), below it
+    # pulls lambda down to its floor at 0 and no further.
+    rates = [0.3, 0.5, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.9]
+    lam, state, got = jnp.zeros(()), penalizers.augmented_init(AUGMENTED), []
+    for j in rates:
+        lam, state = penalizers.augmented_step(AUGMENTED, lam, state, jnp.asarray(j, jnp.float32))
+        got.append(float(lam))
+    np.testing.assert_allclose(got, augmented_by_hand(rates), rtol=1e-6, atol=1e-6)  # float32
+    assert min(got) == 0.0 and float(state.penalty) == 4.0  # the floor and the cap were reached
+
+
+def test_the_update_takes_augmented_steps_on_the_batch_cost_rate() -> None:
+    cfg = dataclasses.replace(AUGMENTED, hidden_sizes=(16, 16), batch_size=64, lambda_update_every=1)
+    agent = init_agent(cfg, 48, 6, jax.random.PRNGKey(1))
+    assert float(agent.lagrange_multiplier) == 0.0
+    update = jax.jit(make_update(cfg, 6))
+    lams = []
+    for step, rate in enumerate((0.25, 0.5, 0.0)):
+        agent, _ = update(agent, _batch(rate), jax.random.PRNGKey(step))
+        lams.append(float(agent.lagrange_multiplier))
+    np.testing.assert_allclose(lams, augmented_by_hand([0.25, 0.5, 0.0]), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("rule", ["pid", "augmented"])
+def test_a_run_with_each_rule_trains(rule: str) -> None:
+    """A few real iterations with each rule: lambda stays at or above 0 and training stays finite."""
     from mjx_safe_sac.train import make_trainer
 
     cfg = Config(
         env=EnvConfig(max_episode_steps=40),
-        sac=SACConfig(multiplier="pid", hidden_sizes=(16, 16), batch_size=64),
+        sac=SACConfig(multiplier=rule, hidden_sizes=(16, 16), batch_size=64),
         train=TrainConfig(num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096,
                           warmup_steps=128),
     )  # fmt: skip
@@ -102,4 +143,6 @@ def test_a_pid_run_trains() -> None:
     for _ in range(6):
         state, metrics, _ = iteration(state)
     assert float(metrics["learning"]) == 1.0 and float(metrics["all_finite"]) == 1.0
-    assert 0.0 <= float(metrics["lagrange_multiplier"]) <= cfg.sac.pid_lambda_max
+    assert float(metrics["lagrange_multiplier"]) >= 0.0
+    if rule == "pid":
+        assert float(metrics["lagrange_multiplier"]) <= cfg.sac.pid_lambda_max
