@@ -236,12 +236,16 @@ def run_group(
         step = saved[-1]
         try:
             meta = checkpoint.read_meta(group_dir, step)
+            # A checkpoint holds the real seeds only, so it resumes on any device count: the padding
+            # slots are copies of the last seed again.
             template = jax.eval_shape(
                 lambda: jax.tree.map(
-                    lambda *xs: jnp.stack(xs), *[trainer.init(jax.random.PRNGKey(s)) for s in seeds]
+                    lambda *xs: jnp.stack(xs), *[trainer.init(jax.random.PRNGKey(s)) for s in group.seeds]
                 )
             )
             state = checkpoint.restore_checkpoint(group_dir, step, template, meta)
+            if padding:
+                state = jax.tree.map(lambda x: jnp.concatenate([x] + [x[-1:]] * len(padding)), state)
             for s, d in enumerate(dirs):
                 keep_metrics = metrics_lib.metrics_rows_to_keep(d, step)
                 keep_episodes = metrics_lib.episode_rows_to_keep(d, meta["env_steps"], meta["episodes"][s])
@@ -306,7 +310,8 @@ def run_group(
                 for logger in loggers:
                     logger.sync()  # the rows a checkpoint vouches for are on disk before it is
                 so_far = earlier_train_s + time.perf_counter() - t_train
-                checkpoint.save_checkpoint(manager, state, {"group": group.name, "train_s": so_far})
+                real_seeds = jax.tree.map(lambda x: x[: len(dirs)], state) if padding else state
+                checkpoint.save_checkpoint(manager, real_seeds, {"group": group.name, "train_s": so_far})
         train_s = earlier_train_s + time.perf_counter() - t_train
         if not quiet:
             print(

@@ -5,7 +5,13 @@ slower; MJX's kinematics is a scan over the body tree, exactly that case (measur
 jax 0.7.1 to 0.10.2; jax issues #31282, #31284). JAX reads ``XLA_FLAGS`` when it creates its first backend, so setting the
 variable at package import works as long as no JAX computation has run yet.
 
-Set ``MJX_SAFE_SAC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` exactly as you set it.
+It also makes one XLA host device per usable core (``--xla_force_host_platform_device_count``), so that
+``experiments.py`` spreads its seeds over the whole machine with no flag. A one-device run is the same
+program with or without them, bit for bit (``train.py --devices 1``, the default; measured no slower), and
+on a GPU machine they are extra CPU devices that ``jax.devices()`` does not list first.
+
+Set ``MJX_SAFE_SAC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` exactly as you set it; a flag you set
+yourself, either way, is kept as you set it.
 """
 
 from __future__ import annotations
@@ -14,6 +20,19 @@ import os
 
 FUSION_EMITTERS_OFF = "--xla_cpu_use_fusion_emitters=false"
 OPT_OUT_VARIABLE = "MJX_SAFE_SAC_KEEP_XLA_FLAGS"
+HOST_DEVICES = "--xla_force_host_platform_device_count"
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def host_devices_flag() -> str:
+    return f"{HOST_DEVICES}={usable_cores()}"
 
 
 def apply_xla_flags() -> bool:
@@ -24,9 +43,18 @@ def apply_xla_flags() -> bool:
     if os.environ.get(OPT_OUT_VARIABLE, "").strip().lower() in ("1", "true", "yes"):
         return FUSION_EMITTERS_OFF in os.environ.get("XLA_FLAGS", "")
     current = os.environ.get("XLA_FLAGS", "")
-    # A user who set the flag either way has decided; respect it.
-    if "xla_cpu_use_fusion_emitters" not in current:
-        os.environ["XLA_FLAGS"] = f"{current} {FUSION_EMITTERS_OFF}".strip()
+    # A user who set a flag either way has decided; respect it.
+    added = [
+        flag
+        for name, flag in (
+            ("xla_cpu_use_fusion_emitters", FUSION_EMITTERS_OFF),
+            (HOST_DEVICES, host_devices_flag()),
+        )
+        if name.lstrip("-") not in current
+    ]
+    if added:
+        os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
+    if FUSION_EMITTERS_OFF in added:
         if backend_started():
             import warnings
 
@@ -36,7 +64,7 @@ def apply_xla_flags() -> bool:
                 "import mjx_safe_sac before running any JAX computation.",
                 stacklevel=3,
             )
-    return FUSION_EMITTERS_OFF in os.environ["XLA_FLAGS"]
+    return FUSION_EMITTERS_OFF in os.environ.get("XLA_FLAGS", "")
 
 
 def backend_started() -> bool:

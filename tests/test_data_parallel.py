@@ -158,11 +158,15 @@ def test_multi_process_flags_go_together_and_need_an_out(tmp_path, capsys) -> No
 
 
 def test_more_devices_than_there_are_is_one_line_and_writes_nothing(tmp_path, capsys) -> None:
+    import jax
+
+    have = jax.device_count()  # one host device per usable core (xla_flags.py)
+    want = 2 ** have.bit_length()  # more than that, and a divisor of TINY's env, buffer and batch sizes
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as exc:
-        train_cli.main([*TINY, "--total-steps", "1024", "--out", str(out)])
+        train_cli.main([*TINY, "--total-steps", "1024", "--out", str(out), "--devices", str(want)])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("train.py: error: --devices: 2 devices asked for, 1 available") and "\n" not in err
-    assert "xla_force_host_platform_device_count=2" in err
+    assert err.startswith(f"train.py: error: --devices: {want} devices asked for, {have} available"), err
+    assert "\n" not in err and f"xla_force_host_platform_device_count={want}" in err
     assert not out.exists()

@@ -11,7 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mjx_safe_sac.xla_flags import FUSION_EMITTERS_OFF, OPT_OUT_VARIABLE
+from mjx_safe_sac.xla_flags import FUSION_EMITTERS_OFF, OPT_OUT_VARIABLE, host_devices_flag, usable_cores
 
 
 def run_python(code: str, **env: str) -> str:
@@ -40,12 +40,14 @@ print(json.dumps({"flags": os.environ.get("XLA_FLAGS"), "devices": jax.device_co
 def test_import_appends_the_flag_to_user_flags() -> None:
     user = "--xla_force_host_platform_device_count=3"
     out = json.loads(run_python(REPORT_FLAGS, XLA_FLAGS=user))
-    assert out["flags"] == f"{user} {FUSION_EMITTERS_OFF}"
+    assert out["flags"] == f"{user} {FUSION_EMITTERS_OFF}"  # the user's device count is kept
     assert out["devices"] == 3  # XLA accepted both flags and the user's is in effect
 
 
-def test_import_sets_the_flag_when_none_set() -> None:
-    assert json.loads(run_python(REPORT_FLAGS))["flags"] == FUSION_EMITTERS_OFF
+def test_import_sets_the_flags_when_none_set() -> None:
+    out = json.loads(run_python(REPORT_FLAGS))
+    assert out["flags"] == f"{FUSION_EMITTERS_OFF} {host_devices_flag()}"
+    assert out["devices"] == usable_cores()  # one XLA host device per usable core
 
 
 def test_opt_out_leaves_xla_flags_alone() -> None:
@@ -57,7 +59,10 @@ def test_opt_out_leaves_xla_flags_alone() -> None:
 
 def test_user_choice_of_the_same_flag_is_respected() -> None:
     user = "--xla_cpu_use_fusion_emitters=true"
-    assert json.loads(run_python(REPORT_FLAGS, XLA_FLAGS=user))["flags"] == user
+    assert json.loads(run_python(REPORT_FLAGS, XLA_FLAGS=user))["flags"] == f"{user} {host_devices_flag()}"
+    both = f"{user} --xla_force_host_platform_device_count=1"
+    out = json.loads(run_python(REPORT_FLAGS, XLA_FLAGS=both))
+    assert out["flags"] == both and out["devices"] == 1
 
 
 def test_late_import_warns() -> None:
