@@ -8,7 +8,7 @@ variable at package import works as long as no JAX computation has run yet.
 It also makes one XLA host device per usable core (``--xla_force_host_platform_device_count``), so that
 ``experiments.py`` spreads its seeds over the whole machine with no flag. A one-device run is the same
 program with or without them, bit for bit (``train.py --devices 1``, the default; measured no slower), and
-on a GPU machine they are extra CPU devices that ``jax.devices()`` does not list first.
+on a GPU machine they are CPU devices, which ``jax.devices()`` does not list (it lists the GPUs).
 
 Set ``MJX_SAFE_SAC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` exactly as you set it; a flag you set
 yourself, either way, is kept as you set it.
