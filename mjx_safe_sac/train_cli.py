@@ -8,6 +8,9 @@ checkpoints, the newest ``--keep-checkpoints``) and ``params.msgpack`` (final pa
 to the checkpoint's iteration and the rows after it are written again, exactly as the uninterrupted run
 wrote them. Only the flags in config.RESUMABLE_FIELDS may change on resume (``--total-steps`` extends).
 
+``--coordinator HOST:PORT --num-processes P --process-id I`` makes this process one of a multi-process run
+(``distributed.py``): every process runs the same command; process 0 alone prints and writes.
+
 Exit codes: 2 bad input or unusable run files (a one-line error naming the flag or file, before anything
 is written), 3 training went non-finite (nothing saved from the bad state), 1 a write failed mid-run,
 130 interrupted.
