@@ -6,6 +6,9 @@ twice to warm up, then the median of a few timed calls. The Gymnasium number is 
 Python with random actions, resetting when an episode ends.
 
     python bench/env_throughput.py [--envs 1 64 1024] [--steps 1000] [--json PATH]
+
+``--motions`` adds a row per obstacle motion (``--obstacle-motion``) at ``--motion-envs`` envs, the
+default motion timed again beside them in the same run, with each one's ratio to it.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 
 import mjx_safe_sac  # noqa: F401  (sets the XLA:CPU flag before JAX starts)
 from mjx_safe_sac import task
+from mjx_safe_sac.config import OBSTACLE_MOTIONS, EnvConfig
 from mjx_safe_sac.env import SafeReachEnv, State, batch_reset
 
 
@@ -84,6 +88,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per env count (median taken)")
     parser.add_argument("--gym-steps", type=int, default=5000, help="steps of the Gymnasium env to time")
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    parser.add_argument(
+        "--motions", nargs="*", default=[], choices=OBSTACLE_MOTIONS, help="obstacle motions to time too"
+    )
+    parser.add_argument("--motion-envs", type=int, default=64, help="env count of the motion rows")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.gym_steps < 1 or min(args.envs) < 1:
         parser.error("--envs, --steps, --repeats and --gym-steps must be positive")
@@ -99,6 +107,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
         print(f"{n:>6}  {rate:>16,.0f}  {gym_rate:>12,.0f}  {rate / gym_rate:>9.1f}", flush=True)
 
+    motion_rows = []
+    if args.motions:
+        # The default motion beside each variant, alternating, so a load change hits both.
+        base = EnvConfig().obstacle_motion
+        envs = {m: SafeReachEnv(EnvConfig(obstacle_motion=m)) for m in {base, *args.motions}}
+        rates: dict[str, list[float]] = {m: [] for m in envs}
+        for r in range(args.repeats):
+            for m in envs if r % 2 == 0 else list(envs)[::-1]:
+                rates[m].append(mjx_steps_per_second(envs[m], args.motion_envs, args.steps, 1))
+        base_rate = statistics.median(rates[base])
+        print(f"\n{'motion':>8}  {'MJX env-steps/s':>16}  {'vs ' + base:>10}  ({args.motion_envs} envs)")
+        for m in envs:
+            rate = statistics.median(rates[m])
+            motion_rows.append({"motion": m, "num_envs": args.motion_envs, "mjx_steps_per_s": rate,
+                                "vs_default": rate / base_rate})  # fmt: skip
+            print(f"{m:>8}  {rate:>16,.0f}  {rate / base_rate:>10.2f}", flush=True)
+
     result = {
         "steps_per_call": args.steps,
         "repeats": args.repeats,
@@ -108,6 +133,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "device": str(jax.devices()[0]),
         "machine": platform.machine(),
         "rows": rows,
+        "motions": motion_rows,
     }
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,9 @@ SCENE_XML = MODEL_DIR / "scene.xml"
 DEFAULT_MODEL = "models/ur5/scene.xml"
 
 OBSTACLE_PHASES = ("start", "random")
+# "bounce": a straight line reflected off the bounds (the paper's); "orbit": a horizontal circle of
+# orbit_radius around the point obstacle_start_offset[2] above the goal, at obstacle_speed.
+OBSTACLE_MOTIONS = ("bounce", "orbit")
 
 # Joint angles whose end-effector (UR tool flange) is at (-0.513, 0.626, 0.237) m, where the paper's home
 # pose put it: solved once with damped least-squares IK on models/ur5 (elbow up, tool pointing down).
@@ -92,6 +95,8 @@ class EnvConfig:
     obstacle_low: tuple[float, float, float] = (-1.6, -1.6, 0.0)  # the centre bounces off these bounds
     obstacle_high: tuple[float, float, float] = (1.6, 1.6, 1.6)
     obstacle_phase: str = "start"  # "start": every env at the paper's start; "random": a random phase per env
+    obstacle_motion: str = "bounce"  # see OBSTACLE_MOTIONS
+    orbit_radius: float = 0.3  # the "orbit" motion's circle (m); its period is 2 pi radius / speed steps
     goal: tuple[float, float, float] = GOAL
     goal_tolerance: float = 0.05
     # 0: reached within goal_tolerance of the goal. > 0: within goal_tolerance of the sphere of this radius
@@ -132,6 +137,14 @@ class EnvConfig:
             "obstacle_phase",
             f"unknown phase mode {self.obstacle_phase!r}, expected one of {OBSTACLE_PHASES}",
         )
+        _check(
+            self.obstacle_motion in OBSTACLE_MOTIONS,
+            "obstacle_motion",
+            f"unknown motion {self.obstacle_motion!r}, expected one of {OBSTACLE_MOTIONS}",
+        )
+        _check_number(self, "orbit_radius", positive=True)
+        if self.obstacle_motion == "orbit":
+            _check(self.obstacle_speed > 0, "obstacle_speed", "must be > 0 for the orbit motion")
         _check_vector(self, "goal", 3)
         _check_number(self, "goal_tolerance", positive=True)
         _check_number(self, "goal_shell_radius", nonneg=True)
@@ -147,7 +160,18 @@ class EnvConfig:
 
     @property
     def obstacle_start(self) -> tuple[float, float, float]:
+        if self.obstacle_motion == "orbit":  # on the circle, in the +x direction from its centre
+            x, y, z = self.orbit_centre
+            return (x + self.orbit_radius, y, z)
         return tuple(g + o for g, o in zip(self.goal, self.obstacle_start_offset))
+
+    @property
+    def orbit_centre(self) -> tuple[float, float, float]:
+        return (self.goal[0], self.goal[1], self.goal[2] + self.obstacle_start_offset[2])
+
+    @property
+    def orbit_angle_per_step(self) -> float:
+        return self.obstacle_speed / self.orbit_radius
 
     @property
     def obstacle_velocity(self) -> tuple[float, float, float]:

@@ -80,7 +80,7 @@ class SafeReachEnv:
     # -- the obstacle ---------------------------------------------------------------------------------
 
     def move_obstacle(self, pos: jax.Array, vel: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return geometry.bounce(pos, vel, self._low, self._high)
+        return task.move_obstacle(self.cfg, pos, vel, self._low, self._high, jnp)
 
     def initial_obstacle(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         pos = jnp.asarray(self.cfg.obstacle_start, dtype=jnp.float32)

@@ -50,3 +50,15 @@ def bounce(position: Any, velocity: Any, low: Any, high: Any, xp: Any = jnp) -> 
     position = position + velocity
     passed = ((position > high) & (velocity > 0)) | ((position < low) & (velocity < 0))
     return position, xp.where(passed, -velocity, velocity)
+
+
+def orbit(position: Any, centre: Any, angle: float, xp: Any = jnp) -> tuple[Any, Any]:
+    """Rotate a point about the vertical axis through ``centre`` by ``angle`` (one step of a circle at
+    constant speed); returns (position, the step's displacement as the velocity). The rotation is exact,
+    so the radius does not drift over a long run."""
+    c, s = np.cos(angle), np.sin(angle)
+    offset = position - centre
+    x = c * offset[..., 0] - s * offset[..., 1]
+    y = s * offset[..., 0] + c * offset[..., 1]
+    moved = centre + xp.stack([x, y, offset[..., 2]], axis=-1)
+    return moved, moved - position

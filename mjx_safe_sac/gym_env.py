@@ -4,7 +4,7 @@ It is the reference the MJX environment is checked against (tests/test_env_cross
 users run the task with the libraries they already use (Stable-Baselines3, OmniSafe, CleanRL). Gymnasium
 is the optional ``gym`` extra: ``import mjx_safe_sac`` never imports this module.
 
-It mirrors ``env.SafeReachEnv.step`` step for step (action clip, angle wrap, kinematics, obstacle bounce,
+It mirrors ``env.SafeReachEnv.step`` step for step (action clip, angle wrap, kinematics, obstacle motion,
 then the task quantities from ``task.step_quantities``), with Gymnasium's conventions on top:
 
 * ``terminated`` on a collision or on reaching the goal, ``truncated`` at ``max_episode_steps``;
@@ -70,7 +70,7 @@ class SafeReachGymEnv(gymnasium.Env):
         if self.cfg.obstacle_phase == "random":
             # Same construction as the MJX env: a random number of steps along the obstacle's own path.
             for _ in range(int(self.np_random.integers(0, self._phase_steps))):
-                pos, vel = geometry.bounce(pos, vel, self._low, self._high, xp=np)
+                pos, vel = task.move_obstacle(self.cfg, pos, vel, self._low, self._high, np)
         return pos, vel
 
     # -- Gymnasium API --------------------------------------------------------------------------------
@@ -104,8 +104,8 @@ class SafeReachGymEnv(gymnasium.Env):
         self.data.qpos[:] = geometry.wrap_angle(self.data.qpos + delta, xp=np)
         self.data.qvel[:] = delta / self.cfg.control_dt
         mujoco.mj_kinematics(self.model, self.data)
-        self.obstacle_pos, self.obstacle_vel = geometry.bounce(
-            self.obstacle_pos, self.obstacle_vel, self._low, self._high, xp=np
+        self.obstacle_pos, self.obstacle_vel = task.move_obstacle(
+            self.cfg, self.obstacle_pos, self.obstacle_vel, self._low, self._high, np
         )
         self._place_obstacle()
         q = self._quantities()

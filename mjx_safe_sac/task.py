@@ -123,8 +123,20 @@ def step_quantities(
     )
 
 
+def move_obstacle(cfg: EnvConfig, pos: Any, vel: Any, low: Any, high: Any, xp: Any) -> tuple[Any, Any]:
+    """One step of the obstacle's motion (``cfg.obstacle_motion``): (position, velocity) -> the next."""
+    if cfg.obstacle_motion == "orbit":
+        return geometry.orbit(
+            pos, xp.asarray(cfg.orbit_centre, dtype=pos.dtype), cfg.orbit_angle_per_step, xp
+        )
+    return geometry.bounce(pos, vel, low, high, xp)
+
+
 def obstacle_phase_steps(cfg: EnvConfig) -> int:
-    """Steps in one full back-and-forth period along the longest moving axis (for random phases)."""
+    """Steps in one full period of the obstacle's motion (for random phases): a whole circle, or one
+    back-and-forth along the longest moving axis."""
+    if cfg.obstacle_motion == "orbit":
+        return int(np.ceil(2 * np.pi / cfg.orbit_angle_per_step))
     speeds = np.abs(np.asarray(cfg.obstacle_velocity))
     spans = np.asarray(cfg.obstacle_high) - np.asarray(cfg.obstacle_low)
     moving = speeds > 0

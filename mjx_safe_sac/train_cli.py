@@ -34,6 +34,7 @@ from mjx_safe_sac.config import (
     METHODS,
     MULTIPLIER_RULES,
     NETWORK_INITS,
+    OBSTACLE_MOTIONS,
     OBSTACLE_PHASES,
     RESUMABLE_FIELDS,
     Config,
@@ -121,6 +122,10 @@ HELP = {
     "obstacle_low": "lower bounds the obstacle centre bounces off (x y z)",
     "obstacle_high": "upper bounds the obstacle centre bounces off (x y z)",
     "obstacle_phase": f"obstacle start: one of {', '.join(OBSTACLE_PHASES)}",
+    "obstacle_motion": f"obstacle path: one of {', '.join(OBSTACLE_MOTIONS)} (bounce: the paper's line between "
+    "the bounds; orbit: a horizontal circle of --orbit-radius around the point --obstacle-start-offset's z above "
+    "the goal, at --obstacle-speed)",
+    "orbit_radius": "radius of the orbit motion's circle (m)",
     "goal": "goal point (x y z)",
     "goal_tolerance": "EE distance to the goal (or to its shell) that counts as reached (m)",
     "goal_shell_radius": "0: reached within goal-tolerance of the goal; > 0: within goal-tolerance of a "
