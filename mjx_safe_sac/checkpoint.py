@@ -262,12 +262,14 @@ def open_manager(run_dir: Path, keep: int | None = None) -> Any:
     _quiet_orbax_aftermath()
     # A multi-process run: process 0 writes alone, from a host copy of the whole state, and each process
     # reads alone on resume; so orbax's world is this process (no barriers with the others).
-    me = jax.process_index()
-    solo = ocp.options.MultiprocessingOptions(
-        primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"process{me}"
-    )
+    world = ocp.options.MultiprocessingOptions()
+    if jax.process_count() > 1:
+        me = jax.process_index()
+        world = ocp.options.MultiprocessingOptions(
+            primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"process{me}"
+        )
     options = ocp.CheckpointManagerOptions(
-        multiprocessing_options=solo if jax.process_count() > 1 else ocp.options.MultiprocessingOptions(),
+        multiprocessing_options=world,
         max_to_keep=keep,
         enable_async_checkpointing=False,
         create=keep is not None,

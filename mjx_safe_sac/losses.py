@@ -15,7 +15,6 @@ Lambda enters the actor loss raw (it starts at -10, which the paper says encoura
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -23,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from mjx_safe_sac import penalizers
 from mjx_safe_sac.config import SACConfig
@@ -172,16 +172,11 @@ def _all_reduce(tree: Any, reduce: Callable[[jax.Array, str], jax.Array], axis_n
     """One collective for the whole tree: its float32 leaves travel as one flat vector. Across processes
     each collective is a network round trip, so a network's gradient in one costs one trip, not one per
     layer; the sums are the same, element by element."""
-    leaves, treedef = jax.tree.flatten(tree)
+    leaves = jax.tree.leaves(tree)
     if len(leaves) < 2 or any(jnp.asarray(x).dtype != jnp.float32 for x in leaves):
         return reduce(tree, axis_name)
-    flat = reduce(jnp.concatenate([jnp.ravel(x) for x in leaves]), axis_name)
-    out, start = [], 0
-    for x in leaves:
-        size = math.prod(jnp.shape(x))
-        out.append(flat[start : start + size].reshape(jnp.shape(x)))
-        start += size
-    return jax.tree.unflatten(treedef, out)
+    flat, unravel = ravel_pytree(tree)
+    return unravel(reduce(flat, axis_name))
 
 
 def device_mean(tree: Any, axis_name: str | None) -> Any:

@@ -101,9 +101,18 @@ def test_random_phases_start_on_the_circle() -> None:
     assert np.ptp(angles) > np.pi  # spread round the circle, not all at the start
 
 
-def test_bounce_stays_the_default() -> None:
-    assert EnvConfig().obstacle_motion == "bounce"
-    assert EnvConfig().obstacle_start == tuple(g + o for g, o in zip(EnvConfig().goal, (0.0, 0.0, 0.2)))
+def test_bounce_stays_the_default_and_ignores_the_orbit_settings() -> None:
+    cfg = EnvConfig()
+    assert cfg.obstacle_motion == "bounce"
+    assert EnvConfig(orbit_radius=0.9).obstacle_start == cfg.obstacle_start
+    pos, vel = np.asarray(cfg.obstacle_start), np.asarray(cfg.obstacle_velocity)
+    low, high = np.asarray(cfg.obstacle_low), np.asarray(cfg.obstacle_high)
+    for _ in range(500):  # long enough to pass a wall: the reflecting bounce, step for step
+        want = geometry.bounce(pos, vel, low, high, np)
+        pos, vel = task.move_obstacle(cfg, pos, vel, low, high, np)
+        np.testing.assert_array_equal(pos, want[0])
+        np.testing.assert_array_equal(vel, want[1])
+    assert vel[0] < 0  # it did bounce off x = 1.6
 
 
 @pytest.mark.parametrize(

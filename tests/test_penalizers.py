@@ -58,18 +58,6 @@ def _batch(cost: float) -> Transition:
     )  # fmt: skip
 
 
-def test_the_update_takes_pid_steps_on_the_batch_cost_rate() -> None:
-    cfg = dataclasses.replace(PID, hidden_sizes=(16, 16), batch_size=64, lambda_update_every=1)
-    agent = init_agent(cfg, 48, 6, jax.random.PRNGKey(1))
-    assert float(agent.lagrange_multiplier) == 0.0  # PID's lambda starts at 0, not at lambda_init
-    update = jax.jit(make_update(cfg, 6))
-    lams = []
-    for step, rate in enumerate((0.25, 0.5, 0.0)):
-        agent, _ = update(agent, _batch(rate), jax.random.PRNGKey(step))
-        lams.append(float(agent.lagrange_multiplier))
-    np.testing.assert_allclose(lams, by_hand([0.25, 0.5, 0.0]), rtol=1e-6, atol=1e-7)
-
-
 def test_the_gradient_rule_is_the_default() -> None:
     assert SACConfig().multiplier == "gradient"
     agent = init_agent(SACConfig(hidden_sizes=(8,)), 48, 6, jax.random.PRNGKey(0))
@@ -114,8 +102,12 @@ def test_augmented_steps_match_a_hand_computation() -> None:
     assert min(got) == 0.0 and float(state.penalty) == 4.0  # the floor and the cap were reached
 
 
-def test_the_update_takes_augmented_steps_on_the_batch_cost_rate() -> None:
-    cfg = dataclasses.replace(AUGMENTED, hidden_sizes=(16, 16), batch_size=64, lambda_update_every=1)
+@pytest.mark.parametrize("rule", ["pid", "augmented"])
+def test_the_update_steps_lambda_on_the_batch_cost_rate(rule: str) -> None:
+    """Wired into the update, each rule takes its hand-computed steps on the sampled batch's cost rate;
+    lambda starts at 0, not at lambda_init."""
+    base, hand = {"pid": (PID, by_hand), "augmented": (AUGMENTED, augmented_by_hand)}[rule]
+    cfg = dataclasses.replace(base, hidden_sizes=(16, 16), batch_size=64, lambda_update_every=1)
     agent = init_agent(cfg, 48, 6, jax.random.PRNGKey(1))
     assert float(agent.lagrange_multiplier) == 0.0
     update = jax.jit(make_update(cfg, 6))
@@ -123,7 +115,7 @@ def test_the_update_takes_augmented_steps_on_the_batch_cost_rate() -> None:
     for step, rate in enumerate((0.25, 0.5, 0.0)):
         agent, _ = update(agent, _batch(rate), jax.random.PRNGKey(step))
         lams.append(float(agent.lagrange_multiplier))
-    np.testing.assert_allclose(lams, augmented_by_hand([0.25, 0.5, 0.0]), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(lams, hand([0.25, 0.5, 0.0]), rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize("rule", ["pid", "augmented"])
