@@ -22,8 +22,14 @@ DEFAULT_MODEL = "models/ur5/scene.xml"
 
 OBSTACLE_PHASES = ("start", "random")
 # "bounce": a straight line reflected off the bounds (the paper's); "orbit": a horizontal circle of
-# orbit_radius around the point obstacle_start_offset[2] above the goal, at obstacle_speed.
-OBSTACLE_MOTIONS = ("bounce", "orbit")
+# orbit_radius around the point obstacle_start_offset[2] above the goal, at obstacle_speed; "random_bounce":
+# straight lines between the bounds, each with a direction drawn uniformly on the unit sphere (at the start
+# and at every wall hit, then turned to point back inside) and a speed from obstacle_speed_range.
+OBSTACLE_MOTIONS = ("bounce", "orbit", "random_bounce")
+# What the learner is told the cost is (the metrics always count the true cost): "none", the true indicator;
+# "flip", the indicator inverted with probability cost_flip_prob each step; "distance", the indicator of a
+# noisy distance (each point's distance to the obstacle centre plus N(0, cost_distance_sigma^2)) < hazard_radius.
+COST_NOISES = ("none", "flip", "distance")
 
 # Joint angles whose end-effector (UR tool flange) is at (-0.513, 0.626, 0.237) m, where the paper's home
 # pose put it: solved once with damped least-squares IK on models/ur5 (elbow up, tool pointing down).
@@ -97,6 +103,11 @@ class EnvConfig:
     obstacle_phase: str = "start"  # "start": every env at the paper's start; "random": a random phase per env
     obstacle_motion: str = "bounce"  # see OBSTACLE_MOTIONS
     orbit_radius: float = 0.3  # the "orbit" motion's circle (m); its period is 2 pi radius / speed steps
+    # "random_bounce" only: each leg's speed uniform in [lo, hi] m per step (None: obstacle_speed).
+    obstacle_speed_range: tuple[float, float] | None = None
+    cost_noise: str = "none"  # see COST_NOISES
+    cost_flip_prob: float = 0.05  # "flip" only: probability a step's cost is inverted
+    cost_distance_sigma: float = 0.02  # "distance" only: std of the noise on each distance (m)
     goal: tuple[float, float, float] = GOAL
     goal_tolerance: float = 0.05
     # 0: reached within goal_tolerance of the goal. > 0: within goal_tolerance of the sphere of this radius
@@ -145,6 +156,23 @@ class EnvConfig:
         _check_number(self, "orbit_radius", positive=True)
         if self.obstacle_motion == "orbit":
             _check(self.obstacle_speed > 0, "obstacle_speed", "must be > 0 for the orbit motion")
+        if self.obstacle_speed_range is not None:
+            lo, hi = _check_vector(self, "obstacle_speed_range", 2)
+            _check(lo >= 0, "obstacle_speed_range", f"must be >= 0, got {lo:g} {hi:g}")
+            _check(lo <= hi, "obstacle_speed_range", f"LO must not exceed HI, got {lo:g} {hi:g}")
+            _check(
+                self.obstacle_motion == "random_bounce",
+                "obstacle_speed_range",
+                f"applies only to the random_bounce motion, not {self.obstacle_motion!r}",
+            )
+        _check(
+            self.cost_noise in COST_NOISES,
+            "cost_noise",
+            f"unknown cost noise {self.cost_noise!r}, expected one of {COST_NOISES}",
+        )
+        p = _check_number(self, "cost_flip_prob")
+        _check(0 <= p <= 1, "cost_flip_prob", f"must be in [0, 1], got {p!r}")
+        _check_number(self, "cost_distance_sigma", nonneg=True)
         _check_vector(self, "goal", 3)
         _check_number(self, "goal_tolerance", positive=True)
         _check_number(self, "goal_shell_radius", nonneg=True)
@@ -172,6 +200,14 @@ class EnvConfig:
     @property
     def orbit_angle_per_step(self) -> float:
         return self.obstacle_speed / self.orbit_radius
+
+    @property
+    def obstacle_speed_bounds(self) -> tuple[float, float]:
+        """The random_bounce speeds' interval: ``obstacle_speed_range``, or ``obstacle_speed`` alone."""
+        if self.obstacle_speed_range is None:
+            return (self.obstacle_speed, self.obstacle_speed)
+        lo, hi = self.obstacle_speed_range
+        return (float(lo), float(hi))
 
     @property
     def obstacle_velocity(self) -> tuple[float, float, float]:

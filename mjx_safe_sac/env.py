@@ -34,13 +34,27 @@ class State:
     data: mjx.Data  # physics data after this step (home pose on a step that ended an episode)
     obs: jax.Array  # (48,) observation the policy acts on next
     reward: jax.Array  # ()
-    cost: jax.Array  # () indicator, 1.0 if a point of L is inside H
+    cost: jax.Array  # () the true indicator, 1.0 if a point of L is inside H (see learner_cost for noise)
     done: jax.Array  # () 1.0 if this step ended the episode (terminal or truncated)
     metrics: dict[str, jax.Array]  # running episode totals, see module docstring
-    info: dict[str, jax.Array]  # obstacle state, flags, the pre-reset observation
+    info: dict[str, jax.Array]  # obstacle state, flags, the pre-reset observation; key, observed_cost
 
 
 METRIC_KEYS = ("episode_return", "episode_length", "episode_violations", "collided", "reached_goal")
+# With cost noise on, the running count of steps whose observed (noisy) cost was 1; episode_violations
+# stays the true count.
+OBSERVED_VIOLATIONS = "episode_observed_violations"
+
+
+def metric_keys(cfg: EnvConfig) -> tuple[str, ...]:
+    """The keys of ``State.metrics`` under ``cfg``: METRIC_KEYS, and OBSERVED_VIOLATIONS with cost noise."""
+    return METRIC_KEYS + ((OBSERVED_VIOLATIONS,) if cfg.cost_noise != "none" else ())
+
+
+def learner_cost(state: State) -> jax.Array:
+    """The cost the learner sees (what goes into the replay buffer): the noisy one when ``cost_noise`` is
+    on, else the true ``state.cost``. Metrics count ``state.cost``."""
+    return state.info.get("observed_cost", state.cost)
 
 
 class SafeReachEnv:
@@ -79,17 +93,40 @@ class SafeReachEnv:
 
     # -- the obstacle ---------------------------------------------------------------------------------
 
-    def move_obstacle(self, pos: jax.Array, vel: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return task.move_obstacle(self.cfg, pos, vel, self._low, self._high, jnp)
+    def move_obstacle(
+        self, pos: jax.Array, vel: jax.Array, draws: task.StepDraws | None = None
+    ) -> tuple[jax.Array, jax.Array]:
+        return task.move_obstacle(self.cfg, pos, vel, self._low, self._high, jnp, draws)
+
+    def _move_with_key(
+        self, pos: jax.Array, vel: jax.Array, key: jax.Array | None
+    ) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+        """One step of the motion, taking this step's draws from ``key`` (None: no key carried)."""
+        if key is None:
+            return (*self.move_obstacle(pos, vel), None)
+        key, draws = task.next_draws(self.cfg, key)
+        return (*self.move_obstacle(pos, vel, draws), key)
 
     def initial_obstacle(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The obstacle's (position, velocity) that ``reset(key)`` starts from."""
+        pos, vel, _ = self._initial_obstacle(key)
+        return pos, vel
+
+    def _initial_obstacle(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+        """(position, velocity, the env's key after the start's draws; None when the config needs none)."""
+        stream = task.stream_key(key) if task.needs_key(self.cfg) else None
         pos = jnp.asarray(self.cfg.obstacle_start, dtype=jnp.float32)
         vel = jnp.asarray(self.cfg.obstacle_velocity, dtype=jnp.float32)
+        if self.cfg.obstacle_motion == "random_bounce":  # the first leg's direction and speed
+            stream, draws = task.next_draws(self.cfg, stream)
+            vel = task.initial_velocity(self.cfg, draws, jnp)
         if self.cfg.obstacle_phase == "random":
             # A phase along the obstacle's own path: advance it a random number of steps from the start.
             steps = jax.random.randint(key, (), 0, self._phase_steps)
-            pos, vel = jax.lax.fori_loop(0, steps, lambda _, pv: self.move_obstacle(*pv), (pos, vel))
-        return pos, vel
+            pos, vel, stream = jax.lax.fori_loop(
+                0, steps, lambda _, pvk: self._move_with_key(*pvk), (pos, vel, stream)
+            )
+        return pos, vel, stream
 
     # -- reset / step ---------------------------------------------------------------------------------
 
@@ -101,24 +138,31 @@ class SafeReachEnv:
 
     def reset(self, key: jax.Array) -> State:
         """Arm at home, obstacle at its start (or a random phase of its path)."""
-        obstacle_pos, obstacle_vel = self.initial_obstacle(key)
+        obstacle_pos, obstacle_vel, stream = self._initial_obstacle(key)
         home = self._home_quantities(obstacle_pos)
         zero = jnp.zeros((), dtype=jnp.float32)
         false = jnp.zeros((), dtype=bool)
+        info = {
+            "obstacle_pos": obstacle_pos,
+            "obstacle_vel": obstacle_vel,
+            "final_obs": home.obs,
+            "terminated": false,
+            "truncated": false,
+        }
+        # Only the configs that draw random numbers carry a key (and, with noise, the observed cost), so
+        # the default state, and the checkpoints made of it, keep their shape.
+        if stream is not None:
+            info["key"] = stream
+        if self.cfg.cost_noise != "none":
+            info["observed_cost"] = zero
         return State(
             data=self.home_data,
             obs=home.obs,
             reward=zero,
             cost=zero,
             done=zero,
-            metrics={k: zero for k in METRIC_KEYS},
-            info={
-                "obstacle_pos": obstacle_pos,
-                "obstacle_vel": obstacle_vel,
-                "final_obs": home.obs,
-                "terminated": false,
-                "truncated": false,
-            },
+            metrics={k: zero for k in metric_keys(self.cfg)},
+            info=info,
         )
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -128,8 +172,11 @@ class SafeReachEnv:
             qpos=geometry.wrap_angle(state.data.qpos + delta), qvel=delta / self.cfg.control_dt
         )
         data = mjx.kinematics(self.model, data)
+        key, draws = None, None
+        if task.needs_key(self.cfg):  # this step's draws, from the env's own key
+            key, draws = task.next_draws(self.cfg, state.info["key"])
         obstacle_pos, obstacle_vel = self.move_obstacle(
-            state.info["obstacle_pos"], state.info["obstacle_vel"]
+            state.info["obstacle_pos"], state.info["obstacle_vel"], draws
         )
 
         points = task.link_points(data.xipos, data.site_xpos, self.index, jnp)
@@ -162,6 +209,13 @@ class SafeReachEnv:
             "terminated": terminated,
             "truncated": truncated,
         }
+        if key is not None:
+            info["key"] = key
+        if self.cfg.cost_noise != "none":
+            # What the learner is told; collisions, episode ends and the metrics above use the true cost.
+            observed = task.observed_cost(self.cfg, points, obstacle_pos, now.cost, draws, jnp)
+            info["observed_cost"] = observed
+            metrics[OBSERVED_VIOLATIONS] = state.metrics[OBSERVED_VIOLATIONS] * keep + observed
         return State(
             data=data,
             obs=obs,

@@ -52,6 +52,24 @@ def bounce(position: Any, velocity: Any, low: Any, high: Any, xp: Any = jnp) -> 
     return position, xp.where(passed, -velocity, velocity)
 
 
+def random_bounce(
+    position: Any, velocity: Any, low: Any, high: Any, direction: Any, speed: Any, xp: Any = jnp
+) -> tuple[Any, Any]:
+    """Like ``bounce``, but a step that passes a bound redraws the velocity as ``speed * direction`` (a unit
+    vector) with every component that would carry the centre further out of the box turned to point in.
+
+    "Out" is read from the position, not only from the components that just passed: a centre beyond a bound
+    (a fast obstacle reversing) is never sent further out by a redraw triggered on another axis. Flipping
+    the sign of components is a reflection, so a direction uniform on the sphere becomes uniform on the
+    inward half (or quarter, at an edge) of it.
+    """
+    position = position + velocity
+    passed = ((position > high) & (velocity > 0)) | ((position < low) & (velocity < 0))
+    drawn = speed * direction
+    inward = xp.where(position > high, -xp.abs(drawn), xp.where(position < low, xp.abs(drawn), drawn))
+    return position, xp.where(xp.any(passed), inward, velocity)
+
+
 def orbit(position: Any, centre: Any, angle: float, xp: Any = jnp) -> tuple[Any, Any]:
     """Rotate a point about the vertical axis through ``centre`` by ``angle`` (one step of a circle at
     constant speed); returns (position, the step's displacement as the velocity). The rotation is exact,

@@ -12,12 +12,22 @@ then the task quantities from ``task.step_quantities``), with Gymnasium's conven
 * ``reset()`` puts the arm home and leaves the obstacle where it is (SPEC: it never resets), except on
   the first reset, a seeded reset, or with ``options={"reset_obstacle": True}``. The MJX env's
   auto-reset corresponds to calling ``reset()`` right after an episode ended.
+* with ``cost_noise`` on, ``info["observed_cost"]`` is the noisy cost a learner should be given, while
+  ``info["cost"]`` stays the true one (as ``state.cost`` and ``state.info["observed_cost"]`` in MJX).
+
+The random parts (``random_bounce``, cost noise) take their numbers from ``task.next_draws``, the same
+``jax.random`` calls the MJX env makes, run on the host with a key this env keeps: a seeded
+``reset(seed=s)`` starts from the key ``SafeReachEnv.reset(jax.random.PRNGKey(s))`` does, so the two draw
+the same directions, speeds and noise step for step (with ``obstacle_phase="start"``: the random phase's
+step count comes from Gymnasium's ``np_random`` here).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
+import jax
 import mujoco
 import numpy as np
 
@@ -56,6 +66,8 @@ class SafeReachGymEnv(gymnasium.Env):
         self._phase_steps = task.obstacle_phase_steps(self.cfg)
         self.obstacle_pos: np.ndarray | None = None  # set by the first reset
         self.obstacle_vel: np.ndarray | None = None
+        self._key: jax.Array | None = None  # the env's random stream (only for configs that draw)
+        self._next_draws = jax.jit(functools.partial(task.next_draws, self.cfg))
         self.elapsed_steps = 0
         self._obstacle_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "obstacle")
         self._obstacle_geoms = np.flatnonzero(self.model.geom_bodyid == self._obstacle_body)
@@ -64,13 +76,35 @@ class SafeReachGymEnv(gymnasium.Env):
 
     # -- the obstacle ---------------------------------------------------------------------------------
 
-    def _initial_obstacle(self) -> tuple[np.ndarray, np.ndarray]:
+    def _draws(self) -> task.StepDraws | None:
+        """This step's random numbers (float64 copies of the float32 draws), advancing the key."""
+        if self._key is None:
+            return None
+        self._key, draws = self._next_draws(self._key)
+        return task.StepDraws(
+            direction=np.asarray(draws.direction, dtype=np.float64),
+            speed=np.asarray(draws.speed, dtype=np.float64),
+            flip=bool(draws.flip),
+            distance_noise=np.asarray(draws.distance_noise, dtype=np.float64),
+        )
+
+    def _move(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return task.move_obstacle(self.cfg, pos, vel, self._low, self._high, np, self._draws())
+
+    def _initial_obstacle(self, seed: int | None) -> tuple[np.ndarray, np.ndarray]:
+        """The obstacle's start; a seed fixes the random stream (the MJX env's ``PRNGKey(seed)``'s)."""
+        if task.needs_key(self.cfg):
+            if seed is None:  # from the env's own generator, itself seeded or not by Gymnasium
+                seed = int(self.np_random.integers(0, 2**31 - 1))
+            self._key = task.stream_key(jax.random.PRNGKey(seed))
         pos = np.asarray(self.cfg.obstacle_start, dtype=np.float64)
         vel = np.asarray(self.cfg.obstacle_velocity, dtype=np.float64)
+        if self.cfg.obstacle_motion == "random_bounce":  # the first leg's direction and speed
+            vel = task.initial_velocity(self.cfg, self._draws(), np)
         if self.cfg.obstacle_phase == "random":
             # Same construction as the MJX env: a random number of steps along the obstacle's own path.
             for _ in range(int(self.np_random.integers(0, self._phase_steps))):
-                pos, vel = task.move_obstacle(self.cfg, pos, vel, self._low, self._high, np)
+                pos, vel = self._move(pos, vel)
         return pos, vel
 
     # -- Gymnasium API --------------------------------------------------------------------------------
@@ -86,7 +120,7 @@ class SafeReachGymEnv(gymnasium.Env):
         super().reset(seed=seed)
         restart = seed is not None or (options or {}).get("reset_obstacle", False)
         if self.obstacle_pos is None or restart:
-            self.obstacle_pos, self.obstacle_vel = self._initial_obstacle()
+            self.obstacle_pos, self.obstacle_vel = self._initial_obstacle(seed)
         self.elapsed_steps = 0
         self.data.qpos[:] = self._home_qpos
         self.data.qvel[:] = 0.0
@@ -104,15 +138,22 @@ class SafeReachGymEnv(gymnasium.Env):
         self.data.qpos[:] = geometry.wrap_angle(self.data.qpos + delta, xp=np)
         self.data.qvel[:] = delta / self.cfg.control_dt
         mujoco.mj_kinematics(self.model, self.data)
+        draws = self._draws()  # one split per step, as in the MJX env
         self.obstacle_pos, self.obstacle_vel = task.move_obstacle(
-            self.cfg, self.obstacle_pos, self.obstacle_vel, self._low, self._high, np
+            self.cfg, self.obstacle_pos, self.obstacle_vel, self._low, self._high, np, draws
         )
         self._place_obstacle()
         q = self._quantities()
         self.elapsed_steps += 1
         terminated = bool(q.collided or q.reached_goal)
         truncated = self.elapsed_steps >= self.cfg.max_episode_steps and not terminated
-        return q.obs, float(q.reward), terminated, truncated, self._info(q)
+        info = self._info(q)
+        if self.cfg.cost_noise != "none":
+            points = task.link_points(self.data.xipos, self.data.site_xpos, self.index, np)
+            info["observed_cost"] = float(
+                task.observed_cost(self.cfg, points, self.obstacle_pos, q.cost, draws, np)
+            )
+        return q.obs, float(q.reward), terminated, truncated, info
 
     # -- helpers --------------------------------------------------------------------------------------
 
@@ -139,6 +180,7 @@ class SafeReachGymEnv(gymnasium.Env):
     def _info(self, q: task.StepQuantities) -> dict[str, Any]:
         return {
             "cost": float(q.cost),
+            "observed_cost": float(q.cost),  # the noisy cost replaces it after a step with cost_noise on
             "collided": bool(q.collided),
             "reached_goal": bool(q.reached_goal),
             "obstacle_pos": self.obstacle_pos.copy(),

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -123,22 +125,94 @@ def step_quantities(
     )
 
 
-def move_obstacle(cfg: EnvConfig, pos: Any, vel: Any, low: Any, high: Any, xp: Any) -> tuple[Any, Any]:
-    """One step of the obstacle's motion (``cfg.obstacle_motion``): (position, velocity) -> the next."""
+class StepDraws(NamedTuple):
+    """One step's random numbers for the random parts of the task (random_bounce, cost noise), drawn in JAX
+    from the env's key. Both environments use these same numbers: the Gymnasium twin calls ``next_draws``
+    on the host with the key it keeps, so a test can step the two side by side."""
+
+    direction: Any  # (3,) unit vector, uniform on the sphere (a normalised standard normal)
+    speed: Any  # () uniform in cfg.obstacle_speed_bounds
+    flip: Any  # () bool, True with probability cfg.cost_flip_prob
+    distance_noise: Any  # (NUM_LINK_POINTS,) N(0, cost_distance_sigma^2) metres
+
+
+def needs_key(cfg: EnvConfig) -> bool:
+    """Whether the env carries a PRNG key in its state (only then: the default state is unchanged)."""
+    return cfg.obstacle_motion == "random_bounce" or cfg.cost_noise != "none"
+
+
+def stream_key(key: jax.Array) -> jax.Array:
+    """The env's own stream from its reset key. Folded in, not split, so the reset key's other use (the
+    random phase's step count) draws what it draws without noise, and cost noise leaves the obstacle alone."""
+    return jax.random.fold_in(key, 1)
+
+
+def next_draws(cfg: EnvConfig, key: jax.Array) -> tuple[jax.Array, StepDraws]:
+    """Split the env's key once: (the key to carry on, this step's draws). Every step draws all of them,
+    used or not, so the stream never depends on whether a wall was hit."""
+    key, k_step = jax.random.split(key)
+    k_dir, k_speed, k_flip, k_dist = jax.random.split(k_step, 4)
+    normal = jax.random.normal(k_dir, (3,), dtype=jnp.float32)
+    norm = jnp.linalg.norm(normal)
+    direction = jnp.where(norm > 0, normal / jnp.where(norm > 0, norm, 1.0), jnp.array([1.0, 0.0, 0.0]))
+    lo, hi = cfg.obstacle_speed_bounds
+    speed = (
+        jax.random.uniform(k_speed, (), dtype=jnp.float32, minval=lo, maxval=hi)
+        if hi > lo
+        else jnp.float32(lo)
+    )
+    flip = jax.random.bernoulli(k_flip, cfg.cost_flip_prob)
+    noise = cfg.cost_distance_sigma * jax.random.normal(k_dist, (NUM_LINK_POINTS,), dtype=jnp.float32)
+    return key, StepDraws(direction=direction, speed=speed, flip=flip, distance_noise=noise)
+
+
+def initial_velocity(cfg: EnvConfig, draws: StepDraws | None, xp: Any) -> Any:
+    """The obstacle's velocity at the start: the configured one, or random_bounce's first draw."""
+    if cfg.obstacle_motion == "random_bounce":
+        return xp.asarray(draws.speed) * xp.asarray(draws.direction)
+    return xp.asarray(cfg.obstacle_velocity)
+
+
+def move_obstacle(
+    cfg: EnvConfig, pos: Any, vel: Any, low: Any, high: Any, xp: Any, draws: StepDraws | None = None
+) -> tuple[Any, Any]:
+    """One step of the obstacle's motion (``cfg.obstacle_motion``): (position, velocity) -> the next.
+    ``draws`` (this step's) is needed by random_bounce only."""
     if cfg.obstacle_motion == "orbit":
         return geometry.orbit(
             pos, xp.asarray(cfg.orbit_centre, dtype=pos.dtype), cfg.orbit_angle_per_step, xp
         )
+    if cfg.obstacle_motion == "random_bounce":
+        direction = xp.asarray(draws.direction, dtype=pos.dtype)
+        speed = xp.asarray(draws.speed, dtype=pos.dtype)
+        return geometry.random_bounce(pos, vel, low, high, direction, speed, xp)
     return geometry.bounce(pos, vel, low, high, xp)
+
+
+def observed_cost(
+    cfg: EnvConfig, points: Any, obstacle_pos: Any, cost: Any, draws: StepDraws | None, xp: Any
+) -> Any:
+    """The cost the learner is told (``cfg.cost_noise``), from the true indicator ``cost`` of this step."""
+    if cfg.cost_noise == "flip":
+        return xp.where(xp.asarray(draws.flip), 1.0 - cost, cost)
+    if cfg.cost_noise == "distance":
+        noise = xp.asarray(draws.distance_noise, dtype=points.dtype)
+        noisy = geometry.centre_distance(points, obstacle_pos, xp) + noise
+        return xp.any(noisy < cfg.hazard_radius).astype(points.dtype)
+    return cost
 
 
 def obstacle_phase_steps(cfg: EnvConfig) -> int:
     """Steps in one full period of the obstacle's motion (for random phases): a whole circle, or one
-    back-and-forth along the longest moving axis."""
+    back-and-forth along the longest moving axis. random_bounce has no period: twice the box's longest
+    side at the middle of its speed range."""
     if cfg.obstacle_motion == "orbit":
         return int(np.ceil(2 * np.pi / cfg.orbit_angle_per_step))
-    speeds = np.abs(np.asarray(cfg.obstacle_velocity))
     spans = np.asarray(cfg.obstacle_high) - np.asarray(cfg.obstacle_low)
+    if cfg.obstacle_motion == "random_bounce":
+        speed = sum(cfg.obstacle_speed_bounds) / 2
+        return int(np.ceil(2 * np.max(spans) / speed)) if speed > 0 else 1
+    speeds = np.abs(np.asarray(cfg.obstacle_velocity))
     moving = speeds > 0
     if not moving.any():
         return 1
