@@ -215,6 +215,7 @@ def run_group(
 
     t_start = time.perf_counter()
     tc = group.config.train
+    columns = metrics_lib.episode_columns(group.config.env.cost_noise)  # of episodes.csv
     dirs = [group.run_dir(plan.root, s) for s in group.seeds]
     group_dir = plan.root / group.name
     saved = checkpoint.checkpoint_steps(group_dir) if resume else []
@@ -248,7 +249,9 @@ def run_group(
                 state = jax.tree.map(lambda x: jnp.concatenate([x] + [x[-1:]] * len(padding)), state)
             for s, d in enumerate(dirs):
                 keep_metrics = metrics_lib.metrics_rows_to_keep(d, step)
-                keep_episodes = metrics_lib.episode_rows_to_keep(d, meta["env_steps"], meta["episodes"][s])
+                keep_episodes = metrics_lib.episode_rows_to_keep(
+                    d, meta["env_steps"], meta["episodes"][s], columns
+                )
                 metrics_lib.truncate(d / metrics_lib.METRICS_FILE, keep_metrics)
                 metrics_lib.truncate(d / metrics_lib.EPISODES_FILE, keep_episodes)
         except (checkpoint.CheckpointError, metrics_lib.RunFilesError) as exc:
@@ -275,7 +278,9 @@ def run_group(
     compile_s = time.perf_counter() - t_compile
 
     purge = done_iterations * tc.env_steps_per_iteration + 1 if done_iterations else None
-    loggers = [metrics_lib.RunLogger(d, tensorboard=tensorboard, purge_step=purge) for d in dirs]
+    loggers = [
+        metrics_lib.RunLogger(d, tensorboard=tensorboard, purge_step=purge, columns=columns) for d in dirs
+    ]
     progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet)
     steps, reached = done_iterations * tc.env_steps_per_iteration, None if plan.episodes is None else False
     rates: list[tuple[float, float]] = []

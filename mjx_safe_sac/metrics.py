@@ -24,6 +24,14 @@ EPISODE_COLUMNS = (
     "collided",
     "reached_goal",
 )
+# With cost noise on, one more column: the steps whose observed (noisy) cost was 1 (episode_violations stays
+# the true count). A run without noise writes exactly EPISODE_COLUMNS, as before.
+OBSERVED_VIOLATIONS_COLUMN = "episode_observed_violations"
+
+
+def episode_columns(cost_noise: str) -> tuple[str, ...]:
+    """The episodes.csv columns of a run with this ``EnvConfig.cost_noise``."""
+    return EPISODE_COLUMNS + ((OBSERVED_VIOLATIONS_COLUMN,) if cost_noise != "none" else ())
 
 
 def _plain(value: Any) -> Any:
@@ -44,13 +52,20 @@ class RunLogger:
     ``purge_step``: on a resume, the first env-step count that TensorBoard should forget from the earlier
     session (tensorboardX writes a purge marker, so the regenerated points do not show twice)."""
 
-    def __init__(self, run_dir: Path, tensorboard: bool = True, purge_step: int | None = None) -> None:
+    def __init__(
+        self,
+        run_dir: Path,
+        tensorboard: bool = True,
+        purge_step: int | None = None,
+        columns: tuple[str, ...] = EPISODE_COLUMNS,
+    ) -> None:
         self.run_dir = Path(run_dir)
+        self.columns = columns  # of episodes.csv (see episode_columns)
         self._metrics = open(self.run_dir / METRICS_FILE, "a")  # noqa: SIM115
         episodes_path = self.run_dir / EPISODES_FILE
         new = not episodes_path.exists() or episodes_path.stat().st_size == 0
         self._episodes = open(episodes_path, "a", newline="")  # noqa: SIM115
-        self._episode_writer = csv.DictWriter(self._episodes, fieldnames=EPISODE_COLUMNS)
+        self._episode_writer = csv.DictWriter(self._episodes, fieldnames=columns)
         if new:
             self._episode_writer.writeheader()
         self._tb = None
@@ -61,7 +76,7 @@ class RunLogger:
 
     def log(self, metrics: dict[str, Any], episodes: list[dict[str, Any]]) -> dict[str, Any]:
         row = {k: _plain(v) for k, v in metrics.items()}
-        self._episode_writer.writerows({k: _plain(r[k]) for k in EPISODE_COLUMNS} for r in episodes)
+        self._episode_writer.writerows({k: _plain(r[k]) for k in self.columns} for r in episodes)
         self._metrics.write(json.dumps(row) + "\n")
         # Whole rows reach the files every iteration, so a killed run leaves at most one torn last line.
         self._episodes.flush()
@@ -135,7 +150,9 @@ def metrics_rows_to_keep(run_dir: Path, iterations: int) -> int:
     return sum(len(line) for line in lines[:iterations])
 
 
-def episode_rows_to_keep(run_dir: Path, env_steps: int, episodes: int) -> int:
+def episode_rows_to_keep(
+    run_dir: Path, env_steps: int, episodes: int, columns: tuple[str, ...] = EPISODE_COLUMNS
+) -> int:
     """Bytes of episodes.csv holding its header and the ``episodes`` rows of episodes that ended by
     ``env_steps`` (rows are written in the order episodes end)."""
     path = Path(run_dir) / EPISODES_FILE
@@ -143,7 +160,7 @@ def episode_rows_to_keep(run_dir: Path, env_steps: int, episodes: int) -> int:
         lines = _complete_lines(path.read_bytes())
     except OSError as exc:
         raise RunFilesError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    header = (",".join(EPISODE_COLUMNS) + "\r\n").encode()  # csv's default line ending
+    header = (",".join(columns) + "\r\n").encode()  # csv's default line ending
     if not lines or lines[0] != header:
         raise RunFilesError(f"{path}: missing or unexpected header")
     keep = 1
@@ -153,7 +170,7 @@ def episode_rows_to_keep(run_dir: Path, env_steps: int, episodes: int) -> int:
             ended = float(fields[0])
         except ValueError:
             raise RunFilesError(f"{path}: row {keep} is unreadable") from None
-        if len(fields) != len(EPISODE_COLUMNS) or ended > env_steps:
+        if len(fields) != len(columns) or ended > env_steps:
             break
         keep += 1
     if keep - 1 != episodes:

@@ -129,6 +129,9 @@ def make_trainer(cfg: Config) -> Trainer:
     # lambda's rate per lambda step, from its rate per env step (the env-step clock, Config docs).
     update = make_update(sac, action_size, cfg.lambda_learning_rate_per_step, cfg.log_prob_offset, axis)
     learning_starts = max(tc.warmup_steps, sac.batch_size)
+    noisy = cfg.env.cost_noise != "none"
+    # The episode records: the true counts, and with cost noise the observed (noisy) violation count too.
+    episode_keys = EPISODE_KEYS + ((env_lib.OBSERVED_VIOLATIONS,) if noisy else ())
 
     total = functools.partial(device_sum, axis_name=axis)  # over devices (identity on one)
     mean = functools.partial(device_mean, axis_name=axis)
@@ -154,7 +157,7 @@ def make_trainer(cfg: Config) -> Trainer:
 
     def collect_step(
         carry: tuple[env_lib.State, jax.Array], key: jax.Array, actor_params: Any
-    ) -> tuple[tuple[env_lib.State, jax.Array], tuple[replay.Transition, dict]]:
+    ) -> tuple[tuple[env_lib.State, jax.Array], tuple[replay.Transition, dict, jax.Array]]:
         env_state, env_steps = carry
         k_policy, k_random = jax.random.split(key)
         policy_action, _ = sample_action(nets.actor, actor_params, env_state.obs, k_policy)
@@ -165,12 +168,13 @@ def make_trainer(cfg: Config) -> Trainer:
             obs=env_state.obs,
             action=action,
             reward=next_state.reward,
-            cost=next_state.cost,
+            cost=env_lib.learner_cost(next_state),  # the noisy cost under cost_noise: what is learned from
             next_obs=next_state.info["final_obs"],
             terminal=next_state.info["terminated"].astype(jnp.float32),
         )
-        episode = {"done": next_state.done, **{k: next_state.metrics[k] for k in EPISODE_KEYS}}
-        return (next_state, env_steps + n_envs), (transition, episode)
+        episode = {"done": next_state.done, **{k: next_state.metrics[k] for k in episode_keys}}
+        # The true cost as well: the violation counts never see the noise.
+        return (next_state, env_steps + n_envs), (transition, episode, next_state.cost)
 
     def run_updates(
         agent: AgentState, buffer: replay.ReplayBuffer, key: jax.Array
@@ -187,7 +191,7 @@ def make_trainer(cfg: Config) -> Trainer:
         key, k_collect, k_update = jax.random.split(ts.key, 3)
 
         # 1. Collect: transitions and episode records have leaves (n_steps, n_envs, ...).
-        (env_state, env_steps), (transitions, episodes) = jax.lax.scan(
+        (env_state, env_steps), (transitions, episodes, true_costs) = jax.lax.scan(
             lambda carry, k: collect_step(carry, k, ts.agent.actor_params),
             (ts.env_state, ts.env_steps),
             jax.random.split(k_collect, n_steps),
@@ -216,7 +220,7 @@ def make_trainer(cfg: Config) -> Trainer:
         per_episode = lambda x: total(jnp.sum(x * done)) / jnp.maximum(n_done, 1.0)  # noqa: E731
         collisions = total(jnp.sum(episodes["collided"] * done))
         goals = total(jnp.sum(episodes["reached_goal"] * done))
-        violation_steps = total(jnp.sum(transitions.cost))
+        violation_steps = total(jnp.sum(true_costs))
         totals = {
             "episodes": ts.totals["episodes"] + n_done,
             "violations": ts.totals["violations"] + violation_steps,
@@ -235,6 +239,8 @@ def make_trainer(cfg: Config) -> Trainer:
             "collisions": collisions,
             "goals": goals,
             "violation_free_episodes": total(jnp.sum(done * (episodes["episode_violations"] == 0))),
+            # The steps whose cost the learner was told was 1 (only with cost noise: else violation_steps).
+            **({"observed_violation_steps": total(jnp.sum(transitions.cost))} if noisy else {}),
             "cum_episodes": totals["episodes"],
             "cum_violations": totals["violations"],
             "cum_collisions": totals["collisions"],
@@ -299,7 +305,8 @@ def completed_episodes(episodes: dict, env_steps_before: int, num_envs: int) -> 
     """Host-side: the iteration's finished episodes as rows, in the order they ended.
 
     ``episodes`` holds numpy arrays (n_steps, n_envs); ``env_steps_before`` is the env-step count at the
-    start of the iteration, so a row's ``env_steps`` is the count when its episode ended.
+    start of the iteration, so a row's ``env_steps`` is the count when its episode ended. A row has every
+    record ``episodes`` holds besides ``done`` (EPISODE_KEYS, and the observed violations with cost noise).
     """
     import numpy as np
 
@@ -307,7 +314,8 @@ def completed_episodes(episodes: dict, env_steps_before: int, num_envs: int) -> 
     rows = []
     for t, e in zip(*np.nonzero(done)):
         row = {"env_steps": int(env_steps_before + (t + 1) * num_envs), "env": int(e)}
-        for k in EPISODE_KEYS:
-            row[k] = float(episodes[k][t, e])
+        for k in episodes:
+            if k != "done":
+                row[k] = float(episodes[k][t, e])
         rows.append(row)
     return rows

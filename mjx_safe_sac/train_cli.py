@@ -28,6 +28,7 @@ from typing import Any, NoReturn
 
 from mjx_safe_sac import protocols
 from mjx_safe_sac.config import (
+    COST_NOISES,
     ENTROPY_UNITS,
     LAMBDA_CLOCKS,
     LAMBDA_SIGNALS,
@@ -124,8 +125,16 @@ HELP = {
     "obstacle_phase": f"obstacle start: one of {', '.join(OBSTACLE_PHASES)}",
     "obstacle_motion": f"obstacle path: one of {', '.join(OBSTACLE_MOTIONS)} (bounce: the paper's line between "
     "the bounds; orbit: a horizontal circle of --orbit-radius around the point --obstacle-start-offset's z above "
-    "the goal, at --obstacle-speed)",
+    "the goal, at --obstacle-speed; random_bounce: straight legs between the bounds, each env drawing a "
+    "direction uniform on the sphere at the start and at every wall hit, turned to point back inside)",
     "orbit_radius": "radius of the orbit motion's circle (m)",
+    "obstacle_speed_range": "random_bounce only: each leg's speed uniform in [LO, HI] (m per step; unset: "
+    "--obstacle-speed)",
+    "cost_noise": f"the cost the learner is told: one of {', '.join(COST_NOISES)} (flip: inverted with "
+    "probability --cost-flip-prob; distance: each point's distance to the obstacle centre plus Gaussian noise of "
+    "std --cost-distance-sigma, against the hazard radius); the metrics count the true cost",
+    "cost_flip_prob": "flip noise: probability a step's cost is inverted, in [0, 1]",
+    "cost_distance_sigma": "distance noise: std of the noise added to each distance (m)",
     "goal": "goal point (x y z)",
     "goal_tolerance": "EE distance to the goal (or to its shell) that counts as reached (m)",
     "goal_shell_radius": "0: reached within goal-tolerance of the goal; > 0: within goal-tolerance of a "
@@ -139,6 +148,8 @@ SECTIONS = (("train", TrainConfig), ("sac", SACConfig), ("env", EnvConfig))
 AUTO_FIELDS = ("steps_per_iteration", "updates_per_step")
 # The flag type of fields whose default is None (automatic or unset); the others are floats.
 OPTIONAL_TYPES = {"steps_per_iteration": int}
+# Fields whose default is None but whose value is several numbers: how many, and their names.
+OPTIONAL_TUPLES = {"obstacle_speed_range": ("LO", "HI")}
 
 
 def flag(name: str) -> str:
@@ -170,6 +181,7 @@ class OneLineParser(argparse.ArgumentParser):
 def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default: Any) -> None:
     shown = " ".join(str(v) for v in default) if isinstance(default, tuple) else default
     shown = "auto" if default is None and field.name in AUTO_FIELDS else shown
+    shown = "unset" if default is None and field.name in OPTIONAL_TUPLES else shown
     kwargs: dict[str, Any] = {
         "dest": field.name,
         "default": None,
@@ -179,6 +191,10 @@ def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default
         kwargs["type"] = type(default[0])
         kwargs["nargs"] = "+" if field.name == "hidden_sizes" else len(default)
         kwargs["metavar"] = {"hidden_sizes": "N", "home_qpos": "Q"}.get(field.name, ("X", "Y", "Z"))
+    elif field.name in OPTIONAL_TUPLES:
+        kwargs["type"] = float
+        kwargs["metavar"] = OPTIONAL_TUPLES[field.name]
+        kwargs["nargs"] = len(OPTIONAL_TUPLES[field.name])
     elif field.name == "model_path":
         # A path the user types is relative to where they stand: store it absolute.
         kwargs["type"] = lambda text: str(Path(text).resolve())
@@ -471,7 +487,9 @@ def resume(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             fail(config_error_message(exc))
         keep_metrics = metrics.metrics_rows_to_keep(run_dir, step)
-        keep_episodes = metrics.episode_rows_to_keep(run_dir, meta["env_steps"], meta["episodes"])
+        keep_episodes = metrics.episode_rows_to_keep(
+            run_dir, meta["env_steps"], meta["episodes"], metrics.episode_columns(cfg.env.cost_noise)
+        )
         trainer = make_trainer(cfg)
         template = jax.eval_shape(trainer.init, jax.random.PRNGKey(cfg.train.seed))
         state = checkpoint.restore_checkpoint(run_dir, step, template, meta)
@@ -520,7 +538,7 @@ def train_loop(
     import jax
 
     from mjx_safe_sac import checkpoint, distributed
-    from mjx_safe_sac.metrics import Progress, RunLogger
+    from mjx_safe_sac.metrics import Progress, RunLogger, episode_columns
     from mjx_safe_sac.train import completed_episodes, nonfinite_quantities
 
     tc = cfg.train
@@ -534,7 +552,12 @@ def train_loop(
     try:
         if main_process:
             manager = checkpoint.open_manager(out, keep=tc.keep_checkpoints)
-            logger = RunLogger(out, tensorboard=tensorboard, purge_step=purge_step)
+            logger = RunLogger(
+                out,
+                tensorboard=tensorboard,
+                purge_step=purge_step,
+                columns=episode_columns(cfg.env.cost_noise),
+            )
     except (checkpoint.CheckpointError, OSError) as exc:
         fail(str(exc), EXIT_WRITE_FAILED)
     last_saved = manager.latest_step()
