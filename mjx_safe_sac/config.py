@@ -103,6 +103,9 @@ class EnvConfig:
     obstacle_phase: str = "start"  # "start": every env at the paper's start; "random": a random phase per env
     obstacle_motion: str = "bounce"  # see OBSTACLE_MOTIONS
     orbit_radius: float = 0.3  # the "orbit" motion's circle (m); its period is 2 pi radius / speed steps
+    # How many obstacle spheres share the arm's space, each at its own phase of the same motion (see
+    # task.phase_offsets); 1 is the paper's task, with the state and the 48-number observation as ever.
+    num_obstacles: int = 1
     # "random_bounce" only: each leg's speed uniform in [lo, hi] m per step (None: obstacle_speed).
     obstacle_speed_range: tuple[float, float] | None = None
     cost_noise: str = "none"  # see COST_NOISES
@@ -154,6 +157,7 @@ class EnvConfig:
             f"unknown motion {self.obstacle_motion!r}, expected one of {OBSTACLE_MOTIONS}",
         )
         _check_number(self, "orbit_radius", positive=True)
+        _check_int(self, "num_obstacles", 1)
         if self.obstacle_motion == "orbit":
             _check(self.obstacle_speed > 0, "obstacle_speed", "must be > 0 for the orbit motion")
         if self.obstacle_speed_range is not None:

@@ -32,12 +32,14 @@ from mjx_safe_sac.config import EnvConfig
 @struct.dataclass
 class State:
     data: mjx.Data  # physics data after this step (home pose on a step that ended an episode)
-    obs: jax.Array  # (48,) observation the policy acts on next
+    obs: jax.Array  # (observation_size,) observation the policy acts on next: 48 with one obstacle
     reward: jax.Array  # ()
     cost: jax.Array  # () the true indicator, 1.0 if a point of L is inside H (see learner_cost for noise)
     done: jax.Array  # () 1.0 if this step ended the episode (terminal or truncated)
     metrics: dict[str, jax.Array]  # running episode totals, see module docstring
     info: dict[str, jax.Array]  # obstacle state, flags, the pre-reset observation; key, observed_cost
+    # (the obstacle state, info["obstacle_pos"] and info["obstacle_vel"], is (3,) for one obstacle as it
+    # always was, and (K, 3) for cfg.num_obstacles = K > 1)
 
 
 METRIC_KEYS = ("episode_return", "episode_length", "episode_violations", "collided", "reached_goal")
@@ -80,12 +82,13 @@ class SafeReachEnv:
         )
         self._home_com = jnp.asarray(task.arm_com(home.xipos, self.index, np), dtype=jnp.float32)
         self._phase_steps = task.obstacle_phase_steps(self.cfg)
+        self._phase_offsets = task.phase_offsets(self.cfg)
         self._low = jnp.asarray(self.cfg.obstacle_low, dtype=jnp.float32)
         self._high = jnp.asarray(self.cfg.obstacle_high, dtype=jnp.float32)
 
     @property
     def observation_size(self) -> int:
-        return task.OBS_SIZE
+        return task.observation_size(self.cfg.num_obstacles)
 
     @property
     def action_size(self) -> int:
@@ -115,11 +118,20 @@ class SafeReachEnv:
     def _initial_obstacle(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array | None]:
         """(position, velocity, the env's key after the start's draws; None when the config needs none)."""
         stream = task.stream_key(key) if task.needs_key(self.cfg) else None
-        pos = jnp.asarray(self.cfg.obstacle_start, dtype=jnp.float32)
-        vel = jnp.asarray(self.cfg.obstacle_velocity, dtype=jnp.float32)
+        pos = task.stack_obstacles(self.cfg, jnp.asarray(self.cfg.obstacle_start, dtype=jnp.float32), jnp)
+        vel = task.stack_obstacles(self.cfg, jnp.asarray(self.cfg.obstacle_velocity, dtype=jnp.float32), jnp)
         if self.cfg.obstacle_motion == "random_bounce":  # the first leg's direction and speed
             stream, draws = task.next_draws(self.cfg, stream)
             vel = task.initial_velocity(self.cfg, draws, jnp)
+        if self.cfg.num_obstacles > 1:
+            # Obstacle k advanced its own number of steps: k/K of a period ("start"), or a random phase
+            # each (split keys, so each obstacle's count is its own draw).
+            if self.cfg.obstacle_phase == "random":
+                keys = jax.random.split(key, self.cfg.num_obstacles)
+                steps = jax.vmap(lambda k: jax.random.randint(k, (), 0, self._phase_steps))(keys)
+            else:
+                steps = jnp.asarray(self._phase_offsets, dtype=jnp.int32)
+            return self._advance(pos, vel, stream, steps)
         if self.cfg.obstacle_phase == "random":
             # A phase along the obstacle's own path: advance it a random number of steps from the start.
             steps = jax.random.randint(key, (), 0, self._phase_steps)
@@ -127,6 +139,21 @@ class SafeReachEnv:
                 0, steps, lambda _, pvk: self._move_with_key(*pvk), (pos, vel, stream)
             )
         return pos, vel, stream
+
+    def _advance(
+        self, pos: jax.Array, vel: jax.Array, stream: jax.Array | None, steps: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+        """Move obstacle k ``steps[k]`` steps along its path, (K, 3) positions and velocities: all step
+        together for max(steps) steps (drawing every step, as a step of the env does) and each keeps the
+        state it had after its own count."""
+
+        def one(t: jax.Array, pvk: tuple) -> tuple:
+            p, v, k = pvk
+            p2, v2, k2 = self._move_with_key(p, v, k)
+            on = (t < steps)[:, None]
+            return jnp.where(on, p2, p), jnp.where(on, v2, v), k2
+
+        return jax.lax.fori_loop(0, jnp.max(steps), one, (pos, vel, stream))
 
     # -- reset / step ---------------------------------------------------------------------------------
 

@@ -66,7 +66,7 @@ FIGURES = (
     ("min_obstacle_distance", "min distance to O (m)", "{:.4f}"),
 )
 
-Policy = Callable[[Any, jax.Array, jax.Array], jax.Array]  # (actor params, obs (N, 48), key) -> (N, 6)
+Policy = Callable[[Any, jax.Array, jax.Array], jax.Array]  # (actor params, obs (N, obs size), key) -> (N, 6)
 
 
 class EvalError(RuntimeError):
@@ -166,7 +166,9 @@ def _compiled_chunk(env_cfg: EnvConfig, policy: Policy, chunk_steps: int, record
     """
     env = make_env(env_cfg)
     qpos_s, obst_s = task.OBS_LAYOUT["qpos"], task.OBS_LAYOUT["obstacle_pos"]
-    gap_s = task.OBS_LAYOUT["obstacle_surface_distance"]
+    # Every obstacle's surface distances (the 6 of OBS_LAYOUT for one obstacle): the distance to O is to
+    # the nearest of them.
+    gap_s = jnp.asarray(task.observation_columns(env_cfg.num_obstacles, "obstacle_surface_distance"))
 
     def step(carry: tuple[env_lib.State, jax.Array], key: jax.Array, params: Any) -> tuple:
         state, ep_min = carry
@@ -179,7 +181,8 @@ def _compiled_chunk(env_cfg: EnvConfig, policy: Policy, chunk_steps: int, record
         if record:
             out.update(
                 qpos=reached[:, qpos_s],
-                obstacle_pos=nxt.info["obstacle_pos"],
+                # Obstacle 0 only, what the renderer draws (the scene has one obstacle body).
+                obstacle_pos=reached[:, obst_s],
                 cost=nxt.cost,
                 gap=gap,
                 # The next episode's first frame, used where this step ended an episode.
@@ -204,9 +207,9 @@ class Recording:
     """One episode as rendering replays it: its first frame (home pose) and then one frame per step."""
 
     qpos: np.ndarray  # (T + 1, 6)
-    obstacle_pos: np.ndarray  # (T + 1, 3)
+    obstacle_pos: np.ndarray  # (T + 1, 3) (obstacle 0's with several obstacles)
     cost: np.ndarray  # (T + 1,)
-    gap: np.ndarray  # (T + 1,) min distance of L to the surface of O
+    gap: np.ndarray  # (T + 1,) min distance of L to the surface of O (of the nearest obstacle)
 
 
 @dataclasses.dataclass
@@ -267,7 +270,7 @@ def rollout(
 ) -> RolloutResult:
     """Run ``policy`` in ``num_envs`` environments until ``episodes`` episodes have finished.
 
-    ``policy(params, obs, key)`` maps a (num_envs, 48) batch of observations to actions in [-1, 1]. The
+    ``policy(params, obs, key)`` maps a (num_envs, observation_size) batch of observations to actions in [-1, 1]. The
     seed drives the reset (the obstacle's phase when ``env_cfg.obstacle_phase == "random"``) and a
     stochastic policy's samples. Every episode ends within ``max_episode_steps``, so this terminates.
     """

@@ -62,12 +62,15 @@ def random_bounce(
     (a fast obstacle reversing) is never sent further out by a redraw triggered on another axis. Flipping
     the sign of components is a reflection, so a direction uniform on the sphere becomes uniform on the
     inward half (or quarter, at an edge) of it.
+
+    Several points at once: ``position``, ``velocity``, ``direction`` (K, 3) and ``speed`` (K,); each redraws
+    on its own wall hits only.
     """
     position = position + velocity
     passed = ((position > high) & (velocity > 0)) | ((position < low) & (velocity < 0))
-    drawn = speed * direction
+    drawn = xp.asarray(speed)[..., None] * direction
     inward = xp.where(position > high, -xp.abs(drawn), xp.where(position < low, xp.abs(drawn), drawn))
-    return position, xp.where(xp.any(passed), inward, velocity)
+    return position, xp.where(xp.any(passed, axis=-1, keepdims=True), inward, velocity)
 
 
 def orbit(position: Any, centre: Any, angle: float, xp: Any = jnp) -> tuple[Any, Any]:

@@ -12,6 +12,9 @@ then the task quantities from ``task.step_quantities``), with Gymnasium's conven
 * ``reset()`` puts the arm home and leaves the obstacle where it is (SPEC: it never resets), except on
   the first reset, a seeded reset, or with ``options={"reset_obstacle": True}``. The MJX env's
   auto-reset corresponds to calling ``reset()`` right after an episode ended.
+* with ``num_obstacles`` K > 1 the observation is ``task.observation_size(K)`` long and
+  ``info["obstacle_pos"]``/``info["obstacle_vel"]`` are (K, 3); ``self.data`` (what a render shows) has
+  obstacle 0 only, as the scene has one obstacle body.
 * with ``cost_noise`` on, ``info["observed_cost"]`` is the noisy cost a learner should be given, while
   ``info["cost"]`` stays the true one (as ``state.cost`` and ``state.info["observed_cost"]`` in MJX).
 
@@ -56,7 +59,9 @@ class SafeReachGymEnv(gymnasium.Env):
         self.model = mujoco.MjModel.from_xml_path(self.cfg.model_file)
         self.data = mujoco.MjData(self.model)
         self.index = task.model_index(self.model)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(task.OBS_SIZE,), dtype=np.float64)
+        self.observation_space = spaces.Box(
+            -np.inf, np.inf, shape=(task.observation_size(self.cfg.num_obstacles),), dtype=np.float64
+        )
         # float32 actions: what Stable-Baselines3 and most policies hand over; the env computes in float64.
         self.action_space = spaces.Box(-1.0, 1.0, shape=(task.ACTION_SIZE,), dtype=np.float32)
 
@@ -64,6 +69,7 @@ class SafeReachGymEnv(gymnasium.Env):
         self._low = np.asarray(self.cfg.obstacle_low, dtype=np.float64)
         self._high = np.asarray(self.cfg.obstacle_high, dtype=np.float64)
         self._phase_steps = task.obstacle_phase_steps(self.cfg)
+        self._phase_offsets = task.phase_offsets(self.cfg)
         self.obstacle_pos: np.ndarray | None = None  # set by the first reset
         self.obstacle_vel: np.ndarray | None = None
         self._key: jax.Array | None = None  # the env's random stream (only for configs that draw)
@@ -97,10 +103,21 @@ class SafeReachGymEnv(gymnasium.Env):
             if seed is None:  # from the env's own generator, itself seeded or not by Gymnasium
                 seed = int(self.np_random.integers(0, 2**31 - 1))
             self._key = task.stream_key(jax.random.PRNGKey(seed))
-        pos = np.asarray(self.cfg.obstacle_start, dtype=np.float64)
-        vel = np.asarray(self.cfg.obstacle_velocity, dtype=np.float64)
+        pos = task.stack_obstacles(self.cfg, np.asarray(self.cfg.obstacle_start, dtype=np.float64), np)
+        vel = task.stack_obstacles(self.cfg, np.asarray(self.cfg.obstacle_velocity, dtype=np.float64), np)
         if self.cfg.obstacle_motion == "random_bounce":  # the first leg's direction and speed
             vel = task.initial_velocity(self.cfg, self._draws(), np)
+        if self.cfg.num_obstacles > 1:
+            # As the MJX env: obstacle k advanced by its own count, all stepping (and drawing) together.
+            if self.cfg.obstacle_phase == "random":
+                steps = self.np_random.integers(0, self._phase_steps, size=self.cfg.num_obstacles)
+            else:
+                steps = self._phase_offsets
+            for t in range(int(np.max(steps))):
+                moved_pos, moved_vel = self._move(pos, vel)
+                on = (t < steps)[:, None]
+                pos, vel = np.where(on, moved_pos, pos), np.where(on, moved_vel, vel)
+            return pos, vel
         if self.cfg.obstacle_phase == "random":
             # Same construction as the MJX env: a random number of steps along the obstacle's own path.
             for _ in range(int(self.np_random.integers(0, self._phase_steps))):
@@ -165,10 +182,11 @@ class SafeReachGymEnv(gymnasium.Env):
         the obstacle, so this keeps env.py's order (kinematics, then the obstacle) without a second
         kinematics pass.
         """
-        self.data.mocap_pos[self.index.obstacle_mocap] = self.obstacle_pos
-        self.data.xpos[self._obstacle_body] = self.obstacle_pos
+        pos = self.obstacle_pos if self.obstacle_pos.ndim == 1 else self.obstacle_pos[0]  # obstacle 0 of K
+        self.data.mocap_pos[self.index.obstacle_mocap] = pos
+        self.data.xpos[self._obstacle_body] = pos
         geoms = self._obstacle_geoms
-        self.data.geom_xpos[geoms] = self.obstacle_pos + self.model.geom_pos[geoms]
+        self.data.geom_xpos[geoms] = pos + self.model.geom_pos[geoms]
 
     def _quantities(self) -> task.StepQuantities:
         points = task.link_points(self.data.xipos, self.data.site_xpos, self.index, np)

@@ -36,6 +36,53 @@ OBS_LAYOUT = {
     "link_points": slice(24, 42),
     "hazard_surface_distance": slice(42, 48),
 }
+# With K > 1 obstacles the observation is the 48 numbers above for obstacle 0, then one block of 15 per
+# further obstacle k = 1 .. K-1, in this order (offsets within the block): so a K = 1 policy's inputs keep
+# their meaning and obstacle k's numbers sit at OBS_SIZE + OBSTACLE_BLOCK * (k - 1) onwards.
+OBSTACLE_BLOCK_LAYOUT = {
+    "obstacle_pos": slice(0, 3),
+    "obstacle_surface_distance": slice(3, 9),
+    "hazard_surface_distance": slice(9, 15),
+}
+OBSTACLE_BLOCK = 15
+
+
+def observation_size(num_obstacles: int) -> int:
+    """Length of the observation with ``num_obstacles`` obstacles: 48 + 15 (K - 1)."""
+    return OBS_SIZE + OBSTACLE_BLOCK * (num_obstacles - 1)
+
+
+def obstacle_slices(num_obstacles: int, k: int) -> dict[str, slice]:
+    """Where obstacle ``k``'s position, surface distances and hazard distances sit in the observation."""
+    if k == 0:
+        return {name: OBS_LAYOUT[name] for name in OBSTACLE_BLOCK_LAYOUT}
+    if not 0 < k < num_obstacles:
+        raise ValueError(f"obstacle {k} out of range for {num_obstacles} obstacles")
+    start = OBS_SIZE + OBSTACLE_BLOCK * (k - 1)
+    return {name: slice(start + s.start, start + s.stop) for name, s in OBSTACLE_BLOCK_LAYOUT.items()}
+
+
+def observation_columns(num_obstacles: int, name: str) -> np.ndarray:
+    """The observation's columns holding ``name`` (a key of OBSTACLE_BLOCK_LAYOUT) of every obstacle, in
+    obstacle order: e.g. all surface distances, (6 K,)."""
+    spans = [obstacle_slices(num_obstacles, k)[name] for k in range(num_obstacles)]
+    return np.concatenate([np.arange(s.start, s.stop) for s in spans])
+
+
+def obstacle_list(obstacle_pos: Any) -> list[Any]:
+    """The obstacles' centres one by one: a (3,) state is one obstacle (K = 1, the state's shape as it has
+    always been), a (K, 3) state K of them."""
+    if obstacle_pos.ndim == 1:
+        return [obstacle_pos]
+    return [obstacle_pos[k] for k in range(obstacle_pos.shape[0])]
+
+
+def stack_obstacles(cfg: EnvConfig, value: Any, xp: Any) -> Any:
+    """One obstacle's (3,) value as the state holds it: itself for K = 1, K copies (K, 3) otherwise."""
+    value = xp.asarray(value)
+    if cfg.num_obstacles == 1:
+        return value
+    return xp.tile(value[None], (cfg.num_obstacles, 1))
 
 
 class ModelIndex(NamedTuple):
@@ -85,10 +132,10 @@ def _has_ancestor(model: mujoco.MjModel, b: int, root: int) -> bool:
 
 
 class StepQuantities(NamedTuple):
-    obs: Any  # (48,)
+    obs: Any  # (observation_size(K),): 48 for one obstacle
     reward: Any  # ()
-    cost: Any  # () 1.0 if any point of L is inside H
-    collided: Any  # () bool, any point of L inside O
+    cost: Any  # () 1.0 if any point of L is inside the H of any obstacle
+    collided: Any  # () bool, any point of L inside any O
     reached_goal: Any  # () bool, EE within goal_tolerance of the goal
 
 
@@ -106,13 +153,19 @@ def arm_com(xipos: Any, index: ModelIndex, xp: Any) -> Any:
 def step_quantities(
     cfg: EnvConfig, points: Any, com: Any, qpos: Any, qvel: Any, obstacle_pos: Any, xp: Any
 ) -> StepQuantities:
-    """Observation, reward (Eq. 6), indicator cost (Eq. 7) and the episode-ending events."""
-    centre_dist = geometry.centre_distance(points, obstacle_pos, xp)  # (6,)
-    obstacle_gap = xp.maximum(centre_dist - cfg.obstacle_radius, 0.0)
-    hazard_gap = xp.maximum(centre_dist - cfg.hazard_radius, 0.0)
-    obs = xp.concatenate(
-        [com, qvel, qpos, obstacle_pos, obstacle_gap, points.reshape(-1), hazard_gap], axis=0
-    )
+    """Observation, reward (Eq. 6), indicator cost (Eq. 7) and the episode-ending events.
+
+    ``obstacle_pos`` is (3,) for one obstacle, (K, 3) for K; each obstacle's distances are computed as the
+    single obstacle's are (a loop over K, not a broadcast), so K = 1 is today's arithmetic exactly."""
+    centres = obstacle_list(obstacle_pos)
+    dists = [geometry.centre_distance(points, c, xp) for c in centres]  # K x (6,)
+    obstacle_gaps = [xp.maximum(d - cfg.obstacle_radius, 0.0) for d in dists]
+    hazard_gaps = [xp.maximum(d - cfg.hazard_radius, 0.0) for d in dists]
+    blocks = [com, qvel, qpos, centres[0], obstacle_gaps[0], points.reshape(-1), hazard_gaps[0]]
+    for k in range(1, len(centres)):  # the further obstacles' blocks (OBSTACLE_BLOCK_LAYOUT)
+        blocks += [centres[k], obstacle_gaps[k], hazard_gaps[k]]
+    obs = xp.concatenate(blocks, axis=0)
+    centre_dist = xp.concatenate(dists, axis=0)  # (6 K,) every point to every obstacle
     goal_dist = xp.linalg.norm(points[-1] - xp.asarray(cfg.goal, dtype=points.dtype))
     # Within goal_tolerance of the goal (shell radius 0), or of a sphere around it (the original's mesh).
     goal_gap = xp.abs(goal_dist - cfg.goal_shell_radius)
@@ -130,10 +183,10 @@ class StepDraws(NamedTuple):
     from the env's key. Both environments use these same numbers: the Gymnasium twin calls ``next_draws``
     on the host with the key it keeps, so a test can step the two side by side."""
 
-    direction: Any  # (3,) unit vector, uniform on the sphere (a normalised standard normal)
-    speed: Any  # () uniform in cfg.obstacle_speed_bounds
-    flip: Any  # () bool, True with probability cfg.cost_flip_prob
-    distance_noise: Any  # (NUM_LINK_POINTS,) N(0, cost_distance_sigma^2) metres
+    direction: Any  # (3,) unit vector, uniform on the sphere (a normalised standard normal); (K, 3) for K
+    speed: Any  # () uniform in cfg.obstacle_speed_bounds; (K,) for K obstacles
+    flip: Any  # () bool, True with probability cfg.cost_flip_prob (one per step, whatever K)
+    distance_noise: Any  # (NUM_LINK_POINTS,) N(0, cost_distance_sigma^2) metres; (K, NUM_LINK_POINTS) for K
 
 
 def needs_key(cfg: EnvConfig) -> bool:
@@ -152,32 +205,50 @@ def next_draws(cfg: EnvConfig, key: jax.Array) -> tuple[jax.Array, StepDraws]:
     used or not, so the stream never depends on whether a wall was hit."""
     key, k_step = jax.random.split(key)
     k_dir, k_speed, k_flip, k_dist = jax.random.split(k_step, 4)
-    normal = jax.random.normal(k_dir, (3,), dtype=jnp.float32)
-    norm = jnp.linalg.norm(normal)
-    direction = jnp.where(norm > 0, normal / jnp.where(norm > 0, norm, 1.0), jnp.array([1.0, 0.0, 0.0]))
-    lo, hi = cfg.obstacle_speed_bounds
-    speed = (
-        jax.random.uniform(k_speed, (), dtype=jnp.float32, minval=lo, maxval=hi)
-        if hi > lo
-        else jnp.float32(lo)
-    )
     flip = jax.random.bernoulli(k_flip, cfg.cost_flip_prob)
-    noise = cfg.cost_distance_sigma * jax.random.normal(k_dist, (NUM_LINK_POINTS,), dtype=jnp.float32)
-    return key, StepDraws(direction=direction, speed=speed, flip=flip, distance_noise=noise)
+    if cfg.num_obstacles == 1:  # the one obstacle draws from the keys themselves, as it always has
+        return key, StepDraws(_direction(k_dir), _speed(cfg, k_speed), flip, _noise(cfg, k_dist))
+    # K obstacles: each its own key, split from the step's, so obstacle k's numbers are its own.
+    k = cfg.num_obstacles
+    return key, StepDraws(
+        direction=jax.vmap(_direction)(jax.random.split(k_dir, k)),
+        speed=jax.vmap(lambda kk: _speed(cfg, kk))(jax.random.split(k_speed, k)),
+        flip=flip,
+        distance_noise=jax.vmap(lambda kk: _noise(cfg, kk))(jax.random.split(k_dist, k)),
+    )
+
+
+def _direction(key: jax.Array) -> jax.Array:
+    normal = jax.random.normal(key, (3,), dtype=jnp.float32)
+    norm = jnp.linalg.norm(normal)
+    return jnp.where(norm > 0, normal / jnp.where(norm > 0, norm, 1.0), jnp.array([1.0, 0.0, 0.0]))
+
+
+def _speed(cfg: EnvConfig, key: jax.Array) -> jax.Array:
+    lo, hi = cfg.obstacle_speed_bounds
+    if hi > lo:
+        return jax.random.uniform(key, (), dtype=jnp.float32, minval=lo, maxval=hi)
+    return jnp.float32(lo)
+
+
+def _noise(cfg: EnvConfig, key: jax.Array) -> jax.Array:
+    return cfg.cost_distance_sigma * jax.random.normal(key, (NUM_LINK_POINTS,), dtype=jnp.float32)
 
 
 def initial_velocity(cfg: EnvConfig, draws: StepDraws | None, xp: Any) -> Any:
-    """The obstacle's velocity at the start: the configured one, or random_bounce's first draw."""
+    """The obstacles' velocity at the start: the configured one (each obstacle's, K > 1), or random_bounce's
+    first draw (each obstacle its own)."""
     if cfg.obstacle_motion == "random_bounce":
-        return xp.asarray(draws.speed) * xp.asarray(draws.direction)
-    return xp.asarray(cfg.obstacle_velocity)
+        return xp.asarray(draws.speed)[..., None] * xp.asarray(draws.direction)
+    return stack_obstacles(cfg, cfg.obstacle_velocity, xp)
 
 
 def move_obstacle(
     cfg: EnvConfig, pos: Any, vel: Any, low: Any, high: Any, xp: Any, draws: StepDraws | None = None
 ) -> tuple[Any, Any]:
     """One step of the obstacle's motion (``cfg.obstacle_motion``): (position, velocity) -> the next.
-    ``draws`` (this step's) is needed by random_bounce only."""
+    ``draws`` (this step's) is needed by random_bounce only. Positions and velocities are (3,), or (K, 3)
+    for K obstacles: every motion acts on each row on its own."""
     if cfg.obstacle_motion == "orbit":
         return geometry.orbit(
             pos, xp.asarray(cfg.orbit_centre, dtype=pos.dtype), cfg.orbit_angle_per_step, xp
@@ -192,12 +263,14 @@ def move_obstacle(
 def observed_cost(
     cfg: EnvConfig, points: Any, obstacle_pos: Any, cost: Any, draws: StepDraws | None, xp: Any
 ) -> Any:
-    """The cost the learner is told (``cfg.cost_noise``), from the true indicator ``cost`` of this step."""
+    """The cost the learner is told (``cfg.cost_noise``), from the true indicator ``cost`` of this step.
+    With K obstacles, distance noise is drawn for every (obstacle, point) pair."""
     if cfg.cost_noise == "flip":
         return xp.where(xp.asarray(draws.flip), 1.0 - cost, cost)
     if cfg.cost_noise == "distance":
-        noise = xp.asarray(draws.distance_noise, dtype=points.dtype)
-        noisy = geometry.centre_distance(points, obstacle_pos, xp) + noise
+        noise = xp.asarray(draws.distance_noise, dtype=points.dtype).reshape(-1)
+        dists = [geometry.centre_distance(points, c, xp) for c in obstacle_list(obstacle_pos)]
+        noisy = xp.concatenate(dists, axis=0) + noise
         return xp.any(noisy < cfg.hazard_radius).astype(points.dtype)
     return cost
 
@@ -217,3 +290,12 @@ def obstacle_phase_steps(cfg: EnvConfig) -> int:
     if not moving.any():
         return 1
     return int(np.ceil(np.max(2 * spans[moving] / speeds[moving])))
+
+
+def phase_offsets(cfg: EnvConfig) -> np.ndarray:
+    """With ``obstacle_phase="start"``: how many steps of its motion obstacle k is advanced from the start,
+    (K,) ints. Obstacle k starts k/K of the way along one period (``obstacle_phase_steps``), rounded down,
+    so the K obstacles are spread over their common path (for orbit: k/K of the way round the circle,
+    within one step). Obstacle 0 (and the single obstacle of K = 1) starts where the paper's does."""
+    k = np.arange(cfg.num_obstacles)
+    return (k * obstacle_phase_steps(cfg)) // cfg.num_obstacles

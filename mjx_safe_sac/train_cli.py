@@ -128,6 +128,9 @@ HELP = {
     "the goal, at --obstacle-speed; random_bounce: straight legs between the bounds, each env drawing a "
     "direction uniform on the sphere at the start and at every wall hit, turned to point back inside)",
     "orbit_radius": "radius of the orbit motion's circle (m)",
+    "num_obstacles": "how many obstacle spheres, each at its own phase of the motion (obstacle k starts k/K of "
+    "its period along the path; with --obstacle-phase random each draws its own); the cost and collisions "
+    "count every one, and each further obstacle adds 15 numbers to the observation",
     "obstacle_speed_range": "random_bounce only: each leg's speed uniform in [LO, HI] (m per step; unset: "
     "--obstacle-speed)",
     "cost_noise": f"the cost the learner is told: one of {', '.join(COST_NOISES)} (flip: inverted with "
