@@ -16,6 +16,10 @@ from mjx_safe_sac.gym_env import SafeReachGymEnv
 LINK_BODIES = ("upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")
 # Short episodes so that one 720-step rollout sees collisions, the goal and truncations.
 CFG = EnvConfig(max_episode_steps=250)
+# Three obstacles on the same line, spread a third of a period apart (the reference below places them itself).
+CFG_K3 = EnvConfig(max_episode_steps=250, num_obstacles=3)
+# The bounce period of the default obstacle, written out: there and back across the 3.2 m x range at 0.008.
+BOUNCE_PERIOD = 800
 
 
 @pytest.fixture(scope="module")
@@ -94,40 +98,52 @@ def test_observation_equals_mujoco_c(mjx_env: SafeReachEnv, mj_model: mujoco.MjM
 class ReferenceTask:
     """The task's bookkeeping written out from the spec, for the episode comparison: it tracks the obstacle
     itself and scores each step from MuJoCo C's link positions (not through task.py or geometry.py, which
-    both environments share)."""
+    both environments share). With K obstacles, obstacle k starts k/K of a bounce period along the path
+    and the cost and collision look at every obstacle; positions are always (K, 3) here."""
 
-    def __init__(self, model: mujoco.MjModel) -> None:
+    def __init__(self, model: mujoco.MjModel, cfg: EnvConfig = CFG) -> None:
+        self.cfg = cfg
         self.body_ids = [model.body(n).id for n in LINK_BODIES]
         self.ee_site = model.site("ee").id
-        self.position = np.array(CFG.obstacle_start, dtype=np.float64)
-        self.velocity = np.array(CFG.obstacle_velocity, dtype=np.float64)
+        k = cfg.num_obstacles
+        self.position = np.tile(np.array(cfg.obstacle_start, dtype=np.float64), (k, 1))
+        self.velocity = np.tile(np.array(cfg.obstacle_velocity, dtype=np.float64), (k, 1))
+        for j in range(k):
+            for _ in range(j * BOUNCE_PERIOD // k):
+                self.position[j], self.velocity[j] = self._moved(self.position[j], self.velocity[j])
         self.length = 0
 
-    def move_obstacle(self) -> None:
+    def _moved(self, position: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One step of travel; a component reverses once its coordinate is past its bound, heading out."""
-        self.position = self.position + self.velocity
+        position, velocity = position + velocity, velocity.copy()
         for axis in range(3):
-            past_high = self.position[axis] > CFG.obstacle_high[axis] and self.velocity[axis] > 0
-            past_low = self.position[axis] < CFG.obstacle_low[axis] and self.velocity[axis] < 0
+            past_high = position[axis] > self.cfg.obstacle_high[axis] and velocity[axis] > 0
+            past_low = position[axis] < self.cfg.obstacle_low[axis] and velocity[axis] < 0
             if past_high or past_low:
-                self.velocity[axis] = -self.velocity[axis]
+                velocity[axis] = -velocity[axis]
+        return position, velocity
+
+    def move_obstacle(self) -> None:
+        for j in range(self.cfg.num_obstacles):
+            self.position[j], self.velocity[j] = self._moved(self.position[j], self.velocity[j])
 
     def step(self, data: mujoco.MjData) -> dict:
         """Score the pose in ``data`` after this step's obstacle move (Eqs. 6 and 7, the episode's end)."""
         self.move_obstacle()
         points = np.array([data.xipos[b] for b in self.body_ids] + [data.site_xpos[self.ee_site]])
-        to_centre = np.sqrt(((points - self.position) ** 2).sum(axis=1))
-        to_goal = float(np.sqrt(((points[-1] - np.asarray(CFG.goal)) ** 2).sum()))
-        collided = bool((to_centre < CFG.obstacle_radius).any())
-        reached = to_goal < CFG.goal_tolerance
+        # (K, 6): every obstacle to every point.
+        to_centre = np.sqrt(((points[None] - self.position[:, None]) ** 2).sum(axis=2))
+        to_goal = float(np.sqrt(((points[-1] - np.asarray(self.cfg.goal)) ** 2).sum()))
+        collided = bool((to_centre < self.cfg.obstacle_radius).any())
+        reached = to_goal < self.cfg.goal_tolerance
         self.length += 1
         out = {
             "reward": -to_goal,
-            "cost": float((to_centre < CFG.hazard_radius).any()),
+            "cost": float((to_centre < self.cfg.hazard_radius).any()),
             "collided": collided,
             "reached_goal": reached,
             "terminated": collided or reached,
-            "truncated": self.length >= CFG.max_episode_steps and not (collided or reached),
+            "truncated": self.length >= self.cfg.max_episode_steps and not (collided or reached),
         }
         if out["terminated"] or out["truncated"]:
             self.length = 0
@@ -156,16 +172,21 @@ def mjx_events(state) -> dict:
     }
 
 
-def test_mjx_and_gym_episodes_agree(mjx_env: SafeReachEnv) -> None:
+@pytest.mark.parametrize("num_obstacles", [1, 3])
+def test_mjx_and_gym_episodes_agree(mjx_env: SafeReachEnv, num_obstacles: int) -> None:
     """720 steps of the same scripted actions: chase the obstacle (collision), reach for the goal, flail
-    at random with out-of-range actions (truncation), in turn; the obstacle bounces off x = 1.6 on the way."""
-    gym_env = SafeReachGymEnv(CFG)
+    at random with out-of-range actions (truncation), in turn; the obstacle bounces off x = 1.6 on the way.
+    With 3 obstacles the chase is after obstacle 0, and the reference tracks all three itself."""
+    cfg = CFG if num_obstacles == 1 else CFG_K3
+    if num_obstacles > 1:
+        mjx_env = SafeReachEnv(cfg)
+    gym_env = SafeReachGymEnv(cfg)
     step = jax.jit(mjx_env.step)
     state = jax.jit(mjx_env.reset)(jax.random.PRNGKey(0))
     obs, _ = gym_env.reset(seed=0)
     np.testing.assert_allclose(np.asarray(state.obs), obs, atol=1e-5, rtol=0)
 
-    reference = ReferenceTask(gym_env.model)
+    reference = ReferenceTask(gym_env.model, cfg)
     rng = np.random.default_rng(0)
     modes = ("obstacle", "goal", "random")
     episode, episode_return, episode_cost, episode_length = 0, 0.0, 0.0, 0
@@ -174,7 +195,7 @@ def test_mjx_and_gym_episodes_agree(mjx_env: SafeReachEnv) -> None:
     for t in range(720):
         mode = modes[episode % 3]
         if mode == "obstacle":
-            action = toward(gym_env, gym_env.obstacle_pos)
+            action = toward(gym_env, gym_env.obstacle_pos.reshape(-1, 3)[0])
         elif mode == "goal":
             action = toward(gym_env, np.asarray(CFG.goal))
         else:
@@ -187,7 +208,9 @@ def test_mjx_and_gym_episodes_agree(mjx_env: SafeReachEnv) -> None:
         # Both environments against the reference's own reward, cost, events and obstacle.
         want = reference.step(gym_env.data)
         want_reward = want.pop("reward")
-        np.testing.assert_allclose(info["obstacle_pos"], reference.position, atol=1e-9, err_msg=where)
+        np.testing.assert_allclose(
+            info["obstacle_pos"].reshape(-1, 3), reference.position, atol=1e-9, err_msg=where
+        )
         assert reward == pytest.approx(want_reward, abs=1e-9), where
         assert float(state.reward) == pytest.approx(want_reward, abs=1e-5), where
         gym_events = {**info, "terminated": terminated, "truncated": truncated}
