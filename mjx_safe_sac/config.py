@@ -542,7 +542,7 @@ class Config:
 # what an iteration computes, so the continued run stays the run its checkpoint came from.
 RESUMABLE_FIELDS = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints")
 # Fields that set the shapes of the saved training state (the rest change what training computes).
-SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes", "devices")
+SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes", "devices", "num_obstacles")
 
 
 def check_resumable(saved: Config, new: Config, done_env_steps: int) -> None:

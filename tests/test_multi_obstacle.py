@@ -13,8 +13,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_safe_sac import task, train_cli
-from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig, TrainConfig
+from mjx_safe_sac import evaluate, task, train_cli
+from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig, TrainConfig, check_resumable
 from mjx_safe_sac.env import SafeReachEnv, batch_reset
 from mjx_safe_sac.gym_env import SafeReachGymEnv
 from mjx_safe_sac.train import make_trainer, tree_is_finite
@@ -301,3 +301,33 @@ def test_the_flag_sets_the_field() -> None:
     assert train_cli.config_from_args(parser.parse_args([])).env.num_obstacles == 1
     with pytest.raises(SystemExit):
         parser.parse_args(["--num-obstacles", "2.5"])
+
+
+def test_a_resume_refuses_another_obstacle_count() -> None:
+    saved = Config(env=EnvConfig(num_obstacles=2))
+    with pytest.raises(ConfigError, match="^num_obstacles: cannot change on resume .*shapes"):
+        check_resumable(saved, Config(env=EnvConfig(num_obstacles=3)), 0)
+
+
+def test_evaluation_records_obstacle_0_and_measures_to_the_nearest_obstacle() -> None:
+    """A rollout with K = 2 and recording: frames carry obstacle 0's centre (what the renderer draws), and
+    each step's recorded gap is the smallest surface distance over both obstacles' blocks."""
+    cfg = EnvConfig(num_obstacles=2, max_episode_steps=20)
+    env = SafeReachEnv(cfg)
+
+    def policy(params, obs, key):
+        return jnp.tile(jnp.asarray([0.5, -0.5, 0.5, 0.0, 0.0, 0.0]), (obs.shape[0], 1))
+
+    result = evaluate.rollout(cfg, policy, None, episodes=2, num_envs=2, record_episodes=1)
+    rec = result.recordings[0]
+    assert rec.obstacle_pos.shape == (21, 3) and len(result.episodes) == 2
+    # Replay the recorded episode (env 0 from the same reset) and recompute both from the observations.
+    state = batch_reset(env, jax.random.split(jax.random.PRNGKey(0))[0], 2)
+    np.testing.assert_array_equal(rec.obstacle_pos[0], np.asarray(state.info["obstacle_pos"][0, 0]))
+    step = jax.jit(jax.vmap(env.step))
+    for t in range(1, 21):
+        state = step(state, policy(None, state.obs, None))
+        final = np.asarray(state.info["final_obs"][0])
+        np.testing.assert_array_equal(rec.obstacle_pos[t], np.asarray(state.info["obstacle_pos"][0, 0]))
+        assert rec.gap[t] == pytest.approx(min(final[18:24].min(), final[51:57].min()), abs=1e-7)
+    assert result.episodes[0]["min_obstacle_distance"] == pytest.approx(float(np.nanmin(rec.gap)), abs=1e-7)
