@@ -30,6 +30,13 @@ OBSTACLE_MOTIONS = ("bounce", "orbit", "random_bounce")
 # "flip", the indicator inverted with probability cost_flip_prob each step; "distance", the indicator of a
 # noisy distance (each point's distance to the obstacle centre plus N(0, cost_distance_sigma^2)) < hazard_radius.
 COST_NOISES = ("none", "flip", "distance")
+# How an action moves the arm (mjx_safe_sac/actuation.py): "kinematic", qpos <- wrap(qpos + delta) and forward
+# kinematics (the paper's); "position", per-joint position servos track a target moved by delta, through
+# `substeps` physics steps with gravity, joint damping and UR5's torque limits.
+CONTROLS = ("kinematic", "position")
+# UR5 (CB3) joint torque limits, Nm: 150 for the size-3 base, shoulder and elbow joints, 28 for the size-1
+# wrists (UR's technical specifications; ROS ur_description config/ur5/joint_limits.yaml has the same).
+UR5_TORQUE_LIMIT = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
 
 # Joint angles whose end-effector (UR tool flange) is at (-0.513, 0.626, 0.237) m, where the paper's home
 # pose put it: solved once with damped least-squares IK on models/ur5 (elbow up, tool pointing down).
@@ -91,7 +98,12 @@ class EnvConfig:
     """The task of SPEC section 1. Distances in metres, angles in radians, one step = one control period."""
 
     model_path: str = DEFAULT_MODEL  # a relative path is relative to the package (see model_file)
-    control_dt: float = 0.025  # s per step; only sets qvel = delta / control_dt (the paper gives none)
+    control_dt: float = 0.025  # s per step; kinematic: sets qvel = delta / control_dt (the paper gives none)
+    control: str = "kinematic"  # see CONTROLS
+    # "position" only: physics steps per control step (MJX timestep control_dt / substeps), and the servos'
+    # torque limits (Nm), which also set their gains (actuation.position_gains).
+    substeps: int = 10
+    torque_limit: tuple[float, ...] = UR5_TORQUE_LIMIT
     action_scale: float = 0.0698132  # largest joint increment per step (4 degrees)
     obstacle_radius: float = 0.2  # sphere O
     hazard_radius: float = 0.35  # shell H, same centre
@@ -125,6 +137,14 @@ class EnvConfig:
     def validate(self) -> None:
         _check(Path(self.model_file).is_file(), "model_path", f"no such file: {self.model_file}")
         _check_number(self, "control_dt", positive=True)
+        _check(
+            self.control in CONTROLS,
+            "control",
+            f"unknown control {self.control!r}, expected one of {CONTROLS}",
+        )
+        _check_int(self, "substeps", 1)
+        limits = _check_vector(self, "torque_limit", 6)
+        _check(all(t > 0 for t in limits), "torque_limit", f"must all be > 0, got {limits}")
         _check_number(self, "action_scale", positive=True)
         _check_number(self, "obstacle_radius", positive=True)
         _check_number(self, "hazard_radius", positive=True)
@@ -189,6 +209,11 @@ class EnvConfig:
         ``models/ur5/`` is shipped)."""
         path = Path(self.model_path)
         return str(path if path.is_absolute() else PACKAGE_DIR / path)
+
+    @property
+    def physics_dt(self) -> float:
+        """The physics timestep under position control: ``control_dt / substeps``."""
+        return self.control_dt / self.substeps
 
     @property
     def obstacle_start(self) -> tuple[float, float, float]:
@@ -542,7 +567,8 @@ class Config:
 # what an iteration computes, so the continued run stays the run its checkpoint came from.
 RESUMABLE_FIELDS = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints")
 # Fields that set the shapes of the saved training state (the rest change what training computes).
-SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes", "devices", "num_obstacles")
+# (control too: position control adds the servos, so mjx.Data carries their ctrl and forces.)
+SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes", "devices", "num_obstacles", "control")
 
 
 def check_resumable(saved: Config, new: Config, done_env_steps: int) -> None:

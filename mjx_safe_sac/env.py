@@ -1,8 +1,9 @@
 """The UR5 safe-reaching task in MJX: one environment, pure ``reset``/``step``, batched with ``jax.vmap``.
 
-Control is kinematic, as in the paper: ``qpos <- wrap(qpos + action_scale * action)``, then MJX forward
-kinematics. The obstacle moves every step and never resets; when an episode ends (collision, goal, or
-time limit) ``step`` puts the arm back home in the same call and leaves the obstacle where it is.
+Control is kinematic by default, as in the paper: ``qpos <- wrap(qpos + action_scale * action)``, then MJX
+forward kinematics. ``control="position"`` moves position servos' target by the same increment and steps
+the physics ``substeps`` times instead (``mjx_safe_sac/actuation.py``). The obstacle moves every step and
+never resets; when an episode ends (collision, goal, or time limit) ``step`` puts the arm back home in the same call and leaves the obstacle where it is.
 
 Episode bookkeeping works like this: ``metrics`` hold running totals of the current episode including this
 step, so on a step with ``done`` they are the finished episode's totals; the next step starts them from 0.
@@ -25,7 +26,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from mjx_safe_sac import geometry, task
+from mjx_safe_sac import actuation, geometry, task
 from mjx_safe_sac.config import EnvConfig
 
 
@@ -64,7 +65,7 @@ class SafeReachEnv:
 
     def __init__(self, cfg: EnvConfig | None = None) -> None:
         self.cfg = cfg or EnvConfig()
-        self.mj_model = mujoco.MjModel.from_xml_path(self.cfg.model_file)
+        self.mj_model = actuation.load_model(self.cfg)
         self.index = task.model_index(self.mj_model)
         # This process's own device: MJX's default, jax.devices()[0], belongs to process 0 in a
         # multi-process run, and a constant on it cannot be compiled into the others' programs.
@@ -75,6 +76,8 @@ class SafeReachEnv:
         # select instead of a second MJX kinematics pass per step.
         home = mujoco.MjData(self.mj_model)
         home.qpos[:] = self.cfg.home_qpos
+        if self.mj_model.nu:  # position control: the servos hold home
+            home.ctrl[:] = self.cfg.home_qpos
         mujoco.mj_kinematics(self.mj_model, home)
         self.home_data = mjx.put_data(self.mj_model, home, device=device)
         self._home_points = jnp.asarray(
@@ -195,10 +198,13 @@ class SafeReachEnv:
     def step(self, state: State, action: jax.Array) -> State:
         """Apply a joint-angle increment, move the obstacle, score the step, auto-reset the arm."""
         delta = self.cfg.action_scale * jnp.clip(action, -1.0, 1.0)
-        data = state.data.replace(
-            qpos=geometry.wrap_angle(state.data.qpos + delta), qvel=delta / self.cfg.control_dt
-        )
-        data = mjx.kinematics(self.model, data)
+        if self.cfg.control == "position":
+            data = self._servo(state.data, delta)
+        else:
+            data = state.data.replace(
+                qpos=geometry.wrap_angle(state.data.qpos + delta), qvel=delta / self.cfg.control_dt
+            )
+            data = mjx.kinematics(self.model, data)
         key, draws = None, None
         if task.needs_key(self.cfg):  # this step's draws, from the env's own key
             key, draws = task.next_draws(self.cfg, state.info["key"])
@@ -252,6 +258,15 @@ class SafeReachEnv:
             metrics=metrics,
             info=info,
         )
+
+    def _servo(self, data: mjx.Data, delta: jax.Array) -> mjx.Data:
+        """Position control: move the servos' target by ``delta`` and integrate ``substeps`` physics
+        steps; then wrap the angles (target shifted alike) and recompute the kinematics, which
+        ``mjx.step`` leaves at the last substep's starting pose."""
+        data = data.replace(ctrl=data.ctrl + delta)
+        data = jax.lax.fori_loop(0, self.cfg.substeps, lambda _, d: mjx.step(self.model, d), data)
+        qpos, ctrl = actuation.wrap_with_target(data.qpos, data.ctrl, jnp)
+        return mjx.kinematics(self.model, data.replace(qpos=qpos, ctrl=ctrl))
 
 
 def batch_reset(env: SafeReachEnv, key: jax.Array, num_envs: int) -> State:

@@ -5,7 +5,9 @@ users run the task with the libraries they already use (Stable-Baselines3, OmniS
 is the optional ``gym`` extra: ``import mjx_safe_sac`` never imports this module.
 
 It mirrors ``env.SafeReachEnv.step`` step for step (action clip, angle wrap, kinematics, obstacle motion,
-then the task quantities from ``task.step_quantities``), with Gymnasium's conventions on top:
+then the task quantities from ``task.step_quantities``; under ``control="position"`` the servos' target
+moves and ``mujoco.mj_step`` runs ``substeps`` times in place of the wrap and kinematics, as in
+``actuation.py``), with Gymnasium's conventions on top:
 
 * ``terminated`` on a collision or on reaching the goal, ``truncated`` at ``max_episode_steps``;
 * the cost is ``info["cost"]`` (1.0 while a point of L is inside the hazard shell H);
@@ -42,7 +44,7 @@ except ImportError as exc:  # the optional extra is missing: say how to get it
         "mjx_safe_sac.gym_env needs gymnasium: pip install 'mjx-safe-sac[gym]' (or pip install gymnasium)"
     ) from exc
 
-from mjx_safe_sac import geometry, task
+from mjx_safe_sac import actuation, geometry, task
 from mjx_safe_sac.config import EnvConfig
 
 ENV_ID = "mjx_safe_sac/SafeReach-v0"
@@ -56,7 +58,7 @@ class SafeReachGymEnv(gymnasium.Env):
     def __init__(self, cfg: EnvConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or EnvConfig()
-        self.model = mujoco.MjModel.from_xml_path(self.cfg.model_file)
+        self.model = actuation.load_model(self.cfg)
         self.data = mujoco.MjData(self.model)
         self.index = task.model_index(self.model)
         self.observation_space = spaces.Box(
@@ -141,6 +143,9 @@ class SafeReachGymEnv(gymnasium.Env):
         self.elapsed_steps = 0
         self.data.qpos[:] = self._home_qpos
         self.data.qvel[:] = 0.0
+        if self.model.nu:  # position control: the servos hold home, the clock restarts (as MJX's home data)
+            self.data.ctrl[:] = self._home_qpos
+            self.data.time = 0.0
         mujoco.mj_kinematics(self.model, self.data)
         self._place_obstacle()
         q = self._quantities()
@@ -152,8 +157,15 @@ class SafeReachGymEnv(gymnasium.Env):
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action, dtype=np.float64).reshape(task.ACTION_SIZE)
         delta = self.cfg.action_scale * np.clip(action, -1.0, 1.0)
-        self.data.qpos[:] = geometry.wrap_angle(self.data.qpos + delta, xp=np)
-        self.data.qvel[:] = delta / self.cfg.control_dt
+        if self.cfg.control == "position":
+            self.data.ctrl[:] += delta
+            mujoco.mj_step(self.model, self.data, nstep=self.cfg.substeps)
+            self.data.qpos[:], self.data.ctrl[:] = actuation.wrap_with_target(
+                self.data.qpos, self.data.ctrl, np
+            )
+        else:
+            self.data.qpos[:] = geometry.wrap_angle(self.data.qpos + delta, xp=np)
+            self.data.qvel[:] = delta / self.cfg.control_dt
         mujoco.mj_kinematics(self.model, self.data)
         draws = self._draws()  # one split per step, as in the MJX env
         self.obstacle_pos, self.obstacle_vel = task.move_obstacle(

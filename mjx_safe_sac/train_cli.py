@@ -28,6 +28,7 @@ from typing import Any, NoReturn
 
 from mjx_safe_sac import protocols
 from mjx_safe_sac.config import (
+    CONTROLS,
     COST_NOISES,
     ENTROPY_UNITS,
     LAMBDA_CLOCKS,
@@ -113,7 +114,14 @@ HELP = {
     "log_std_max": "upper clip of the policy's log std",
     # env
     "model_path": "MJCF scene of the arm, goal and obstacle (a relative default is inside the package)",
-    "control_dt": "seconds per step (sets qvel = delta / control_dt)",
+    "control_dt": "seconds per step (kinematic control: sets qvel = delta / control_dt)",
+    "control": f"how an action moves the arm: one of {', '.join(CONTROLS)} (kinematic: the paper's joint-angle "
+    "increment and forward kinematics; position: UR5 position servos track a target moved by the increment, "
+    "through --substeps physics steps with gravity and joint damping)",
+    "substeps": "position control: physics steps per control step (timestep control-dt / substeps; >= 8 for "
+    "stability at the default gains)",
+    "torque_limit": "position control: the servos' torque limits (Nm, 6 joints; UR5's 150 150 150 28 28 28); "
+    "they also set the gains, kp = limit / action-scale",
     "action_scale": "largest joint-angle increment per step (rad)",
     "obstacle_radius": "radius of the obstacle sphere O (m)",
     "hazard_radius": "radius of the hazard shell H (m), > obstacle radius",
@@ -170,7 +178,7 @@ def parse_bool(text: str) -> bool:
 
 class OneLineParser(argparse.ArgumentParser):
     """argparse, but errors are a single line (no usage block) with exit code 2, and no abbreviated
-    flags: a typo that is a prefix of a real flag (``--control`` for ``--control-dt``) is an error, not
+    flags: a typo that is a prefix of a real flag (``--control-d`` for ``--control-dt``) is an error, not
     silently that flag."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -193,11 +201,15 @@ def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default
     if isinstance(default, tuple):
         kwargs["type"] = type(default[0])
         kwargs["nargs"] = "+" if field.name == "hidden_sizes" else len(default)
-        kwargs["metavar"] = {"hidden_sizes": "N", "home_qpos": "Q"}.get(field.name, ("X", "Y", "Z"))
+        kwargs["metavar"] = {"hidden_sizes": "N", "home_qpos": "Q", "torque_limit": "NM"}.get(
+            field.name, ("X", "Y", "Z")
+        )
     elif field.name in OPTIONAL_TUPLES:
         kwargs["type"] = float
         kwargs["metavar"] = OPTIONAL_TUPLES[field.name]
         kwargs["nargs"] = len(OPTIONAL_TUPLES[field.name])
+    elif field.name == "control":
+        kwargs["choices"] = CONTROLS
     elif field.name == "model_path":
         # A path the user types is relative to where they stand: store it absolute.
         kwargs["type"] = lambda text: str(Path(text).resolve())

@@ -50,7 +50,7 @@ def test_default_relative_out_checkpoints_and_resumes(tmp_path: Path, monkeypatc
 @pytest.mark.parametrize(
     ("parser", "argv", "typo"),
     [
-        (build_parser, ["--control", "0.1"], "--control"),  # a prefix of --control-dt
+        (build_parser, ["--control-d", "0.1"], "--control-d"),  # a prefix of --control-dt
         (build_parser, ["--lambda-learning", "0.1"], "--lambda-learning"),
         (eval_cli.build_parser, ["run", "--episode", "3"], "--episode"),  # a prefix of --episodes
         (experiments.build_parser, ["compare", "--seed", "1"], "--seed"),  # a prefix of --seeds
