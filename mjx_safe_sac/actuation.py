@@ -88,6 +88,8 @@ def load_model(cfg: EnvConfig) -> mujoco.MjModel:
 
 def wrap_with_target(qpos: Any, ctrl: Any, xp: Any) -> tuple[Any, Any]:
     """``qpos`` wrapped to (-pi, pi] and the servo target shifted by the same whole turns (between
-    control steps: the tracking error ``ctrl - qpos`` is kept, hinge kinematics are 2 pi periodic)."""
+    control steps: the tracking error ``ctrl - qpos`` is kept, hinge kinematics are 2 pi periodic).
+    Joints that need no wrap are left exactly as they are (a wrap through ``mod`` would round them)."""
     wrapped = geometry.wrap_angle(qpos, xp=xp)
-    return wrapped, ctrl + (wrapped - qpos)
+    turns = xp.round((qpos - wrapped) / (2 * np.pi))
+    return xp.where(turns == 0, qpos, wrapped), ctrl - turns * (2 * np.pi)
