@@ -9,6 +9,10 @@ Python with random actions, resetting when an episode ends.
 
 ``--motions`` adds a row per obstacle motion (``--obstacle-motion``) at ``--motion-envs`` envs, the
 default motion timed again beside them in the same run, with each one's ratio to it.
+
+``--controls position`` does the same for the control modes (``--control``) at ``--motion-envs`` envs, the
+kinematic default beside it, and reports each one's cost per physics substep as well (``--substeps``
+physics steps per control step under position control; one kinematics pass counts as one for kinematic).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np
 
 import mjx_safe_sac  # noqa: F401  (sets the XLA:CPU flag before JAX starts)
 from mjx_safe_sac import task
-from mjx_safe_sac.config import OBSTACLE_MOTIONS, EnvConfig
+from mjx_safe_sac.config import CONTROLS, OBSTACLE_MOTIONS, EnvConfig
 from mjx_safe_sac.env import SafeReachEnv, State, batch_reset
 
 
@@ -91,10 +95,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--motions", nargs="*", default=[], choices=OBSTACLE_MOTIONS, help="obstacle motions to time too"
     )
-    parser.add_argument("--motion-envs", type=int, default=64, help="env count of the motion rows")
+    parser.add_argument(
+        "--motion-envs", type=int, default=64, help="env count of the motion and control rows"
+    )
+    parser.add_argument(
+        "--controls", nargs="*", default=[], choices=CONTROLS, help="control modes to time too"
+    )
+    parser.add_argument(
+        "--substeps", type=int, default=EnvConfig().substeps, help="position control's substeps"
+    )
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.repeats < 1 or args.gym_steps < 1 or min(args.envs) < 1:
-        parser.error("--envs, --steps, --repeats and --gym-steps must be positive")
+    if args.steps < 1 or args.repeats < 1 or args.gym_steps < 1 or min(args.envs) < 1 or args.substeps < 1:
+        parser.error("--envs, --steps, --repeats, --gym-steps and --substeps must be positive")
 
     env = SafeReachEnv()
     gym_rate = gym_steps_per_second(args.gym_steps)
@@ -124,6 +136,28 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                 "vs_default": rate / base_rate})  # fmt: skip
             print(f"{m:>8}  {rate:>16,.0f}  {rate / base_rate:>10.2f}", flush=True)
 
+    control_rows = []
+    if args.controls:
+        # As the motions: the default beside each variant, alternating, so a load change hits both.
+        base = EnvConfig().control
+        cfgs = {c: EnvConfig(control=c, substeps=args.substeps) for c in {base, *args.controls}}
+        envs = {c: SafeReachEnv(cfg) for c, cfg in cfgs.items()}
+        rates = {c: [] for c in envs}
+        for r in range(args.repeats):
+            for c in envs if r % 2 == 0 else list(envs)[::-1]:
+                rates[c].append(mjx_steps_per_second(envs[c], args.motion_envs, args.steps, 1))
+        base_rate = statistics.median(rates[base])
+        print(f"\n{'control':>9}  {'MJX env-steps/s':>16}  {'vs ' + base:>12}  {'us/substep/env':>14}  "
+              f"({args.motion_envs} envs)")  # fmt: skip
+        for c in envs:
+            rate = statistics.median(rates[c])
+            substeps = cfgs[c].substeps if c == "position" else 1
+            per_substep = 1e6 / (rate * substeps)  # microseconds per env per physics substep
+            control_rows.append({"control": c, "num_envs": args.motion_envs, "substeps": substeps,
+                                 "mjx_steps_per_s": rate, "vs_default": rate / base_rate,
+                                 "us_per_substep_per_env": per_substep})  # fmt: skip
+            print(f"{c:>9}  {rate:>16,.0f}  {rate / base_rate:>12.3f}  {per_substep:>14.3f}", flush=True)
+
     result = {
         "steps_per_call": args.steps,
         "repeats": args.repeats,
@@ -134,6 +168,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "machine": platform.machine(),
         "rows": rows,
         "motions": motion_rows,
+        "controls": control_rows,
     }
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -28,8 +28,8 @@ stable while ``h kv / I < 2``: the wrist_3 joint (I ~ 0.010 kg m^2, kv ~ 4.0) ne
 The servo's target is carried in ``data.ctrl`` and moved by each action (``ctrl <- ctrl + delta``), not
 re-anchored at the measured angle (``qpos + delta``): re-anchoring would let gravity pull the arm down by
 its sag, gravity torque / kp (~0.02 rad at the shoulder), on every step, so a zero action would drift
-(~0.6 rad in a second at home). Angles are wrapped to (-pi, pi] between control steps only, the target
-shifted by the same whole turns, so the error the servo sees never jumps by 2 pi.
+(the shoulder ~0.25 rad in a second from home). Angles are wrapped to (-pi, pi] between control steps
+only, the target shifted by the same whole turns, so the error the servo sees never jumps by 2 pi.
 """
 
 from __future__ import annotations
