@@ -217,3 +217,16 @@ def obstacle_phase_steps(cfg: EnvConfig) -> int:
     if not moving.any():
         return 1
     return int(np.ceil(np.max(2 * spans[moving] / speeds[moving])))
+
+
+def link_costs(cfg: EnvConfig, obs: Any, xp: Any = jnp) -> Any:
+    """Each point of L's own indicator cost, 1.0 while it is inside H: shape (..., 6) from observations
+    (..., 48), for per_link_lambda. The env's ``cost`` is their ``any``.
+
+    Recomputed from the observation's link points and obstacle position (the very numbers step_quantities
+    scored) rather than carried in the env state, so the default state and its checkpoints keep their
+    shape. Not from the hazard_surface_distance block: that is max(d - R, 0), which is 0 on the shell too,
+    where the cost's strict ``d < R`` is 0."""
+    points = obs[..., OBS_LAYOUT["link_points"]].reshape(obs.shape[:-1] + (NUM_LINK_POINTS, 3))
+    centre = obs[..., None, OBS_LAYOUT["obstacle_pos"]]
+    return (geometry.centre_distance(points, centre, xp) < cfg.hazard_radius).astype(obs.dtype)
