@@ -237,6 +237,9 @@ ENTROPY_UNITS = ("action", "joint")
 MULTIPLIER_RULES = ("gradient", "pid", "augmented")
 # "default": flax's lecun-normal weights; "xavier": Xavier-uniform weights (the original code). Zero biases.
 NETWORK_INITS = ("default", "xavier")
+# The points of L, one cost and one lambda each under per_link_lambda (task.NUM_LINK_POINTS: the task module
+# imports this one, so the count is repeated here; a test checks the two agree).
+NUM_LINK_POINTS = 6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,9 +278,22 @@ class SACConfig:
     batch_size: int = 256
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    # One lambda, one cost and one cost-critic head per point of L (the coupled CMDP of SPEC section 4);
+    # off, the single "any point inside H" constraint of the paper.
+    per_link_lambda: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
+
+    @property
+    def num_costs(self) -> int:
+        """Costs per transition, cost-critic heads and multipliers: one, or one per point of L."""
+        return NUM_LINK_POINTS if self.per_link_lambda else 1
+
+    @property
+    def cost_shape(self) -> tuple[int, ...]:
+        """The shape of one transition's cost, of Q_c's output per sample and of lambda: () or (6,)."""
+        return (NUM_LINK_POINTS,) if self.per_link_lambda else ()
 
     def validate(self) -> None:
         _check(self.method in METHODS, "method", f"unknown method {self.method!r}, expected one of {METHODS}")
@@ -311,6 +327,11 @@ class SACConfig:
         growth = _check_number(self, "augmented_penalty_growth")
         _check(growth >= 1, "augmented_penalty_growth", f"must be >= 1, got {growth}")
         _check_number(self, "augmented_penalty_max", positive=True)
+        _check(
+            isinstance(self.per_link_lambda, bool),
+            "per_link_lambda",
+            f"must be true or false, got {self.per_link_lambda!r}",
+        )
         _check(
             self.network_init in NETWORK_INITS,
             "network_init",
@@ -490,6 +511,13 @@ class Config:
             "batch_size",
             f"must not exceed buffer_size ({self.sac.batch_size} > {self.train.buffer_size})",
         )
+        # The per-link costs are recomputed from the observation (task.link_costs), which knows nothing of
+        # the env's noise draws: a noisy per-link cost would need the env to carry six noisy indicators.
+        _check(
+            not (self.sac.per_link_lambda and self.env.cost_noise != "none"),
+            "per_link_lambda",
+            f"is not supported with cost_noise {self.env.cost_noise!r} (only with cost_noise 'none')",
+        )
 
     @property
     def lambda_learning_rate_per_step(self) -> float:
@@ -538,7 +566,7 @@ class Config:
 # what an iteration computes, so the continued run stays the run its checkpoint came from.
 RESUMABLE_FIELDS = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints")
 # Fields that set the shapes of the saved training state (the rest change what training computes).
-SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes", "devices")
+SHAPE_FIELDS = ("num_envs", "buffer_size", "hidden_sizes", "devices", "per_link_lambda")
 
 
 def check_resumable(saved: Config, new: Config, done_env_steps: int) -> None:

@@ -10,6 +10,15 @@ Actor objective:
 Lambda objective (Eq. 11 with the code's signal): minimise -softplus_beta(lambda) * sum_batch(c - d)
 (or Q_c(s, a) - d with lambda_signal="qc"), so lambda rises while the batch's cost exceeds d.
 Lambda enters the actor loss raw (it starts at -10, which the paper says encourages early exploration).
+
+Per link (``per_link_lambda``, SPEC section 4's coupled CMDP): c_i is point i of L inside H, Q_c has a head
+per link trained on its own c_i with the same target (y_c,i = c_i + gamma (1 - done) Qbar_c,i(s', a'); the
+loss is the mean over heads of each head's squared error), lambda is a vector and each lambda_i moves on its
+own c_i - d (or Q_c,i - d). The actor's cost term is sum_i lambda_i Q_c,i:
+    lagrangian:  E[alpha log pi - min_i Q_r,i + sum_i lambda_i Q_c,i]
+    scalarized:  E[(1 - max_i c_i)(alpha log pi - min_i Q_r,i) + sum_i c_i lambda_i Q_c,i]
+so the reward term is dropped exactly when the scalar c = max_i c_i is 1, as in Eq. 10, and each link in H
+adds its own penalty. With all c_i equal, equal heads and lambda_i = lambda / 6 both are the scalar forms.
 """
 
 from __future__ import annotations
@@ -42,7 +51,7 @@ class AgentState:
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     cost_critic_opt: optax.OptState
-    lagrange_multiplier: jax.Array  # () raw lambda; softplus_beta(lambda) is its non-negative form
+    lagrange_multiplier: jax.Array  # () raw lambda, or (6,) per link; softplus_beta(lambda) is non-negative
     lambda_opt: optax.OptState
     update_count: jax.Array  # () int32, updates done so far
 
@@ -68,8 +77,15 @@ def make_optimizers(cfg: SACConfig, lambda_learning_rate: float | None = None) -
     )
 
 
+def networks(cfg: SACConfig, action_size: int) -> Networks:
+    """The config's networks (the cost critic with SACConfig.num_costs heads)."""
+    return make_networks(
+        action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max, cfg.network_init, cfg.num_costs
+    )
+
+
 def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) -> AgentState:
-    nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max, cfg.network_init)
+    nets = networks(cfg, action_size)
     opts = make_optimizers(cfg)
     k_actor, k_critic, k_cost = jax.random.split(key, 3)
     obs = jnp.zeros((1, obs_size), jnp.float32)
@@ -82,12 +98,16 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
         k_target, k_cost_target = jax.random.split(jax.random.fold_in(key, 1))
         critic_target = nets.critic.init(k_target, obs, action)
         cost_critic_target = nets.cost_critic.init(k_cost_target, obs, action)
-    multiplier = jnp.asarray(cfg.lambda_init, jnp.float32)
+    shape = cfg.cost_shape  # () or one lambda per link
+    multiplier = jnp.full(shape, cfg.lambda_init, jnp.float32)
     lambda_opt = opts.multiplier.init(multiplier)
     if cfg.multiplier == "pid":  # the rule's own state takes the optimizer's place
-        multiplier, lambda_opt = penalizers.pid_initial_multiplier(cfg), penalizers.pid_init(cfg)
+        multiplier, lambda_opt = (
+            penalizers.pid_initial_multiplier(cfg, shape),
+            penalizers.pid_init(cfg, shape),
+        )
     elif cfg.multiplier == "augmented":
-        multiplier, lambda_opt = jnp.zeros((), jnp.float32), penalizers.augmented_init(cfg)
+        multiplier, lambda_opt = jnp.zeros(shape, jnp.float32), penalizers.augmented_init(cfg, shape)
     return AgentState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -125,9 +145,14 @@ def make_losses(
         cost_params: Params, cost_target: Params, actor_params: Params, batch: Transition, key: jax.Array
     ) -> tuple[jax.Array, dict]:
         next_action, _ = sample_action(nets.actor, actor_params, batch.next_obs, key)
-        next_qc = nets.cost_critic.apply(cost_target, batch.next_obs, next_action)
-        target = batch.cost + cfg.gamma * (1.0 - batch.terminal) * next_qc
+        next_qc = nets.cost_critic.apply(cost_target, batch.next_obs, next_action)  # (B,) or (B, 6)
+        not_done = 1.0 - batch.terminal
+        if cfg.per_link_lambda:
+            not_done = not_done[:, None]
+        target = batch.cost + cfg.gamma * not_done * next_qc
         qc = nets.cost_critic.apply(cost_params, batch.obs, batch.action)
+        # Per link: the mean over heads of each head's mean squared error (under Adam a sum would step the
+        # same; the mean keeps the loss comparable with the scalar critic's).
         loss = jnp.mean((qc - jax.lax.stop_gradient(target)) ** 2)
         return loss, {"cost_critic_loss": loss, "qc_mean": jnp.mean(qc)}
 
@@ -143,8 +168,14 @@ def make_losses(
         q = jnp.min(nets.critic.apply(critic_params, batch.obs, action), axis=0)
         qc = nets.cost_critic.apply(cost_params, batch.obs, action)
         reward_term = cfg.alpha * (log_prob + log_prob_offset) - q
-        cost_term = cfg.lambda_term_scale * multiplier * qc
-        if cfg.method == "scalarized":
+        cost_term = cfg.lambda_term_scale * multiplier * qc  # (B,), or (B, 6) per link
+        if cfg.per_link_lambda:  # the module docstring's per-link forms
+            if cfg.method == "scalarized":
+                in_hazard = jnp.max(batch.cost, axis=-1)  # the scalar cost: any point of L inside H
+                per_sample = (1.0 - in_hazard) * reward_term + jnp.sum(batch.cost * cost_term, axis=-1)
+            else:
+                per_sample = reward_term + jnp.sum(cost_term, axis=-1)
+        elif cfg.method == "scalarized":
             per_sample = (1.0 - batch.cost) * reward_term + batch.cost * cost_term
         else:
             per_sample = reward_term + cost_term
@@ -156,8 +187,10 @@ def make_losses(
             signal = batch.cost
         else:
             signal = nets.cost_critic.apply(cost_params, batch.obs, batch.action)
-        violation = jax.lax.stop_gradient(jnp.sum(signal - cfg.cost_limit))
-        loss = -softplus_beta(multiplier, cfg.softplus_beta) * violation
+        # Summed over the batch, per link when lambda is a vector: each lambda_i's gradient is the scalar
+        # loss's on its own signal.
+        violation = jax.lax.stop_gradient(jnp.sum(signal - cfg.cost_limit, axis=0))
+        loss = jnp.sum(-softplus_beta(multiplier, cfg.softplus_beta) * violation)
         return loss, {"lambda_loss": loss}
 
     return {
@@ -205,7 +238,7 @@ def make_update(
     of the batch. The network gradients are averaged over the devices (their losses are batch means, so the
     average is the whole batch's gradient), lambda's is summed (its loss sums over the batch), and the
     metrics are averaged; every device then takes the same step, so the parameters stay identical."""
-    nets = make_networks(action_size, cfg.hidden_sizes, cfg.log_std_min, cfg.log_std_max)
+    nets = networks(cfg, action_size)
     opts = make_optimizers(cfg, lambda_learning_rate)
     losses = make_losses(cfg, nets, log_prob_offset)
 
@@ -247,7 +280,7 @@ def make_update(
                 if cfg.lambda_signal == "cost"
                 else nets.cost_critic.apply(cost_params, batch.obs, batch.action)
             )
-            cost_rate = mean(jnp.mean(signal))  # the whole batch's, over devices
+            cost_rate = mean(jnp.mean(signal, axis=0))  # the whole batch's, over devices; per link if so
             if cfg.multiplier == "pid":
                 stepped_multiplier, stepped_lambda_opt = penalizers.pid_step(cfg, agent.lambda_opt, cost_rate)
             else:

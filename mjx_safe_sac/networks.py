@@ -1,4 +1,5 @@
-"""Actor and critics (flax linen): a tanh-squashed Gaussian policy, twin reward critics, one cost critic."""
+"""Actor and critics (flax linen): a tanh-squashed Gaussian policy, twin reward critics, one cost critic
+(with one head per link under per_link_lambda)."""
 
 from __future__ import annotations
 
@@ -57,14 +58,17 @@ class TwinQ(nn.Module):
 
 
 class CostQ(nn.Module):
-    """Expected discounted cost of (obs, action): returns (...)."""
+    """Expected discounted cost of (obs, action): returns (...), or (..., heads) with ``heads`` > 1 (one
+    network whose last layer has a head per cost, for per_link_lambda)."""
 
     hidden_sizes: Sequence[int]
     weight_init: str = "default"
+    heads: int = 1
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        return MLP(self.hidden_sizes, 1, self.weight_init)(jnp.concatenate([obs, action], axis=-1))[..., 0]
+        out = MLP(self.hidden_sizes, self.heads, self.weight_init)(jnp.concatenate([obs, action], axis=-1))
+        return out[..., 0] if self.heads == 1 else out
 
 
 class Networks(NamedTuple):
@@ -79,13 +83,15 @@ def make_networks(
     log_std_min: float = -20.0,
     log_std_max: float = 2.0,
     weight_init: str = "default",
+    cost_heads: int = 1,
 ) -> Networks:
-    """The three networks; ``weight_init`` changes how ``.init`` draws weights, not what ``.apply`` does."""
+    """The three networks; ``weight_init`` changes how ``.init`` draws weights, not what ``.apply`` does;
+    ``cost_heads`` is the cost critic's outputs (SACConfig.num_costs)."""
     sizes = tuple(hidden_sizes)
     return Networks(
         actor=Actor(sizes, action_size, log_std_min, log_std_max, weight_init),
         critic=TwinQ(sizes, weight_init),
-        cost_critic=CostQ(sizes, weight_init),
+        cost_critic=CostQ(sizes, weight_init, cost_heads),
     )
 
 

@@ -27,6 +27,10 @@
 
   lambda starts at 0. With c fixed this is projected gradient ascent on lambda with step c; what the
   penalty adds is a step that grows over training. Untuned, like the PID gains.
+
+With ``per_link_lambda`` lambda is a vector (6,), one per point of L, and every rule's state has that shape
+(``shape`` below; the PID history is (pid_delay, 6)): the rules are elementwise, so each link's multiplier
+takes exactly the scalar rule's step on its own signal J_i.
 """
 
 from __future__ import annotations
@@ -39,23 +43,24 @@ from mjx_safe_sac.config import SACConfig
 
 
 class PIDState(struct.PyTreeNode):
-    integral: jax.Array  # ()
-    smoothed_error: jax.Array  # () e_p
-    smoothed_cost: jax.Array  # () J_d
-    history: jax.Array  # (pid_delay,) the last pid_delay values of J_d, oldest first
+    integral: jax.Array  # shape: () or (6,) per link
+    smoothed_error: jax.Array  # shape, e_p
+    smoothed_cost: jax.Array  # shape, J_d
+    history: jax.Array  # (pid_delay, *shape) the last pid_delay values of J_d, oldest first
 
 
-def pid_init(cfg: SACConfig) -> PIDState:
-    zero = jnp.zeros((), jnp.float32)
-    return PIDState(zero, zero, zero, jnp.zeros((cfg.pid_delay,), jnp.float32))
+def pid_init(cfg: SACConfig, shape: tuple[int, ...] = ()) -> PIDState:
+    """The PID state for a lambda of ``shape`` (SACConfig.cost_shape)."""
+    zero = jnp.zeros(shape, jnp.float32)
+    return PIDState(zero, zero, zero, jnp.zeros((cfg.pid_delay, *shape), jnp.float32))
 
 
-def pid_initial_multiplier(cfg: SACConfig) -> jax.Array:
-    return jnp.asarray(0.0, jnp.float32)
+def pid_initial_multiplier(cfg: SACConfig, shape: tuple[int, ...] = ()) -> jax.Array:
+    return jnp.zeros(shape, jnp.float32)
 
 
 def pid_step(cfg: SACConfig, state: PIDState, cost_rate: jax.Array) -> tuple[jax.Array, PIDState]:
-    """One PID step on the batch's cost rate; returns (lambda, new state)."""
+    """One PID step on the batch's cost rate (of lambda's shape); returns (lambda, new state)."""
     error = cost_rate - cfg.cost_limit
     integral = jnp.maximum(0.0, state.integral + cfg.pid_ki * error)
     smoothed_error = cfg.pid_smoothing * state.smoothed_error + (1.0 - cfg.pid_smoothing) * error
@@ -68,11 +73,13 @@ def pid_step(cfg: SACConfig, state: PIDState, cost_rate: jax.Array) -> tuple[jax
 
 
 class AugmentedState(struct.PyTreeNode):
-    penalty: jax.Array  # () c
+    penalty: jax.Array  # c, of lambda's shape (its growth is the same for every link, kept per link anyway
+    # so each link's rule state is the scalar rule's)
 
 
-def augmented_init(cfg: SACConfig) -> AugmentedState:
-    return AugmentedState(jnp.asarray(cfg.augmented_penalty, jnp.float32))
+def augmented_init(cfg: SACConfig, shape: tuple[int, ...] = ()) -> AugmentedState:
+    """The augmented Lagrangian's state for a lambda of ``shape`` (SACConfig.cost_shape)."""
+    return AugmentedState(jnp.full(shape, cfg.augmented_penalty, jnp.float32))
 
 
 def augmented_step(

@@ -17,7 +17,7 @@ class Transition(NamedTuple):
     obs: jax.Array  # (..., obs_size)
     action: jax.Array  # (..., action_size)
     reward: jax.Array  # (...)
-    cost: jax.Array  # (...)
+    cost: jax.Array  # (...), or (..., 6) per-link costs under per_link_lambda
     next_obs: jax.Array  # (..., obs_size), the observation reached, before any auto-reset
     terminal: jax.Array  # (...) 1.0 where the episode ended as terminal (not on truncation)
 
@@ -33,14 +33,17 @@ class ReplayBuffer:
         return self.data.reward.shape[0]
 
 
-def init_buffer(capacity: int, obs_size: int, action_size: int) -> ReplayBuffer:
+def init_buffer(
+    capacity: int, obs_size: int, action_size: int, cost_shape: tuple[int, ...] = ()
+) -> ReplayBuffer:
+    """An empty buffer; ``cost_shape`` is one transition's cost (SACConfig.cost_shape: () or (6,))."""
     zeros = jnp.zeros
     return ReplayBuffer(
         data=Transition(
             obs=zeros((capacity, obs_size), jnp.float32),
             action=zeros((capacity, action_size), jnp.float32),
             reward=zeros((capacity,), jnp.float32),
-            cost=zeros((capacity,), jnp.float32),
+            cost=zeros((capacity, *cost_shape), jnp.float32),
             next_obs=zeros((capacity, obs_size), jnp.float32),
             terminal=zeros((capacity,), jnp.float32),
         ),

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_safe_sac import env as env_lib
-from mjx_safe_sac import replay
+from mjx_safe_sac import replay, task
 from mjx_safe_sac.config import Config
 from mjx_safe_sac.losses import AgentState, device_mean, device_sum, init_agent, make_update, softplus_beta
 from mjx_safe_sac.networks import make_networks, sample_action
@@ -38,6 +38,19 @@ UPDATE_METRIC_KEYS = (
     "lambda_loss",
 )
 EPISODE_KEYS = ("episode_return", "episode_length", "episode_violations", "collided", "reached_goal")
+
+
+def per_link_keys(name: str) -> tuple[str, ...]:
+    """The metric names of a per-link quantity: ``name_link0`` .. ``name_link5`` (points of L in order:
+    the five link bodies' centres of mass, then the flange)."""
+    return tuple(f"{name}_link{i}" for i in range(task.NUM_LINK_POINTS))
+
+
+def per_link_metrics(name: str, values: jax.Array) -> dict[str, jax.Array]:
+    """A (6,) per-link quantity as six scalar metrics (the logs and TensorBoard take scalars)."""
+    return dict(zip(per_link_keys(name), values))
+
+
 # The agent's fields the non-finite guard checks (the int update counter cannot go non-finite).
 FINITE_FIELDS = (
     "actor_params",
@@ -125,7 +138,8 @@ def make_trainer(cfg: Config) -> Trainer:
     local_envs, local_capacity = n_envs // n_devices, tc.buffer_size // n_devices
     local_batch = sac.batch_size // n_devices
     obs_size, action_size = env.observation_size, env.action_size
-    nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)
+    nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)  # the actor's
+    per_link = sac.per_link_lambda
     # lambda's rate per lambda step, from its rate per env step (the env-step clock, Config docs).
     update = make_update(sac, action_size, cfg.lambda_learning_rate_per_step, cfg.log_prob_offset, axis)
     learning_starts = max(tc.warmup_steps, sac.batch_size)
@@ -140,7 +154,7 @@ def make_trainer(cfg: Config) -> Trainer:
         k_agent, k_env, k_next = jax.random.split(key, 3)
         # The envs start as the one-device run's do, whatever the device count.
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, n_envs))
-        buffer = replay.init_buffer(local_capacity, obs_size, action_size)
+        buffer = replay.init_buffer(local_capacity, obs_size, action_size, sac.cost_shape)
         if axis is not None:  # a leading device axis on what each device keeps for itself
             env_state = jax.tree.map(lambda x: x.reshape((n_devices, local_envs) + x.shape[1:]), env_state)
             buffer = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_devices,) + x.shape), buffer)
@@ -157,24 +171,28 @@ def make_trainer(cfg: Config) -> Trainer:
 
     def collect_step(
         carry: tuple[env_lib.State, jax.Array], key: jax.Array, actor_params: Any
-    ) -> tuple[tuple[env_lib.State, jax.Array], tuple[replay.Transition, dict, jax.Array]]:
+    ) -> tuple[tuple[env_lib.State, jax.Array], tuple[replay.Transition, dict, jax.Array, jax.Array | None]]:
         env_state, env_steps = carry
         k_policy, k_random = jax.random.split(key)
         policy_action, _ = sample_action(nets.actor, actor_params, env_state.obs, k_policy)
         random_action = jax.random.uniform(k_random, policy_action.shape, minval=-1.0, maxval=1.0)
         action = jnp.where(env_steps < tc.warmup_steps, random_action, policy_action)  # (N, 6)
         next_state = jax.vmap(env.step)(env_state, action)
+        # Per link: each point of L's own indicator, from the observation the step scored (its any is the
+        # env's cost; Config rules out cost noise here, so these are the true costs).
+        link_costs = task.link_costs(cfg.env, next_state.info["final_obs"]) if per_link else None
         transition = replay.Transition(
             obs=env_state.obs,
             action=action,
             reward=next_state.reward,
-            cost=env_lib.learner_cost(next_state),  # the noisy cost under cost_noise: what is learned from
+            # the noisy cost under cost_noise (what is learned from), or the per-link costs (N, 6)
+            cost=link_costs if per_link else env_lib.learner_cost(next_state),
             next_obs=next_state.info["final_obs"],
             terminal=next_state.info["terminated"].astype(jnp.float32),
         )
         episode = {"done": next_state.done, **{k: next_state.metrics[k] for k in episode_keys}}
         # The true cost as well: the violation counts never see the noise.
-        return (next_state, env_steps + n_envs), (transition, episode, next_state.cost)
+        return (next_state, env_steps + n_envs), (transition, episode, next_state.cost, link_costs)
 
     def run_updates(
         agent: AgentState, buffer: replay.ReplayBuffer, key: jax.Array
@@ -191,7 +209,7 @@ def make_trainer(cfg: Config) -> Trainer:
         key, k_collect, k_update = jax.random.split(ts.key, 3)
 
         # 1. Collect: transitions and episode records have leaves (n_steps, n_envs, ...).
-        (env_state, env_steps), (transitions, episodes, true_costs) = jax.lax.scan(
+        (env_state, env_steps), (transitions, episodes, true_costs, link_costs) = jax.lax.scan(
             lambda carry, k: collect_step(carry, k, ts.agent.actor_params),
             (ts.env_state, ts.env_steps),
             jax.random.split(k_collect, n_steps),
@@ -245,11 +263,17 @@ def make_trainer(cfg: Config) -> Trainer:
             "cum_violations": totals["violations"],
             "cum_collisions": totals["collisions"],
             "cum_goals": totals["goals"],
-            "lagrange_multiplier": agent.lagrange_multiplier,
-            "softplus_lambda": softplus_beta(agent.lagrange_multiplier, sac.softplus_beta),
+            # Per link: the largest lambda_i here (a scalar for the progress line and the plots), each below.
+            "lagrange_multiplier": jnp.max(agent.lagrange_multiplier),
+            "softplus_lambda": jnp.max(softplus_beta(agent.lagrange_multiplier, sac.softplus_beta)),
             "learning": ready.astype(jnp.float32),
             **{k: jnp.mean(v) for k, v in update_metrics.items()},
         }
+        if per_link:
+            lam = agent.lagrange_multiplier
+            metrics.update(per_link_metrics("violation_steps", total(jnp.sum(link_costs, axis=(0, 1)))))
+            metrics.update(per_link_metrics("lagrange_multiplier", lam))
+            metrics.update(per_link_metrics("softplus_lambda", softplus_beta(lam, sac.softplus_beta)))
         # One cheap flag for the host's non-finite guard: losses, lambda, every parameter and optimizer
         # state. The host names the culprit only when it is 0 (see nonfinite_quantities).
         metrics["all_finite"] = jnp.logical_and(

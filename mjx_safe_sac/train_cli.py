@@ -106,6 +106,8 @@ HELP = {
     "the original code; biases start at zero either way)",
     "independent_targets": "true: target networks initialised on their own, then blended at tau (the "
     "original); false: copies of the networks",
+    "per_link_lambda": "true: one cost, cost-critic head and lambda per point of L (5 link centres of mass "
+    "and the flange; the coupled CMDP), false: one for any point inside H (the paper)",
     "entropy_units": f"units of log pi, one of {', '.join(ENTROPY_UNITS)} (joint: of the joint increment in "
     "radians, the original code's, 6 log(1/action_scale) nats higher)",
     "batch_size": "minibatch size",
@@ -201,6 +203,7 @@ def _add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default
     elif isinstance(default, bool):
         kwargs["type"] = parse_bool
         kwargs["metavar"] = "{true,false}"
+        kwargs["nargs"], kwargs["const"] = "?", True  # the bare flag means true
     else:
         kwargs["type"] = OPTIONAL_TYPES.get(field.name, float) if default is None else type(default)
     group.add_argument(flag(field.name), **kwargs)
