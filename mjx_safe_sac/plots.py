@@ -10,7 +10,8 @@ Figures written to ``--out``:
   violations.png  cumulative violation steps (Fig. 3a)
   collisions.png  cumulative collisions (Fig. 3b)
   success.png     violation-free, collision-free and goal-reached episodes, % per group (Fig. 4)
-  lambda.png      the Lagrange multiplier against env steps
+  lambda.png      the Lagrange multiplier against env steps (per_link_lambda runs: the largest lambda_i)
+  lambda_links.png  with per_link_lambda runs: each link's lambda_i, one panel per link
   alpha.png       mean total violations / collisions per alpha (Table 2), when the groups differ in alpha
   cost_limit.png  cumulative violations and collisions per cost limit d (Fig. 5), when they differ in d
   scaling.png     collisions per episode against the env count, and against wall-clock (safe_scaling)
@@ -417,6 +418,43 @@ def plot_lambda(groups: Sequence[Group], out: Path) -> Path:
     return _save(fig, out / "lambda.png")
 
 
+LINK_LAMBDA = "lagrange_multiplier_link{}"  # per_link_lambda runs' metrics (train.per_link_keys)
+
+
+def has_link_lambdas(groups: Sequence[Group]) -> bool:
+    """Whether some group's runs all logged one lambda per link (``per_link_lambda``)."""
+    return any(
+        g.runs and all(r.metrics and LINK_LAMBDA.format(0) in r.metrics[0] for r in g.runs) for g in groups
+    )
+
+
+def plot_lambda_links(groups: Sequence[Group], out: Path) -> Path:
+    """One panel per point of L: each per-link group's lambda_i (mean, band min-max over seeds)."""
+    from mjx_safe_sac.config import NUM_LINK_POINTS
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7), sharex=True, sharey=True)
+    for i, ax in enumerate(axes.flat[:NUM_LINK_POINTS]):
+        key = LINK_LAMBDA.format(i)
+        for g in groups:
+            length = min(len(r.metrics) for r in g.runs) if g.runs else 0
+            if length == 0 or not all(key in r.metrics[0] for r in g.runs):
+                continue
+            steps = np.array([row["env_steps"] for row in g.runs[0].metrics[:length]], dtype=float)
+            mean, lo, hi = band([np.array([row[key] for row in r.metrics[:length]]) for r in g.runs])
+            ax.plot(steps, mean, color=g.colour, lw=2, label=g.label)
+            ax.fill_between(steps, lo, hi, color=g.colour, alpha=0.25, lw=0)
+        ax.set_title(f"link {i}" + (" (flange)" if i == NUM_LINK_POINTS - 1 else ""), fontsize=11)
+        ax.xaxis.set_major_formatter(_steps_formatter())
+    for ax in axes[-1]:
+        ax.set_xlabel("env steps per run")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("λ_i (raw)")
+    axes.flat[0].legend(loc="best")
+    fig.suptitle("Per-link Lagrange multipliers (mean; band: min-max over seeds)", fontsize=12)
+    return _save(fig, out / "lambda_links.png")
+
+
 def plot_alpha(groups: Sequence[Group], n: int, out: Path) -> Path:
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
@@ -508,6 +546,8 @@ def make_figures(
         plot_success(groups, n, out),
         plot_lambda(groups, out),
     ]
+    if has_link_lambdas(groups):
+        files.append(plot_lambda_links(groups, out))
     varying = varying_fields(groups)
     if varying == ["sac.alpha"]:
         files.append(plot_alpha(groups, n, out))

@@ -169,6 +169,22 @@ def test_cost_limit_curves(tmp_path):
     assert labels == ["d = 0.0001", "d = 0.001", "d = 0.01", "d = 0.1"]  # ordered along the colour scale
 
 
+def test_per_link_lambda_panels(tmp_path):
+    """Runs with per_link_lambda get lambda_links.png beside lambda.png; runs without it do not."""
+    groups = {"scalar": {}, "per_link": {"per_link_lambda": True}}
+    root = make_experiment(tmp_path / "pl", "compare", groups, 2, 80, None)
+    for seed in range(2):  # what train.py logs for such a run: one lambda per link
+        path = root / "per_link" / f"seed{seed}" / "metrics.jsonl"
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        for j, row in enumerate(rows):
+            row.update({f"lagrange_multiplier_link{i}": -10 + 0.05 * i * j + seed for i in range(6)})
+        path.write_text("".join(json.dumps(row) + "\n" for row in rows))
+    assert plots.main([str(root)]) == 0
+    check_png(root / "figures" / "lambda_links.png")
+    assert plots.main([str(root / "scalar"), "--out", str(tmp_path / "scalar_figs")]) == 0
+    assert not (tmp_path / "scalar_figs" / "lambda_links.png").exists()
+
+
 def test_plain_run_dirs_are_grouped_by_config(tmp_path):
     rng = np.random.default_rng(1)
     runs = [
