@@ -433,3 +433,19 @@ def test_a_per_link_run_raises_only_the_violating_links_lambda(short_run) -> Non
     assert violations.max() <= total <= violations.sum()
     assert last["lagrange_multiplier"] == lam.max()
     assert state.buffer.data.cost.shape == (RUN.train.buffer_size, K)
+
+
+def test_a_per_link_state_checkpoints_whole(short_run, tmp_path) -> None:
+    """The (6,) lambda, its rule state, the six-head critic and the (capacity, 6) replay costs come back
+    from a whole-state checkpoint exactly."""
+    from mjx_safe_sac import checkpoint
+
+    state, _ = short_run
+    manager = checkpoint.open_manager(tmp_path, keep=1)
+    step = checkpoint.save_checkpoint(manager, state, RUN.to_dict())
+    manager.close()
+    restored = checkpoint.restore_checkpoint(tmp_path, step, state, checkpoint.read_meta(tmp_path, step))
+    for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert restored.buffer.data.cost.shape == (RUN.train.buffer_size, K)
+    assert np.asarray(restored.buffer.data.cost).sum() > 0
