@@ -299,3 +299,20 @@ def phase_offsets(cfg: EnvConfig) -> np.ndarray:
     within one step). Obstacle 0 (and the single obstacle of K = 1) starts where the paper's does."""
     k = np.arange(cfg.num_obstacles)
     return (k * obstacle_phase_steps(cfg)) // cfg.num_obstacles
+
+
+def link_costs(cfg: EnvConfig, obs: Any, xp: Any = jnp) -> Any:
+    """Each point of L's own indicator cost, 1.0 while it is inside any obstacle's H: shape (..., 6) from
+    observations (..., observation_size(K)), for per_link_lambda. The env's ``cost`` is their ``any``.
+
+    Recomputed from the observation's link points and obstacle position (the very numbers step_quantities
+    scored) rather than carried in the env state, so the default state and its checkpoints keep their
+    shape. Not from the hazard_surface_distance block: that is max(d - R, 0), which is 0 on the shell too,
+    where the cost's strict ``d < R`` is 0."""
+    points = obs[..., OBS_LAYOUT["link_points"]].reshape(obs.shape[:-1] + (NUM_LINK_POINTS, 3))
+    inside = None
+    for k in range(cfg.num_obstacles):
+        centre = obs[..., None, obstacle_slices(cfg.num_obstacles, k)["obstacle_pos"]]
+        inside_k = geometry.centre_distance(points, centre, xp) < cfg.hazard_radius
+        inside = inside_k if inside is None else inside | inside_k
+    return inside.astype(obs.dtype)
