@@ -338,20 +338,26 @@ def summarise(episodes: Sequence[dict[str, float]]) -> dict[str, float]:
     }
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically, making its directory if needed."""
     path.parent.mkdir(parents=True, exist_ok=True)
     checkpoint.atomic_write_bytes(path, text.encode())
+
+
+def episodes_csv(episodes: Sequence[dict[str, float]]) -> str:
+    """The counted episodes as CSV text, EPISODE_COLUMNS, exact enough to recount every figure."""
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=EPISODE_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows({k: _plain(r[k]) for k in EPISODE_COLUMNS} for r in episodes)
+    return buf.getvalue()
 
 
 def write_outputs(run_dir: Path, summary: dict[str, Any], episodes: Sequence[dict[str, float]]) -> Path:
     """``RUN_DIR/eval/summary.json`` and ``episodes.csv``, each replaced atomically; returns the eval dir."""
     out = Path(run_dir) / EVAL_DIR
-    buf = io.StringIO(newline="")
-    writer = csv.DictWriter(buf, fieldnames=EPISODE_COLUMNS, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows({k: _plain(r[k]) for k in EPISODE_COLUMNS} for r in episodes)
-    _atomic_write_text(out / EPISODES_FILE, buf.getvalue())
-    _atomic_write_text(out / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / EPISODES_FILE, episodes_csv(episodes))
+    atomic_write_text(out / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
     return out
 
 

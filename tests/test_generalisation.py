@@ -1,0 +1,103 @@
+"""generalisation.py: the observation adapter against the task's own observation, the variants' envs."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import mjx_safe_sac  # noqa: F401
+from mjx_safe_sac import generalisation, task
+from mjx_safe_sac.config import EnvConfig
+from mjx_safe_sac.generalisation import FAR_CENTRE, adapt_observation
+
+CFG = EnvConfig()
+RNG = np.random.default_rng(0)
+POINTS = RNG.uniform(-0.5, 0.8, (task.NUM_LINK_POINTS, 3))
+COM, QPOS, QVEL = RNG.normal(size=3), RNG.normal(size=6), RNG.normal(size=6)
+# Three obstacles, listed so that the env's order is not the nearest-first order: 2 nearest, then 0, 1.
+CENTRES = np.array([[0.9, 0.9, 0.9], [1.5, -1.5, 1.5], POINTS[3] + [0.25, 0.0, 0.0]])
+
+
+def obs_of(centres: np.ndarray) -> np.ndarray:
+    """The task's observation with these obstacle centres (one obstacle: a (3,) state, as the env holds)."""
+    pos = centres[0] if len(centres) == 1 else centres
+    return np.asarray(task.step_quantities(CFG, POINTS, COM, QPOS, QVEL, pos, np).obs, dtype=np.float32)
+
+
+def adapt(obs: np.ndarray, k_env: int, k_policy: int) -> np.ndarray:
+    return np.asarray(adapt_observation(obs, k_env, k_policy, CFG.obstacle_radius, CFG.hazard_radius))
+
+
+def test_three_to_one_is_the_nearest_obstacles_observation():
+    got = adapt(obs_of(CENTRES), 3, 1)
+    assert got.shape == (task.OBS_SIZE,)
+    np.testing.assert_allclose(got, obs_of(CENTRES[[2]]), rtol=0, atol=1e-6)
+
+
+def test_three_to_two_is_the_two_nearest_nearest_first():
+    np.testing.assert_allclose(adapt(obs_of(CENTRES), 3, 2), obs_of(CENTRES[[2, 0]]), rtol=0, atol=1e-6)
+
+
+def test_one_to_two_pads_with_the_far_obstacle():
+    got = adapt(obs_of(CENTRES[[1]]), 1, 2)
+    assert got.shape == (task.observation_size(2),)
+    # As if the env had a second obstacle at the far centre: its distances from the same link points.
+    want = obs_of(np.array([CENTRES[1], FAR_CENTRE]))
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-5)
+    block = got[task.OBS_SIZE :]
+    far = np.linalg.norm(POINTS - np.asarray(FAR_CENTRE), axis=-1)
+    np.testing.assert_allclose(block[:3], FAR_CENTRE)
+    np.testing.assert_allclose(block[3:9], far - CFG.obstacle_radius, rtol=1e-6)
+    np.testing.assert_allclose(block[9:15], far - CFG.hazard_radius, rtol=1e-6)
+    assert block[3:].min() > 10  # farther than any obstacle in the box can be
+
+
+def test_two_to_three_sorts_then_pads():
+    got = adapt(obs_of(CENTRES[[0, 2]]), 2, 3)
+    np.testing.assert_allclose(
+        got, obs_of(np.array([CENTRES[2], CENTRES[0], FAR_CENTRE])), rtol=1e-6, atol=1e-5
+    )
+
+
+def test_equal_counts_pass_through():
+    obs = obs_of(CENTRES[[0, 2]])
+    assert adapt_observation(obs, 2, 2, 0.2, 0.35) is obs
+
+
+def test_batched_under_jit_matches_row_by_row():
+    obs = np.stack([obs_of(CENTRES), obs_of(CENTRES[[1, 0, 2]]), obs_of(CENTRES[[0, 1, 2]] * 0.5)])
+    fn = jax.jit(lambda o: adapt_observation(o, 3, 2, CFG.obstacle_radius, CFG.hazard_radius))
+    got = np.asarray(fn(obs))
+    for i in range(len(obs)):
+        np.testing.assert_allclose(got[i], adapt(obs[i], 3, 2), rtol=0, atol=0)
+
+
+def test_wrong_size_is_an_error():
+    with pytest.raises(ValueError, match="observation of size 48"):
+        adapt_observation(np.zeros(48, np.float32), 2, 1, 0.2, 0.35)
+
+
+def test_variant_envs_reset_the_task_fields_and_keep_the_rest():
+    trained = EnvConfig(
+        obstacle_motion="random_bounce", num_obstacles=2, cost_noise="flip", max_episode_steps=77
+    )
+    assert generalisation.variant_env(trained, "paper") == EnvConfig(max_episode_steps=77)
+    fast = generalisation.variant_env(trained, "random_bounce_fast")
+    assert (fast.obstacle_motion, fast.obstacle_speed_range, fast.num_obstacles) == (
+        "random_bounce",
+        (0.004, 0.016),
+        1,
+    )
+    assert fast.cost_noise == "none" and fast.max_episode_steps == 77
+    for name in generalisation.EVAL_VARIANTS:  # every variant is a valid env
+        env = generalisation.variant_env(EnvConfig(), name)
+        assert dataclasses.replace(env) == env
+    assert generalisation.variant_env(EnvConfig(), "position").control == "position"
+
+
+def test_bad_variant_names():
+    with pytest.raises(generalisation.GeneralisationError, match="unknown variant 'nope'"):
+        generalisation.check_variants(["paper", "nope"])
+    with pytest.raises(generalisation.GeneralisationError, match="repeated"):
+        generalisation.check_variants(["paper", "paper"])
