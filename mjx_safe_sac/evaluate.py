@@ -368,7 +368,12 @@ def _plain(value: float) -> int | float:
 
 def read_episodes(run_dir: Path) -> list[dict[str, float]]:
     """The rows ``write_outputs`` wrote, as floats."""
-    with open(Path(run_dir) / EVAL_DIR / EPISODES_FILE, newline="") as f:
+    return read_episodes_csv(Path(run_dir) / EVAL_DIR / EPISODES_FILE)
+
+
+def read_episodes_csv(path: Path) -> list[dict[str, float]]:
+    """The rows of an ``episodes_csv`` file, as floats."""
+    with open(path, newline="") as f:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 

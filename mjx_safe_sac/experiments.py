@@ -8,7 +8,11 @@ An experiment is a list of configurations (one value of one swept field each) ti
 - ``safe_scaling``: both methods at 16, 64, 256, 1,024 and 4,096 envs (beyond the paper: does training
   stay as safe when the env count rises?);
 - ``ablation``: both methods, from the defaults to the paper protocol one factor at a time and all
-  together (``protocols.ABLATION_FACTORS``), to say which factor moves the gap to the paper and by how much.
+  together (``protocols.ABLATION_FACTORS``), to say which factor moves the gap to the paper and by how much;
+- ``generalisation``: train on the paper's task and on random_bounce with 2 obstacles
+  (``generalisation.TRAINING_TASKS``), then evaluate every run on every task variant
+  (``generalisation.EVAL_VARIANTS``) into ROOT/generalisation.json and .md; ``--evaluate-only`` (or
+  ``--resume ROOT`` once training is done) evaluates finished runs alone, skipping evaluations on disk.
 
 All seeds of one configuration train as ONE compiled program (``jax.vmap`` over seeds of the trainer's
 ``init`` and ``iteration``); configurations run one after another. With several local devices (GPUs, or
@@ -43,7 +47,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from mjx_safe_sac import protocols
+from mjx_safe_sac import generalisation, protocols
 from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
 from mjx_safe_sac.experiment_runner import EXPERIMENT_FILE, NonFiniteError, ResumeError, run_plan
 from mjx_safe_sac.train_cli import (
@@ -76,6 +80,9 @@ class Experiment:
     # Named sets of overrides instead of one field's values: each value is a name, and its function gives
     # the fields it sets for (method, base config), or None where it does not apply to that method.
     variants: dict[str, Any] | None = None
+    # Env fields the configurations set themselves: no pass-through flag, so a flag cannot blur them.
+    fixed_fields: frozenset[str] = frozenset()
+    evaluates: bool = False  # evaluate the trained runs afterwards (generalisation)
 
     def group_name(self, method: str, value: Any) -> str:
         if self.field == "method":
@@ -138,6 +145,20 @@ EXPERIMENTS = {
             section="",
             per_method=True,
             variants=protocols.ABLATION_FACTORS,
+        ),
+        Experiment(
+            "generalisation",
+            "Train on the paper's task and on random_bounce with 2 obstacles, then evaluate every trained "
+            "policy on every task variant.",
+            "task",
+            tuple(generalisation.TRAINING_TASKS),
+            "train_tasks",
+            str,
+            10_000,
+            section="",
+            variants=generalisation.TRAINING_TASKS,
+            fixed_fields=frozenset({"obstacle_motion", "num_obstacles", "obstacle_speed_range"}),
+            evaluates=True,
         ),
     )
 }
@@ -319,6 +340,13 @@ EXPERIMENT_HELP = {
     "dry_run": "print the expanded runs and exit; nothing is written",
     "tensorboard": "also write TensorBoard scalars in each run directory (off: 1 writer per seed is slow)",
     "quiet": "no progress lines",
+    "variants": "the task variants to evaluate every trained run on (default: all: {variants})",
+    "eval_episodes": "episodes per (run, variant) evaluation, deterministic policy (default: 100)",
+    "eval_envs": "batched envs per evaluation (default: 1, as eval.py: with the obstacle's start phase and a "
+    "deterministic policy, batched envs would repeat one another)",
+    "eval_seed": "the evaluations' seed (resets, random obstacle motion) (default: 0)",
+    "evaluate_only": "do not train: evaluate the finished runs of --out ROOT (an experiment root), skipping "
+    "(run, variant) evaluations already on disk, and rewrite the tables",
     "checkpoint_every": "iterations between checkpoints of a configuration's whole vmapped state, so that "
     "--resume continues it (the newest is kept; removed when the configuration is done) (default: 1000)",
 }
@@ -379,8 +407,10 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
     )
     g.add_argument("--tensorboard", action="store_true", help=EXPERIMENT_HELP["tensorboard"])
     g.add_argument("--quiet", action="store_true", help=EXPERIMENT_HELP["quiet"])
+    if exp.evaluates:
+        _add_evaluation_options(p)
     # Every other TrainConfig/SACConfig/EnvConfig field passes through, with train.py's flags and help.
-    skip = OWN_FIELDS | {exp.field} | ({"method"} if exp.per_method else set())
+    skip = OWN_FIELDS | {exp.field} | ({"method"} if exp.per_method else set()) | exp.fixed_fields
     for section, cls in SECTIONS:
         group = p.add_argument_group(f"{section} options (passed to every run)")
         for field in dataclasses.fields(cls):
@@ -388,6 +418,62 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
                 continue
             default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
             _add_field(group, field, default)
+
+
+def _add_evaluation_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("evaluation options")
+    names = list(generalisation.EVAL_VARIANTS)
+    g.add_argument(
+        "--variants",
+        nargs="+",
+        choices=names,
+        default=names,
+        metavar="VARIANT",
+        help=EXPERIMENT_HELP["variants"].format(variants=" ".join(names)),
+    )
+    g.add_argument(
+        "--eval-episodes", type=int, default=100, metavar="N", help=EXPERIMENT_HELP["eval_episodes"]
+    )
+    g.add_argument("--eval-envs", type=int, default=1, metavar="N", help=EXPERIMENT_HELP["eval_envs"])
+    g.add_argument("--eval-seed", type=int, default=0, metavar="S", help=EXPERIMENT_HELP["eval_seed"])
+    g.add_argument("--evaluate-only", action="store_true", help=EXPERIMENT_HELP["evaluate_only"])
+
+
+def check_evaluation_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """The variants to evaluate, after checking the evaluation options (one-line error otherwise)."""
+    for name in ("eval_episodes", "eval_envs"):
+        if getattr(args, name) < 1:
+            fail(f"{flag(name)}: must be >= 1, got {getattr(args, name)}")
+    try:
+        return generalisation.check_variants(args.variants)
+    except generalisation.GeneralisationError as exc:
+        fail(str(exc))
+
+
+def evaluate_plan(root: Path, args: argparse.Namespace) -> int:
+    """Evaluate the finished runs of the experiment at ``root`` on ``args.variants`` (generalisation)."""
+    variants = check_evaluation_args(args)
+    path = root / EXPERIMENT_FILE
+    try:
+        record = json.loads(path.read_text())
+        if record.get("experiment") != "generalisation":
+            fail(f"--out {root}: holds a {record.get('experiment')!r} experiment, not generalisation")
+        runs, pending = generalisation.trained_runs(root, record)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        fail(f"--out {root}: no readable experiment ({path}: {type(exc).__name__}: {exc})")
+    if pending and not args.quiet:
+        print(f"[generalisation] not evaluated (training not done): {', '.join(pending)}", flush=True)
+    if not runs:
+        fail(f"--out {root}: no finished configuration to evaluate")
+    try:
+        generalisation.evaluate_experiment(
+            root, runs, variants, args.eval_episodes, args.eval_envs, args.eval_seed, quiet=args.quiet
+        )
+    except generalisation.GeneralisationError as exc:
+        fail(str(exc))
+    if not args.quiet:
+        print(f"done: {root / generalisation.MARKDOWN_FILE}", flush=True)
+    return 0
 
 
 def base_config(args: argparse.Namespace, exp: Experiment, method: str | None = None) -> Config:
@@ -443,7 +529,7 @@ def resume_args(root: Path) -> tuple[argparse.Namespace, dict[str, Any]]:
         record["configurations"][0]["status"]
     except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
         fail(f"{path}: unreadable ({type(exc).__name__}: {exc})")
-    if record.get("status") == "done":
+    if record.get("status") == "done" and record.get("experiment") != "generalisation":
         fail(f"--resume {root}: the experiment is already done")
     args = build_parser().parse_args(argv)
     args.out = root
@@ -465,6 +551,15 @@ def main(argv: list[str] | None = None) -> int:
     else:
         args = build_parser().parse_args(argv)
         command = [PROG, *argv]
+    evaluates = EXPERIMENTS[args.experiment].evaluates
+    if evaluates and getattr(args, "evaluate_only", False):
+        if args.out is None:
+            fail("--evaluate-only needs --out ROOT, the experiment root whose runs to evaluate")
+        return evaluate_plan(args.out, args)
+    if evaluates and record is not None and record.get("status") == "done":
+        return evaluate_plan(args.out, args)  # training finished in an earlier session
+    if evaluates:  # bad evaluation input must fail before hours of training, not after
+        check_evaluation_args(args)
     plan = plan_from_args(args, resuming=record is not None)
     if args.dry_run:
         print(describe(plan))
@@ -474,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
             f"--resume {plan.root}: {EXPERIMENT_FILE} lists other configurations than its command expands to"
         )
     try:
-        return run_plan(
+        code = run_plan(
             plan,
             command=command,
             tensorboard=args.tensorboard,
@@ -482,6 +577,7 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint_every=args.checkpoint_every,
             record=record,
         )
+        return evaluate_plan(plan.root, args) if evaluates and code == 0 else code
     except NonFiniteError as exc:
         print(f"{PROG}: error: {exc}; stopped (runs so far are kept)", file=sys.stderr)
         return 1

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import checkpoint, plots, tables
+from mjx_safe_sac import checkpoint, evaluate, plots, tables
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig
 from mjx_safe_sac.experiments import (
     EXPERIMENT_FILE,
@@ -217,6 +217,11 @@ BAD = [
     (["safe_scaling", "--env-counts", "0"], "--env-counts"),
     (["safe_scaling", "--method", "lagrangian"], "--method"),  # its methods are --methods
     (["nonsense"], "nonsense"),
+    (["generalisation", "--variants", "paper", "nope"], "--variants"),
+    (["generalisation", "--variants", "paper", "paper"], "--variants"),
+    (["generalisation", "--eval-episodes", "0"], "--eval-episodes"),
+    (["generalisation", "--num-obstacles", "2"], "--num-obstacles"),  # the training tasks set it
+    (["generalisation", "--evaluate-only"], "--out"),  # --out is an empty directory: no experiment
 ]
 
 
@@ -383,3 +388,105 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path, capsy
             main(bad)
         err = capsys.readouterr().err.strip()
         assert exc.value.code == 2 and message in err and "\n" not in err, (bad, err)
+
+
+# -- generalisation -------------------------------------------------------------------------------------
+
+GEN_VARIANTS = ["paper", "obstacles2", "random_bounce"]  # K_train = K_env, 1 -> 2 (nearest), 2 -> 1 (padded)
+GEN_EVAL = ["--eval-episodes", "3", "--eval-envs", "2"]
+
+
+@pytest.fixture(scope="module")
+def tiny_generalisation(tmp_path_factory):
+    root = tmp_path_factory.mktemp("gen") / "generalisation"
+    argv = ["generalisation", "--seeds", "1", *TINY, "--variants", *GEN_VARIANTS, *GEN_EVAL]
+    assert main([*argv, "--out", str(root), "--quiet"]) == 0
+    return root
+
+
+def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_generalisation):
+    from mjx_safe_sac import generalisation
+
+    root = tiny_generalisation
+    record = json.loads((root / EXPERIMENT_FILE).read_text())
+    confs = record["configurations"]
+    assert record["status"] == "done" and [c["value"] for c in confs] == ["paper", "random2"]
+    paper_env, random2_env = (
+        Config.from_dict(json.loads((root / c["runs"][0] / "config.json").read_text())).env for c in confs
+    )
+    assert (paper_env.num_obstacles, paper_env.obstacle_motion) == (1, "bounce")
+    assert (random2_env.num_obstacles, random2_env.obstacle_motion) == (2, "random_bounce")
+    table = json.loads((root / generalisation.JSON_FILE).read_text())
+    assert list(table["variants"]) == GEN_VARIANTS
+    assert table["evaluation"] == {"policy": "deterministic", "episodes": 3, "num_envs": 2, "seed": 0}
+    assert list(table["aggregate"]) == ["paper", "random2"]
+    assert [(r["config"], r["seed"]) for r in table["per_seed"]] == [("paper", 0), ("random2", 0)]
+    for row in table["per_seed"]:
+        assert list(row["variants"]) == GEN_VARIANTS
+        for figures in row["variants"].values():
+            for key in ("success_rate", "collision_rate", "violation_free_rate"):
+                assert 0.0 <= figures[key] <= 1.0, (key, figures)
+            assert np.isfinite(figures["mean_violation_steps"]) and 1 <= figures["mean_episode_length"] <= 100
+    for config, agg in table["aggregate"].items():  # one seed: mean = min = max = that seed's
+        row = next(r for r in table["per_seed"] if r["config"] == config)
+        for v in GEN_VARIANTS:
+            for key, stats in agg["variants"][v].items():
+                assert stats["mean"] == stats["min"] == stats["max"] == row["variants"][v][key]
+    # Each evaluation's own file says which adapter it used; its episode rows recount its figures.
+    paper_run, random2_run = (root / c["runs"][0] for c in record["configurations"])
+    on = lambda run, v: json.loads((run / "generalisation" / f"{v}.json").read_text())  # noqa: E731
+    assert on(paper_run, "paper")["adapter"] == "none" and on(random2_run, "obstacles2")["adapter"] == "none"
+    adapted = on(paper_run, "obstacles2")
+    assert (adapted["train_obstacles"], adapted["env_obstacles"], adapted["adapter"]) == (
+        1,
+        2,
+        "nearest/far-padded",
+    )
+    assert on(random2_run, "random_bounce")["adapter"] != "none"
+    s = on(random2_run, "random_bounce")
+    rows = evaluate.read_episodes_csv(random2_run / "generalisation" / "random_bounce.csv")
+    assert len(rows) == s["episodes"] == 3
+    assert s["collision_rate"] == np.mean([r["collided"] for r in rows])
+    md = (root / generalisation.MARKDOWN_FILE).read_text()
+    header = "| trained on | seed | " + " | ".join(GEN_VARIANTS) + " |"
+    assert md.count(header) == len(generalisation.METRICS)
+    for label in ("success %", "collision %", "violation-free %"):
+        assert f"**{label}**" in md
+    assert md.count("| paper | 1 seeds |") == md.count("| random2 | 0 |") == len(generalisation.METRICS)
+
+
+def test_generalisation_evaluation_resumes_and_runs_alone(tiny_generalisation, capsys):
+    """--evaluate-only (and --resume ROOT once training is done) skip the evaluations on disk and do the
+    rest: here one more variant."""
+    from mjx_safe_sac import generalisation
+
+    root = tiny_generalisation
+    run = root / "scalarized-paper" / "seed0"
+    before = (run / "generalisation" / "paper.json").stat().st_mtime_ns
+    capsys.readouterr()
+    argv = ["generalisation", "--evaluate-only", "--out", str(root), "--variants", "paper", "random2"]
+    assert main([*argv, *GEN_EVAL]) == 0
+    out = capsys.readouterr().out
+    assert "paper seed 0 on paper" in out and "(done earlier)" in out
+    assert out.count("(done earlier)") == 2 and "random2 seed 0 on random2" in out
+    assert (run / "generalisation" / "paper.json").stat().st_mtime_ns == before
+    assert list(json.loads((root / generalisation.JSON_FILE).read_text())["variants"]) == ["paper", "random2"]
+    # The experiment's own command again, from experiment.json: training is done, so it only evaluates,
+    # and everything is on disk.
+    assert main(["--resume", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("(done earlier)") == 2 * len(GEN_VARIANTS)
+    assert list(json.loads((root / generalisation.JSON_FILE).read_text())["variants"]) == GEN_VARIANTS
+    # Other evaluation settings are not reused: the file is redone.
+    assert main(["generalisation", "--evaluate-only", "--out", str(root), "--variants", "paper", "--quiet",
+                 "--eval-episodes", "2", "--eval-envs", "2"]) == 0  # fmt: skip
+    assert (run / "generalisation" / "paper.json").stat().st_mtime_ns != before
+    assert json.loads((run / "generalisation" / "paper.json").read_text())["episodes"] == 2
+
+
+def test_generalisation_evaluate_only_refuses_another_experiment(tmp_path, capsys):
+    (tmp_path / EXPERIMENT_FILE).write_text(json.dumps({"experiment": "compare", "configurations": []}))
+    with pytest.raises(SystemExit) as exc:
+        main(["generalisation", "--evaluate-only", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1 and "not generalisation" in err, err
