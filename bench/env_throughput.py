@@ -10,6 +10,11 @@ Python with random actions, resetting when an episode ends.
 ``--motions`` adds a row per obstacle motion (``--obstacle-motion``) at ``--motion-envs`` envs, the
 default motion timed again beside them in the same run, with each one's ratio to it.
 
+``--variants NAME ...`` does the same for every task variant of the README's "Task variants" sections
+(``--variants all`` for each of them): one row per variant at ``--motion-envs`` envs, the default task
+timed again beside them, alternating, with each one's ratio to it. Position control's row also gives
+its cost per physics substep.
+
 ``--controls position`` does the same for the control modes (``--control``) at ``--motion-envs`` envs, the
 kinematic default beside it, and reports each one's cost per physics substep as well (``--substeps``
 physics steps per control step under position control; one kinematics pass counts as one for kinematic).
@@ -32,6 +37,33 @@ import mjx_safe_sac  # noqa: F401  (sets the XLA:CPU flag before JAX starts)
 from mjx_safe_sac import task
 from mjx_safe_sac.config import CONTROLS, OBSTACLE_MOTIONS, EnvConfig
 from mjx_safe_sac.env import SafeReachEnv, State, batch_reset
+
+# Each task variant as its changes to the default EnvConfig (beyond the paper; see README "Task variants").
+VARIANTS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "phase_random": {"obstacle_phase": "random"},
+    "random_bounce": {"obstacle_motion": "random_bounce"},
+    "random_bounce_speeds": {"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.004, 0.016)},
+    "orbit": {"obstacle_motion": "orbit"},
+    "obstacles2": {"num_obstacles": 2},
+    "obstacles3": {"num_obstacles": 3},
+    "cost_flip": {"cost_noise": "flip"},
+    "cost_distance": {"cost_noise": "distance"},
+    "position": {"control": "position"},
+}
+
+
+def alternating_rates(
+    cfgs: dict[str, EnvConfig], num_envs: int, steps: int, repeats: int
+) -> dict[str, float]:
+    """Median env-steps/s of each config, the configs timed in alternating order over ``repeats`` rounds so a
+    load change on a shared machine hits them alike."""
+    envs = {name: SafeReachEnv(cfg) for name, cfg in cfgs.items()}
+    rates: dict[str, list[float]] = {name: [] for name in envs}
+    for r in range(repeats):
+        for name in envs if r % 2 == 0 else list(envs)[::-1]:
+            rates[name].append(mjx_steps_per_second(envs[name], num_envs, steps, 1))
+    return {name: statistics.median(v) for name, v in rates.items()}
 
 
 def mjx_steps_per_second(env: SafeReachEnv, num_envs: int, steps: int, repeats: int) -> float:
@@ -104,6 +136,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--substeps", type=int, default=EnvConfig().substeps, help="position control's substeps"
     )
+    parser.add_argument(
+        "--variants", nargs="*", default=[], choices=[*VARIANTS, "all"], help="task variants to time too"
+    )
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.gym_steps < 1 or min(args.envs) < 1 or args.substeps < 1:
         parser.error("--envs, --steps, --repeats, --gym-steps and --substeps must be positive")
@@ -158,6 +193,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                  "us_per_substep_per_env": per_substep})  # fmt: skip
             print(f"{c:>9}  {rate:>16,.0f}  {rate / base_rate:>12.3f}  {per_substep:>14.3f}", flush=True)
 
+    variant_rows = []
+    names = list(VARIANTS) if "all" in args.variants else list(dict.fromkeys(["default", *args.variants]))
+    if args.variants:
+        cfgs = {name: EnvConfig(**VARIANTS[name], substeps=args.substeps) for name in names}
+        rates = alternating_rates(cfgs, args.motion_envs, args.steps, args.repeats)
+        print(f"\n{'variant':>21}  {'MJX env-steps/s':>16}  {'vs default':>10}  ({args.motion_envs} envs)")
+        for name in names:
+            rate = rates[name]
+            row = {"variant": name, "num_envs": args.motion_envs, "mjx_steps_per_s": rate,
+                   "vs_default": rate / rates["default"]}  # fmt: skip
+            extra = ""
+            if cfgs[name].control == "position":
+                row["us_per_substep_per_env"] = 1e6 / (rate * cfgs[name].substeps)
+                extra = f"  ({row['us_per_substep_per_env']:.3f} us per physics substep per env)"
+            variant_rows.append(row)
+            print(f"{name:>21}  {rate:>16,.0f}  {rate / rates['default']:>10.2f}{extra}", flush=True)
+
     result = {
         "steps_per_call": args.steps,
         "repeats": args.repeats,
@@ -169,6 +221,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "rows": rows,
         "motions": motion_rows,
         "controls": control_rows,
+        "variants": variant_rows,
     }
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
