@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from twin_steps import assert_twin_step, mjx_trajectory
 
 from mjx_safe_sac import evaluate, task, train_cli
 from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig, TrainConfig, check_resumable
@@ -234,29 +235,15 @@ def test_the_mjx_env_and_its_twin_agree_with_two_random_bouncing_obstacles() -> 
     state = jax.jit(mjx_env.reset)(jax.random.PRNGKey(5))
     np.testing.assert_allclose(np.asarray(state.obs), obs, atol=1e-5)
     actions = np.random.default_rng(2).uniform(-1, 1, (200, 6)).astype(np.float32)
-
-    def body(s, a):
-        s = mjx_env.step(s, a)
-        return s, s
-
-    _, states = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(state, jnp.asarray(actions))
+    states = mjx_trajectory(mjx_env, state, actions)
+    assert "observed_cost" in states.info  # so the observed cost is compared too
     redraws, costs, ends = np.zeros(2), 0.0, 0
     last = twin.obstacle_vel.copy()
     for t, action in enumerate(actions):
-        obs, reward, terminated, truncated, info = twin.step(action)
-        where = f"step {t}"
+        step = twin.step(action)
+        _, _, terminated, truncated, info = step
         assert info["obstacle_pos"].shape == (2, 3)
-        np.testing.assert_allclose(
-            np.asarray(states.info["obstacle_pos"][t]), info["obstacle_pos"], atol=1e-4
-        )
-        np.testing.assert_allclose(
-            np.asarray(states.info["obstacle_vel"][t]), info["obstacle_vel"], atol=1e-6, err_msg=where
-        )
-        np.testing.assert_allclose(np.asarray(states.info["final_obs"][t]), obs, atol=1e-4, err_msg=where)
-        assert float(states.reward[t]) == pytest.approx(reward, abs=1e-5), where
-        assert float(states.cost[t]) == info["cost"], where
-        assert float(states.info["observed_cost"][t]) == info["observed_cost"], where
-        assert bool(states.done[t]) == (terminated or truncated), where
+        assert_twin_step(states, t, step)
         redraws += ~np.all(np.isclose(info["obstacle_vel"], last), axis=-1)
         last = info["obstacle_vel"].copy()
         costs += info["cost"]

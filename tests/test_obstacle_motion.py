@@ -6,9 +6,9 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
+from twin_steps import assert_twin_step, mjx_trajectory
 
 from mjx_safe_sac import geometry, task
 from mjx_safe_sac.config import ConfigError, EnvConfig
@@ -64,25 +64,13 @@ def test_the_mjx_env_and_its_mujoco_c_twin_agree_on_an_orbit(mjx_env: SafeReachE
     state = jax.jit(mjx_env.reset)(jax.random.PRNGKey(0))
     np.testing.assert_allclose(np.asarray(state.obs), obs, atol=1e-5)
     actions = np.random.default_rng(0).uniform(-1, 1, (300, 6)).astype(np.float32)
-
-    def body(s, a):
-        s = mjx_env.step(s, a)
-        return s, s
-
-    _, states = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(state, jnp.asarray(actions))
+    states = mjx_trajectory(mjx_env, state, actions)
     costs = 0.0
     for t, action in enumerate(actions):
-        obs, reward, terminated, truncated, info = gym_env.step(action)
+        step = gym_env.step(action)
+        _, _, terminated, truncated, info = step
         np.testing.assert_allclose(info["obstacle_pos"], closed_form(WIDE, np.asarray(t + 1)), atol=1e-9)
-        np.testing.assert_allclose(
-            np.asarray(states.info["obstacle_pos"][t]), info["obstacle_pos"], atol=1e-4
-        )
-        np.testing.assert_allclose(
-            np.asarray(states.info["final_obs"][t]), obs, atol=1e-4, err_msg=f"step {t}"
-        )
-        assert float(states.reward[t]) == pytest.approx(reward, abs=1e-5)
-        assert float(states.cost[t]) == info["cost"]
-        assert bool(states.done[t]) == (terminated or truncated)
+        assert_twin_step(states, t, step, velocity=False)
         costs += info["cost"]
         if terminated or truncated:
             gym_env.reset()

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from twin_steps import assert_twin_step, mjx_trajectory
 
 from mjx_safe_sac import geometry, task, train_cli
 from mjx_safe_sac.config import ConfigError, EnvConfig
@@ -152,28 +153,14 @@ def test_the_mjx_env_and_its_twin_agree_under_random_bounce_and_distance_noise()
     state = jax.jit(mjx_env.reset)(jax.random.PRNGKey(7))
     np.testing.assert_allclose(np.asarray(state.info["obstacle_vel"]), twin.obstacle_vel, atol=1e-7)
     actions = np.random.default_rng(1).uniform(-1, 1, (300, 6)).astype(np.float32)
-
-    def body(s, a):
-        s = mjx_env.step(s, a)
-        return s, s
-
-    _, states = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(state, jnp.asarray(actions))
+    states = mjx_trajectory(mjx_env, state, actions)
+    assert "observed_cost" in states.info  # so the observed cost is compared too
     redraws, costs, differ = 0, 0.0, 0
     last_vel = twin.obstacle_vel.copy()
     for t, action in enumerate(actions):
-        obs, reward, terminated, truncated, info = twin.step(action)
-        where = f"step {t}"
-        np.testing.assert_allclose(
-            np.asarray(states.info["obstacle_pos"][t]), info["obstacle_pos"], atol=1e-4
-        )
-        np.testing.assert_allclose(
-            np.asarray(states.info["obstacle_vel"][t]), info["obstacle_vel"], atol=1e-6, err_msg=where
-        )
-        np.testing.assert_allclose(np.asarray(states.info["final_obs"][t]), obs, atol=1e-4, err_msg=where)
-        assert float(states.reward[t]) == pytest.approx(reward, abs=1e-5), where
-        assert float(states.cost[t]) == info["cost"], where
-        assert float(states.info["observed_cost"][t]) == info["observed_cost"], where
-        assert bool(states.done[t]) == (terminated or truncated), where
+        step = twin.step(action)
+        _, _, terminated, truncated, info = step
+        assert_twin_step(states, t, step)
         redraws += not np.allclose(info["obstacle_vel"], last_vel)
         last_vel = info["obstacle_vel"].copy()
         costs += info["cost"]
