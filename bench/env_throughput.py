@@ -158,15 +158,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.motions:
         # The default motion beside each variant, alternating, so a load change hits both.
         base = EnvConfig().obstacle_motion
-        envs = {m: SafeReachEnv(EnvConfig(obstacle_motion=m)) for m in {base, *args.motions}}
-        rates: dict[str, list[float]] = {m: [] for m in envs}
-        for r in range(args.repeats):
-            for m in envs if r % 2 == 0 else list(envs)[::-1]:
-                rates[m].append(mjx_steps_per_second(envs[m], args.motion_envs, args.steps, 1))
-        base_rate = statistics.median(rates[base])
+        cfgs = {m: EnvConfig(obstacle_motion=m) for m in {base, *args.motions}}
+        rates = alternating_rates(cfgs, args.motion_envs, args.steps, args.repeats)
+        base_rate = rates[base]
         print(f"\n{'motion':>8}  {'MJX env-steps/s':>16}  {'vs ' + base:>10}  ({args.motion_envs} envs)")
-        for m in envs:
-            rate = statistics.median(rates[m])
+        for m in cfgs:
+            rate = rates[m]
             motion_rows.append({"motion": m, "num_envs": args.motion_envs, "mjx_steps_per_s": rate,
                                 "vs_default": rate / base_rate})  # fmt: skip
             print(f"{m:>8}  {rate:>16,.0f}  {rate / base_rate:>10.2f}", flush=True)
@@ -176,16 +173,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         # As the motions: the default beside each variant, alternating, so a load change hits both.
         base = EnvConfig().control
         cfgs = {c: EnvConfig(control=c, substeps=args.substeps) for c in {base, *args.controls}}
-        envs = {c: SafeReachEnv(cfg) for c, cfg in cfgs.items()}
-        rates = {c: [] for c in envs}
-        for r in range(args.repeats):
-            for c in envs if r % 2 == 0 else list(envs)[::-1]:
-                rates[c].append(mjx_steps_per_second(envs[c], args.motion_envs, args.steps, 1))
-        base_rate = statistics.median(rates[base])
+        rates = alternating_rates(cfgs, args.motion_envs, args.steps, args.repeats)
+        base_rate = rates[base]
         print(f"\n{'control':>9}  {'MJX env-steps/s':>16}  {'vs ' + base:>12}  {'us/substep/env':>14}  "
               f"({args.motion_envs} envs)")  # fmt: skip
-        for c in envs:
-            rate = statistics.median(rates[c])
+        for c in cfgs:
+            rate = rates[c]
             substeps = cfgs[c].substeps if c == "position" else 1
             per_substep = 1e6 / (rate * substeps)  # microseconds per env per physics substep
             control_rows.append({"control": c, "num_envs": args.motion_envs, "substeps": substeps,
