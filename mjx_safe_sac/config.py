@@ -266,8 +266,8 @@ ENTROPY_UNITS = ("action", "joint")
 MULTIPLIER_RULES = ("gradient", "pid", "augmented")
 # "default": flax's lecun-normal weights; "xavier": Xavier-uniform weights (the original code). Zero biases.
 NETWORK_INITS = ("default", "xavier")
-# The points of L, one cost and one lambda each under per_link_lambda (task.NUM_LINK_POINTS: the task module
-# imports this one, so the count is repeated here; a test checks the two agree).
+# The points of L (task.LINK_BODIES and the flange), one cost and one lambda each under per_link_lambda;
+# task.py uses this count too.
 NUM_LINK_POINTS = 6
 
 

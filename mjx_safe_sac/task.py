@@ -15,11 +15,10 @@ import mujoco
 import numpy as np
 
 from mjx_safe_sac import geometry
-from mjx_safe_sac.config import EnvConfig
+from mjx_safe_sac.config import NUM_LINK_POINTS, EnvConfig
 
 OBS_SIZE = 48
 ACTION_SIZE = 6
-NUM_LINK_POINTS = 6
 
 # Bodies whose centres of mass are points of L (SPEC: the moving links after the shoulder-pan link).
 LINK_BODIES = ("upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")

@@ -25,8 +25,9 @@ SCALAR = SACConfig(hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, 
 PER_LINK = dataclasses.replace(SCALAR, per_link_lambda=True)
 
 
-def test_the_two_link_counts_agree() -> None:
-    assert config_lib.NUM_LINK_POINTS == task.NUM_LINK_POINTS == K
+def test_the_link_count_is_the_tasks_points() -> None:
+    # The five link bodies' centres of mass and the flange.
+    assert config_lib.NUM_LINK_POINTS == len(task.LINK_BODIES) + 1 == K
     assert SACConfig().cost_shape == () and PER_LINK.cost_shape == (K,) and PER_LINK.num_costs == K
 
 
