@@ -18,7 +18,7 @@ medians are reported, so a load change on this shared machine hits every side al
 - ``paper``: the paper's settings, 1 env and 1 update per env step: ours (``num_envs=1``) against
   Stable-Baselines3's SAC on ``SafeReachGymEnv`` (MuJoCo's C bindings; SB3 ignores the cost), both
   (128, 128), batch 256, fixed alpha 0.05, after learning has started. SB3 runs once with torch's
-  default thread count and once with one thread (on a loaded 2-core machine one thread was faster);
+  default thread count and once with one thread (on the 2-core machine one thread was faster, loaded and idle);
   the headline ratio is against the faster of the two.
 
 Env steps/s and updates/s per case; ratios ours / peer, printed and in the JSON:
