@@ -9,6 +9,8 @@ An experiment is a list of configurations (one value of one swept field each) ti
   stay as safe when the env count rises?);
 - ``ablation``: both methods, from the defaults to the paper protocol one factor at a time and all
   together (``protocols.ABLATION_FACTORS``), to say which factor moves the gap to the paper and by how much;
+- ``multipliers``: the multiplier rules of ``penalizers`` (gradient, PID, augmented), one method;
+- ``per_link``: one lambda for the arm against one per point of L (``--per-link-lambda``), one method;
 - ``generalisation``: train on the paper's task and on random_bounce with 2 obstacles
   (``generalisation.TRAINING_TASKS``), then evaluate every run on every task variant
   (``generalisation.EVAL_VARIANTS``) into ROOT/generalisation.json and .md; ``--evaluate-only`` (or
@@ -145,6 +147,28 @@ EXPERIMENTS = {
             section="",
             per_method=True,
             variants=protocols.ABLATION_FACTORS,
+        ),
+        Experiment(
+            "multipliers",
+            "The multiplier rules (gradient, PID, augmented Lagrangian) under one actor objective (--method).",
+            "multiplier",
+            tuple(protocols.MULTIPLIER_VARIANTS),
+            "rules",
+            str,
+            10_000,
+            section="",
+            variants=protocols.MULTIPLIER_VARIANTS,
+        ),
+        Experiment(
+            "per_link",
+            "One Lagrange multiplier for the arm against one per point of L (the paper's future work).",
+            "per_link_lambda",
+            tuple(protocols.LAMBDA_FORMS),
+            "forms",
+            str,
+            10_000,
+            section="",
+            variants=protocols.LAMBDA_FORMS,
         ),
         Experiment(
             "generalisation",

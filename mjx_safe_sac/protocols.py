@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from mjx_safe_sac.config import METHODS, Config, ConfigError
+from mjx_safe_sac.config import METHODS, MULTIPLIER_RULES, Config, ConfigError
 
 PROTOCOLS = ("default", "paper")
 
@@ -76,6 +76,20 @@ ABLATION_FACTORS: dict[str, Any] = {
     "lm_x10": lambda method, base: {"sac": {"lambda_term_scale": 10.0}} if method == "lagrangian" else None,
     "phase_random": lambda method, base: {"env": {"obstacle_phase": "random"}},
     "paper": lambda method, base: overrides("paper", method),
+}
+
+
+# -- the penalizers issue's experiments: the multiplier rule, and one lambda per point of L -------------
+
+# Every rule of penalizers.py under the experiment's one actor objective (--method).
+MULTIPLIER_VARIANTS: dict[str, Any] = {
+    rule: (lambda method, base, rule=rule: {"sac": {"multiplier": rule}}) for rule in MULTIPLIER_RULES
+}
+
+# One multiplier for the arm (the paper's) against one per point of L (its future work), same rule.
+LAMBDA_FORMS: dict[str, Any] = {
+    "scalar": lambda method, base: {"sac": {"per_link_lambda": False}},
+    "per_link": lambda method, base: {"sac": {"per_link_lambda": True}},
 }
 
 

@@ -58,12 +58,63 @@ def summary_markdown(groups: Sequence[Group], n: int, target: int | None = None)
                   + "; reward per step ≈ -0.66 (LM), -0.62 (scalarized)."]  # fmt: skip
     if varying == ["sac.alpha"]:
         lines += ["", alpha_markdown(groups, n)]
+    if varying in (["sac.multiplier"], ["sac.per_link_lambda"]):
+        lines += ["", multiplier_markdown(groups, n)]
     ablation = ablation_markdown(groups, n)
     if ablation:
         lines += ["", ablation]
     if is_scaling(groups):
         lines += ["", scaling_markdown(groups, target)]
     return "\n".join(lines) + "\n"
+
+
+def final_violation_rate(run: Any, n: int) -> float:
+    """Violation steps per env step over the last 10% of the first n episodes: where training ended up."""
+    tail = max(n // 10, 1)
+    violations = run.episodes["episode_violations"][:n][-tail:]
+    lengths = run.episodes["episode_length"][:n][-tail:]
+    return float(violations.sum() / max(lengths.sum(), 1))
+
+
+def final_lambda(run: Any) -> float:
+    """The multiplier at the run's last logged row (per-link runs: their largest lambda_i)."""
+    return float(run.metrics[-1]["lagrange_multiplier"]) if run.metrics else float("nan")
+
+
+def multiplier_markdown(groups: Sequence[Group], n: int) -> str:
+    """The multipliers and per_link experiments' table: per group, cumulative violation steps and
+    collisions over the first n episodes, each against the first group's (the gradient rule, or one
+    scalar lambda), the final violation rate and reward, and lambda at the end; mean [min, max] over seeds."""
+    first = [Totals.of(r, n) for r in groups[0].runs]
+    base_violations = float(np.mean([t.violations for t in first]))
+    base_collisions = float(np.mean([t.collisions for t in first]))
+
+    def rng(v: Sequence[float], fmt: str) -> str:
+        v = np.asarray(v, dtype=float)
+        return f"{v.mean():{fmt}} [{v.min():{fmt}}, {v.max():{fmt}}]"
+
+    def rel(value: float, base: float) -> str:
+        return f"{100.0 * (value / base - 1.0):+.0f}%" if base > 0 else "-"
+
+    rows = [
+        f"Multiplier rules, first {n:,} episodes: cumulative totals (mean [min, max] over seeds, and the "
+        f"mean's change against {groups[0].label}); final rates over the last 10% of those episodes.",
+        "",
+        "| configuration | seeds | violation steps | vs first | collisions | vs first "
+        "| final violation steps per env step | reward/step (last 10%) | λ at end |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for g in groups:
+        t = [Totals.of(r, n) for r in g.runs]
+        violations = [x.violations for x in t]
+        collisions = [x.collisions for x in t]
+        rows.append(
+            f"| {g.label} | {len(g.runs)} | {rng(violations, ',.0f')} | {rel(np.mean(violations), base_violations)} "
+            f"| {rng(collisions, ',.0f')} | {rel(np.mean(collisions), base_collisions)} "
+            f"| {rng([final_violation_rate(r, n) for r in g.runs], '.4f')} "
+            f"| {rng([x.reward_per_step for x in t], '.3f')} | {rng([final_lambda(r) for r in g.runs], ',.1f')} |"
+        )
+    return "\n".join(rows)
 
 
 def ablation_factor(group: Group) -> tuple[str, str] | None:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import checkpoint, evaluate, plots, tables
+from mjx_safe_sac import checkpoint, evaluate, plots, protocols, tables
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig
 from mjx_safe_sac.experiments import (
     EXPERIMENT_FILE,
@@ -295,6 +295,46 @@ def test_ablation_runs_and_tabulates(tmp_path):
     violations = sum(r["episode_violations"] for r in episodes)
     row = next(line for line in table.splitlines() if line.startswith("| lm_x10 |"))
     assert f"| - | - | {collisions:,} [{collisions:,}, {collisions:,}] | {violations:,.0f} [" in row, row
+
+
+def test_multiplier_and_per_link_plans_set_only_their_field(tmp_path):
+    def configs(argv):
+        args = build_parser().parse_args([*argv, "--seeds", "1", "--out", str(tmp_path / argv[0])])
+        return {g.name: g.config for g in plan_from_args(args).groups}
+
+    rules = configs(["multipliers", "--method", "lagrangian", "--protocol", "paper"])
+    assert list(rules) == ["lagrangian-gradient", "lagrangian-pid", "lagrangian-augmented"]
+    assert [c.sac.multiplier for c in rules.values()] == ["gradient", "pid", "augmented"]
+    paper = protocols.apply(Config(), "paper", "lagrangian")
+    for cfg in rules.values():  # the protocol's settings, the rule apart
+        assert cfg.env == paper.env and cfg.sac.lambda_term_scale == 10.0
+    forms = configs(["per_link"])
+    assert [c.sac.per_link_lambda for c in forms.values()] == [False, True]
+    assert forms["scalarized-scalar"].sac == SACConfig()
+    with pytest.raises(SystemExit):  # the experiment sets the rule itself
+        build_parser().parse_args(["multipliers", "--multiplier", "pid"])
+
+
+def test_multipliers_runs_and_its_table_recounts_the_episodes(tmp_path):
+    """A tiny multipliers run (gradient and PID, one seed): the PID run's lambda never goes below 0 (the
+    gradient rule's starts at -10), and the table's totals are the runs' own episode rows."""
+    root = tmp_path / "multipliers"
+    argv = ["multipliers", "--rules", "gradient", "pid", "--seeds", "1"]
+    assert main([*argv, *TINY, "--out", str(root), "--quiet"]) == 0
+    lambdas = {
+        rule: [row["lagrange_multiplier"] for row in read_metrics(root / f"scalarized-{rule}" / "seed0")]
+        for rule in ("gradient", "pid")
+    }
+    assert min(lambdas["pid"]) >= 0.0 and min(lambdas["gradient"]) < -9.0
+    groups, _ = plots.load_groups([root])
+    table = tables.multiplier_markdown(groups, 12)
+    for rule in ("gradient", "pid"):
+        episodes = read_episodes(root / f"scalarized-{rule}" / "seed0")[:12]
+        violations = sum(r["episode_violations"] for r in episodes)
+        row = next(line for line in table.splitlines() if line.startswith(f"| multiplier = {rule} |"))
+        assert f"| 1 | {violations:,.0f} [{violations:,.0f}, {violations:,.0f}] | " in row, row
+        if rule == "gradient":  # the reference row: +0%, or "-" where it had no violations to compare with
+            assert ("| +0% |" if violations else "| - |") in row, row
 
 
 def test_safe_scaling_runs_and_its_table_recounts_the_episodes(tmp_path):
