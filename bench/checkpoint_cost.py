@@ -40,9 +40,9 @@ def main() -> None:
 
     import jax
 
-    from mjx_safe_sac import checkpoint
     from mjx_safe_sac.config import Config
-    from mjx_safe_sac.train import make_trainer
+    from mjx_safe_sac.training import checkpoint
+    from mjx_safe_sac.training.train import make_trainer
 
     cfg = Config()
     tc = cfg.train

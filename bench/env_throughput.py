@@ -34,9 +34,9 @@ import jax
 import numpy as np
 
 import mjx_safe_sac  # noqa: F401  (sets the XLA:CPU flag before JAX starts)
-from mjx_safe_sac import task
 from mjx_safe_sac.config import CONTROLS, OBSTACLE_MOTIONS, EnvConfig
-from mjx_safe_sac.env import SafeReachEnv, State, batch_reset
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.envs.env import SafeReachEnv, State, batch_reset
 
 # Each task variant as its changes to the default EnvConfig (beyond the paper; see README "Task variants").
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -100,7 +100,7 @@ def mjx_steps_per_second(env: SafeReachEnv, num_envs: int, steps: int, repeats: 
 
 def gym_steps_per_second(steps: int) -> float:
     """Steps/s of the Gymnasium env on MuJoCo C, one env, random actions, resets included."""
-    from mjx_safe_sac.gym_env import SafeReachGymEnv  # the optional gym extra
+    from mjx_safe_sac.envs.gym_env import SafeReachGymEnv  # the optional gym extra
 
     env = SafeReachGymEnv()
     env.reset(seed=0)

@@ -12,7 +12,7 @@ medians are reported, so a load change on this shared machine hits every side al
   - ``full``: the buffer filled for real first (ours by 300k env steps of warm-up, Brax by its
     ``min_replay_size`` prefill), then timed full;
   - ``update_bound``: 64 updates per vector step, buffer filling.
-  Brax's SAC runs on ``mjx_safe_sac.brax_env.SafeReachBraxEnv`` (the same MJX env code), timed by its own
+  Brax's SAC runs on ``mjx_safe_sac.envs.brax_env.SafeReachBraxEnv`` (the same MJX env code), timed by its own
   per-epoch ``training/sps`` after a first, compiling epoch. Ours also trains a cost critic and lambda;
   Brax trains its temperature alpha instead (ours keeps alpha fixed).
 - ``paper``: the paper's settings, 1 env and 1 update per env step: ours (``num_envs=1``) against
@@ -52,7 +52,7 @@ LR, GAMMA, TAU, ALPHA = case["lr"], case["gamma"], case["tau"], case["alpha"]
 
 def ours(num_envs, updates_per_step, fill, timed_iterations):
     from mjx_safe_sac.config import Config, SACConfig, TrainConfig
-    from mjx_safe_sac.train import make_trainer
+    from mjx_safe_sac.training.train import make_trainer
 
     warmup = CAPACITY if fill == "full" else 1024  # a full buffer: 300k env steps of warm-up first
     train = TrainConfig(num_envs=num_envs, updates_per_step=updates_per_step, buffer_size=CAPACITY,
@@ -83,7 +83,7 @@ def brax(num_envs, grad_updates_per_step, fill, timed_epochs, actor_steps_per_ep
     import functools
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as brax_sac
-    from mjx_safe_sac import brax_env
+    from mjx_safe_sac.envs import brax_env
 
     prefill = CAPACITY if fill == "full" else 1024
     epochs = timed_epochs + 1  # the first epoch compiles
@@ -124,7 +124,7 @@ def brax(num_envs, grad_updates_per_step, fill, timed_epochs, actor_steps_per_ep
 def sb3(timed_steps, threads=None):
     import torch
     from stable_baselines3 import SAC
-    from mjx_safe_sac.gym_env import SafeReachGymEnv
+    from mjx_safe_sac.envs.gym_env import SafeReachGymEnv
 
     if threads is not None:
         torch.set_num_threads(threads)

@@ -8,7 +8,7 @@ step, 300k replay capacity, one device:
 
 - **ours**: the default run (scalarized SAC with its cost critic and lambda, alpha fixed at 0.05, 10,240
   env steps of uniform random warm-up);
-- **Brax**: its SAC (``brax.training.agents.sac``) on ``mjx_safe_sac.brax_env``, unconstrained (reward
+- **Brax**: its SAC (``brax.training.agents.sac``) on ``mjx_safe_sac.envs.brax_env``, unconstrained (reward
   only, the cost unseen), its temperature learned, its buffer prefilled with 10,240 env steps of its
   initial policy.
 
@@ -49,8 +49,8 @@ def report(**row):
 
 def ours():
     from mjx_safe_sac.config import Config, TrainConfig
-    from mjx_safe_sac.networks import make_networks, sample_action
-    from mjx_safe_sac.train import make_trainer
+    from mjx_safe_sac.agents.networks import make_networks, sample_action
+    from mjx_safe_sac.training.train import make_trainer
 
     cfg = Config(train=TrainConfig(num_envs=NUM_ENVS, warmup_steps=WARMUP, seed=args["seed"]))
     trainer = make_trainer(cfg)
@@ -101,7 +101,7 @@ class Reached(Exception):
 def brax():
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as brax_sac
-    from mjx_safe_sac import brax_env
+    from mjx_safe_sac.envs import brax_env
 
     def progress(step, metrics):
         if "eval/episode_reached_goal" not in metrics or "training/walltime" not in metrics:

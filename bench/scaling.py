@@ -37,12 +37,12 @@ import json, sys, time
 import mjx_safe_sac
 import jax, jax.numpy as jnp
 from mjx_safe_sac.config import Config, SACConfig, TrainConfig
-from mjx_safe_sac.experiment_runner import seed_sharding
-from mjx_safe_sac.train import make_trainer
+from mjx_safe_sac.training.experiment_runner import seed_sharding
+from mjx_safe_sac.training.train import make_trainer
 
 mode, seeds, iters = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 if mode == "processes":  # argv[4:]: coordinator, process count, this process's id
-    from mjx_safe_sac import distributed
+    from mjx_safe_sac.training import distributed
     distributed.initialize(sys.argv[4], int(sys.argv[5]), int(sys.argv[6]))
 n = jax.device_count()
 split = mode.startswith("split") or mode == "processes"

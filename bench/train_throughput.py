@@ -22,10 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac import replay
+from mjx_safe_sac.agents.losses import init_agent, make_update
 from mjx_safe_sac.config import Config, TrainConfig
-from mjx_safe_sac.losses import init_agent, make_update
-from mjx_safe_sac.train import make_trainer
+from mjx_safe_sac.training import replay
+from mjx_safe_sac.training.train import make_trainer
 
 OBS, ACT = 48, 6
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-from mjx_safe_sac import config, render
+from mjx_safe_sac import config
+from mjx_safe_sac.evaluation import render
 
 OUTPUT = Path(__file__).resolve().parent / "render_example.png"
 

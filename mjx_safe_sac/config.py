@@ -30,7 +30,7 @@ OBSTACLE_MOTIONS = ("bounce", "orbit", "random_bounce")
 # "flip", the indicator inverted with probability cost_flip_prob each step; "distance", the indicator of a
 # noisy distance (each point's distance to the obstacle centre plus N(0, cost_distance_sigma^2)) < hazard_radius.
 COST_NOISES = ("none", "flip", "distance")
-# How an action moves the arm (mjx_safe_sac/actuation.py): "kinematic", qpos <- wrap(qpos + delta) and forward
+# How an action moves the arm (mjx_safe_sac/envs/actuation.py): "kinematic", qpos <- wrap(qpos + delta) and forward
 # kinematics (the paper's); "position", per-joint position servos track a target moved by delta, through
 # `substeps` physics steps with gravity, joint damping and UR5's torque limits.
 CONTROLS = ("kinematic", "position")
@@ -261,7 +261,7 @@ LAMBDA_CLOCKS = ("env_steps", "update")
 # "action": log pi of the [-1, 1] action; "joint": of the joint increment it is scaled to (the original
 # code's units: log pi - action_size * log(action_scale), ~15.97 nats more at the default scale).
 ENTROPY_UNITS = ("action", "joint")
-# How lambda moves (mjx_safe_sac/penalizers.py): "gradient", Adam on its loss (the paper); "pid", the PID
+# How lambda moves (mjx_safe_sac/agents/penalizers.py): "gradient", Adam on its loss (the paper); "pid", the PID
 # Lagrangian on the batch's cost rate; "augmented", the augmented Lagrangian's multiplier step.
 MULTIPLIER_RULES = ("gradient", "pid", "augmented")
 # "default": flax's lecun-normal weights; "xavier": Xavier-uniform weights (the original code). Zero biases.

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from mjx_safe_sac.config import OBSTACLE_PHASES
-from mjx_safe_sac.evaluate import (
+from mjx_safe_sac.evaluation.evaluate import (
     EPISODES_FILE,
     EVAL_DIR,
     SUMMARY_FILE,
@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
 def _pick_gl_backend() -> None:
     """Choose the GL backend now: its EGL probe runs a subprocess, which is safe only before JAX has
     started its threads, and a missing GL library is better reported before a long rollout."""
-    from mjx_safe_sac import render
+    from mjx_safe_sac.evaluation import render
 
     try:
         render.gl_backend()

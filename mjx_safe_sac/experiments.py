@@ -49,9 +49,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from mjx_safe_sac import generalisation, protocols
+from mjx_safe_sac import protocols
 from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
-from mjx_safe_sac.experiment_runner import EXPERIMENT_FILE, NonFiniteError, ResumeError, run_plan
+from mjx_safe_sac.evaluation import generalisation
 from mjx_safe_sac.train_cli import (
     CONFIG_FILE,
     SECTIONS,
@@ -62,6 +62,7 @@ from mjx_safe_sac.train_cli import (
     config_from_args,
     flag,
 )
+from mjx_safe_sac.training.experiment_runner import EXPERIMENT_FILE, NonFiniteError, ResumeError, run_plan
 
 PROG = "python -m mjx_safe_sac.experiments"
 

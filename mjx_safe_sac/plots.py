@@ -37,7 +37,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from mjx_safe_sac.metrics import EPISODE_COLUMNS, EPISODES_FILE, METRICS_FILE
+from mjx_safe_sac.training.metrics import EPISODE_COLUMNS, EPISODES_FILE, METRICS_FILE
 
 CONFIG_FILE = "config.json"
 EXPERIMENT_FILE = "experiment.json"

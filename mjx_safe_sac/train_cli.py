@@ -89,7 +89,7 @@ HELP = {
     "lambda_min": "floor the multiplier is clipped to after each step, e.g. 0: lambda never rewards cost",
     "multiplier": f"how lambda moves: one of {', '.join(MULTIPLIER_RULES)} (gradient: Adam on its loss, the "
     "paper's; pid: the PID Lagrangian on the batch's cost rate; augmented: the augmented Lagrangian's "
-    "multiplier step; see mjx_safe_sac/penalizers.py)",
+    "multiplier step; see mjx_safe_sac/agents/penalizers.py)",
     "pid_kp": "pid rule: gain on the smoothed error (cost rate - d)",
     "pid_ki": "pid rule: integral gain per lambda step",
     "pid_kd": "pid rule: gain on the rise of the smoothed cost over --pid-delay lambda steps",
@@ -274,7 +274,7 @@ def add_process_options(parser: argparse.ArgumentParser) -> None:
 
 def join_processes(args: argparse.Namespace) -> None:
     """Start or join a multi-process run if the flags ask for one; before any JAX computation."""
-    from mjx_safe_sac import distributed
+    from mjx_safe_sac.training import distributed
 
     try:
         wanted = distributed.check_flags(args.coordinator, args.num_processes, args.process_id)
@@ -352,7 +352,7 @@ def check_devices(cfg: Config) -> None:
         )
     if cfg.train.devices == 1:
         return
-    from mjx_safe_sac.train import device_mesh
+    from mjx_safe_sac.training.train import device_mesh
 
     try:
         device_mesh(cfg.train.devices)
@@ -406,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _is_main_process() -> bool:
-    from mjx_safe_sac import distributed
+    from mjx_safe_sac.training import distributed
 
     return distributed.is_main_process()
 
@@ -416,8 +416,8 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
     after validation."""
     import jax
 
-    from mjx_safe_sac.checkpoint import atomic_write_bytes
-    from mjx_safe_sac.train import make_trainer
+    from mjx_safe_sac.training.checkpoint import atomic_write_bytes
+    from mjx_safe_sac.training.train import make_trainer
 
     main_process = _is_main_process()
     if main_process:
@@ -483,8 +483,8 @@ def resume(args: argparse.Namespace) -> int:
 
     import jax
 
-    from mjx_safe_sac import checkpoint, distributed, metrics
-    from mjx_safe_sac.train import make_trainer
+    from mjx_safe_sac.training import checkpoint, distributed, metrics
+    from mjx_safe_sac.training.train import make_trainer
 
     try:
         steps = checkpoint.checkpoint_steps(run_dir)
@@ -555,9 +555,9 @@ def train_loop(
     checkpoint every ``checkpoint_every`` and at the end, then write params.msgpack."""
     import jax
 
-    from mjx_safe_sac import checkpoint, distributed
-    from mjx_safe_sac.metrics import Progress, RunLogger, episode_columns
-    from mjx_safe_sac.train import completed_episodes, nonfinite_quantities
+    from mjx_safe_sac.training import checkpoint, distributed
+    from mjx_safe_sac.training.metrics import Progress, RunLogger, episode_columns
+    from mjx_safe_sac.training.train import completed_episodes, nonfinite_quantities
 
     tc = cfg.train
     # Donating the state lets XLA update the replay buffer in place instead of copying it each iteration.

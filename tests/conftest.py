@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mjx_safe_sac import config, render
+from mjx_safe_sac import config
+from mjx_safe_sac.evaluation import render
 
 INSTALL_HINT = "apt-get install libosmesa6 (or a GPU driver / libegl1 with Mesa for EGL)"
 

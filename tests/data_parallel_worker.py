@@ -16,10 +16,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import mjx_safe_sac  # noqa: E402,F401  (sets the XLA flags before JAX starts)
+from mjx_safe_sac.agents.losses import init_agent, make_update  # noqa: E402
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig, TrainConfig  # noqa: E402
-from mjx_safe_sac.losses import init_agent, make_update  # noqa: E402
-from mjx_safe_sac.replay import Transition  # noqa: E402
-from mjx_safe_sac.train import DEVICE_AXIS, device_mesh, make_trainer  # noqa: E402
+from mjx_safe_sac.training.replay import Transition  # noqa: E402
+from mjx_safe_sac.training.train import DEVICE_AXIS, device_mesh, make_trainer  # noqa: E402
 
 P = jax.sharding.PartitionSpec
 SAC = SACConfig(batch_size=64, hidden_sizes=(32, 32))

@@ -14,9 +14,9 @@ import pytest
 
 pytest.importorskip("brax")
 
-from mjx_safe_sac import brax_env  # noqa: E402
-from mjx_safe_sac import env as safe_env  # noqa: E402
 from mjx_safe_sac.config import EnvConfig  # noqa: E402
+from mjx_safe_sac.envs import brax_env  # noqa: E402
+from mjx_safe_sac.envs import env as safe_env  # noqa: E402
 
 NUM_ENVS, STEPS = 8, 120
 

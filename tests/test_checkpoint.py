@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import checkpoint, metrics
 from mjx_safe_sac.config import Config, ConfigError, SACConfig, TrainConfig, check_resumable
-from mjx_safe_sac.train import make_trainer, nonfinite_quantities, tree_is_finite
+from mjx_safe_sac.training import checkpoint, metrics
+from mjx_safe_sac.training.train import make_trainer, nonfinite_quantities, tree_is_finite
 
 CFG = Config(
     sac=SACConfig(hidden_sizes=(16, 16), batch_size=32),

@@ -15,11 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_safe_sac import metrics, task, train_cli
+from mjx_safe_sac import train_cli
 from mjx_safe_sac.config import HOME_EE, Config, ConfigError, EnvConfig, SACConfig, TrainConfig
-from mjx_safe_sac.env import OBSERVED_VIOLATIONS, SafeReachEnv
-from mjx_safe_sac.gym_env import SafeReachGymEnv
-from mjx_safe_sac.train import completed_episodes, make_trainer
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.envs.env import OBSERVED_VIOLATIONS, SafeReachEnv
+from mjx_safe_sac.envs.gym_env import SafeReachGymEnv
+from mjx_safe_sac.training import metrics
+from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
 N_ENVS, STEPS = 64, 200
 # The obstacle's line runs through the home end effector, starting 0.6 m before it.

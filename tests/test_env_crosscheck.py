@@ -8,10 +8,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_safe_sac import task
 from mjx_safe_sac.config import EnvConfig
-from mjx_safe_sac.env import SafeReachEnv, batch_reset
-from mjx_safe_sac.gym_env import SafeReachGymEnv
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.envs.env import SafeReachEnv, batch_reset
+from mjx_safe_sac.envs.gym_env import SafeReachGymEnv
 
 LINK_BODIES = ("upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")
 # Short episodes so that one 720-step rollout sees collisions, the goal and truncations.

@@ -21,12 +21,15 @@ import pytest
 from conftest import gl_failure
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac import checkpoint, eval_cli, evaluate, render, task
-from mjx_safe_sac import env as env_lib
+from mjx_safe_sac import eval_cli
+from mjx_safe_sac.agents.losses import init_agent
+from mjx_safe_sac.agents.networks import make_networks
 from mjx_safe_sac.config import GOAL, HOME_EE, Config
-from mjx_safe_sac.losses import init_agent
-from mjx_safe_sac.networks import make_networks
+from mjx_safe_sac.envs import env as env_lib
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.evaluation import evaluate, render
 from mjx_safe_sac.train_cli import main as train_main
+from mjx_safe_sac.training import checkpoint
 
 # Writing and reading mp4 starts ffmpeg (fork + exec at once), which JAX's fork hook warns about.
 pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import checkpoint, evaluate, plots, protocols, tables
+from mjx_safe_sac import plots, protocols, tables
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig
+from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.experiments import (
     EXPERIMENT_FILE,
     PlanError,
@@ -23,8 +24,9 @@ from mjx_safe_sac.experiments import (
     parse_seeds,
     plan_from_args,
 )
-from mjx_safe_sac.metrics import read_episodes, read_metrics
-from mjx_safe_sac.train import completed_episodes, make_trainer
+from mjx_safe_sac.training import checkpoint
+from mjx_safe_sac.training.metrics import read_episodes, read_metrics
+from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 # 4 envs, 100-step time limit: every env ends an episode at least every 100 steps, so 12 episodes per seed
@@ -445,7 +447,7 @@ def tiny_generalisation(tmp_path_factory):
 
 
 def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_generalisation):
-    from mjx_safe_sac import generalisation
+    from mjx_safe_sac.evaluation import generalisation
 
     root = tiny_generalisation
     record = json.loads((root / EXPERIMENT_FILE).read_text())
@@ -498,7 +500,7 @@ def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_gener
 def test_generalisation_evaluation_resumes_and_runs_alone(tiny_generalisation, capsys):
     """--evaluate-only (and --resume ROOT once training is done) skip the evaluations on disk and do the
     rest: here one more variant."""
-    from mjx_safe_sac import generalisation
+    from mjx_safe_sac.evaluation import generalisation
 
     root = tiny_generalisation
     run = root / "scalarized-paper" / "seed0"

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import generalisation, task
 from mjx_safe_sac.config import EnvConfig
-from mjx_safe_sac.generalisation import FAR_CENTRE, adapt_observation
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.evaluation import generalisation
+from mjx_safe_sac.evaluation.generalisation import FAR_CENTRE, adapt_observation
 
 CFG = EnvConfig()
 RNG = np.random.default_rng(0)

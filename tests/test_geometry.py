@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_safe_sac import geometry, task
 from mjx_safe_sac.config import EnvConfig
+from mjx_safe_sac.envs import geometry, task
 
 SURFACE_SAMPLES = 200_000
 

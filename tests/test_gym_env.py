@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from mjx_safe_sac import task
 from mjx_safe_sac.config import HOME_QPOS, EnvConfig
-from mjx_safe_sac.gym_env import ENV_ID, SafeReachGymEnv
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.envs.gym_env import ENV_ID, SafeReachGymEnv
 
 
 def test_passes_gymnasium_env_checker() -> None:
@@ -70,7 +70,7 @@ def test_random_phase_uses_the_env_rng() -> None:
 
 def test_package_import_does_not_need_gymnasium() -> None:
     code = (
-        "import sys; import mjx_safe_sac, mjx_safe_sac.env, mjx_safe_sac.task; "
+        "import sys; import mjx_safe_sac, mjx_safe_sac.envs.env, mjx_safe_sac.envs.task; "
         "assert 'gymnasium' not in sys.modules, 'gymnasium imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
+from mjx_safe_sac.agents.losses import init_agent, make_update
 from mjx_safe_sac.config import Config, ConfigError, SACConfig, TrainConfig
-from mjx_safe_sac.losses import init_agent, make_update
-from mjx_safe_sac.replay import Transition
-from mjx_safe_sac.train import make_trainer
+from mjx_safe_sac.training.replay import Transition
+from mjx_safe_sac.training.train import make_trainer
 
 OBS, ACT = 48, 6
 

@@ -9,8 +9,7 @@ import optax
 import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac.config import SACConfig
-from mjx_safe_sac.losses import (
+from mjx_safe_sac.agents.losses import (
     AgentState,
     init_agent,
     make_losses,
@@ -18,8 +17,9 @@ from mjx_safe_sac.losses import (
     make_update,
     softplus_beta,
 )
-from mjx_safe_sac.networks import make_networks
-from mjx_safe_sac.replay import Transition
+from mjx_safe_sac.agents.networks import make_networks
+from mjx_safe_sac.config import SACConfig
+from mjx_safe_sac.training.replay import Transition
 
 OBS, ACT, B = 48, 6, 32
 CFG = SACConfig(hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, lambda_init=0.7)

@@ -14,11 +14,13 @@ import numpy as np
 import pytest
 from twin_steps import assert_twin_step, mjx_trajectory
 
-from mjx_safe_sac import evaluate, task, train_cli
+from mjx_safe_sac import train_cli
 from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig, TrainConfig, check_resumable
-from mjx_safe_sac.env import SafeReachEnv, batch_reset
-from mjx_safe_sac.gym_env import SafeReachGymEnv
-from mjx_safe_sac.train import make_trainer, tree_is_finite
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.envs.env import SafeReachEnv, batch_reset
+from mjx_safe_sac.envs.gym_env import SafeReachGymEnv
+from mjx_safe_sac.evaluation import evaluate
+from mjx_safe_sac.training.train import make_trainer, tree_is_finite
 
 K = 3
 CFG3 = EnvConfig(num_obstacles=K, max_episode_steps=250)

@@ -18,10 +18,11 @@ from pathlib import Path
 import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac import checkpoint, eval_cli, experiments, plots
-from mjx_safe_sac.metrics import read_metrics
+from mjx_safe_sac import eval_cli, experiments, plots
 from mjx_safe_sac.train_cli import build_parser
 from mjx_safe_sac.train_cli import main as train_main
+from mjx_safe_sac.training import checkpoint
+from mjx_safe_sac.training.metrics import read_metrics
 
 ROOT = Path(__file__).resolve().parent.parent
 # 8 iterations of 64 env steps, 4 updates each after the 128-step warm-up; a checkpoint every iteration.

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from twin_steps import assert_twin_step, mjx_trajectory
 
-from mjx_safe_sac import geometry, task
 from mjx_safe_sac.config import ConfigError, EnvConfig
-from mjx_safe_sac.env import SafeReachEnv
-from mjx_safe_sac.gym_env import SafeReachGymEnv
+from mjx_safe_sac.envs import geometry, task
+from mjx_safe_sac.envs.env import SafeReachEnv
+from mjx_safe_sac.envs.gym_env import SafeReachGymEnv
 
 ORBIT = EnvConfig(obstacle_motion="orbit", orbit_radius=0.3, max_episode_steps=200)
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac import penalizers
+from mjx_safe_sac.agents import penalizers
+from mjx_safe_sac.agents.losses import init_agent, make_update
 from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig, TrainConfig
-from mjx_safe_sac.losses import init_agent, make_update
-from mjx_safe_sac.replay import Transition
+from mjx_safe_sac.training.replay import Transition
 
 PID = SACConfig(multiplier="pid", pid_kp=2.0, pid_ki=0.5, pid_kd=3.0, pid_delay=2, pid_smoothing=0.5,
                 pid_lambda_max=1.0, cost_limit=0.1)  # fmt: skip
@@ -121,7 +121,7 @@ def test_the_update_steps_lambda_on_the_batch_cost_rate(rule: str) -> None:
 @pytest.mark.parametrize("rule", ["pid", "augmented"])
 def test_a_run_with_each_rule_trains(rule: str) -> None:
     """A few real iterations with each rule: lambda stays at or above 0 and training stays finite."""
-    from mjx_safe_sac.train import make_trainer
+    from mjx_safe_sac.training.train import make_trainer
 
     cfg = Config(
         env=EnvConfig(max_episode_steps=40),

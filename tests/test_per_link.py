@@ -14,11 +14,12 @@ import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac import config as config_lib
-from mjx_safe_sac import penalizers, task
+from mjx_safe_sac.agents import penalizers
+from mjx_safe_sac.agents.losses import init_agent, make_losses, make_update, networks
+from mjx_safe_sac.agents.networks import sample_action
 from mjx_safe_sac.config import HOME_EE, Config, ConfigError, EnvConfig, SACConfig, TrainConfig
-from mjx_safe_sac.losses import init_agent, make_losses, make_update, networks
-from mjx_safe_sac.networks import sample_action
-from mjx_safe_sac.replay import Transition, init_buffer
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.training.replay import Transition, init_buffer
 
 OBS, ACT, B, K = 48, 6, 32, 6
 SCALAR = SACConfig(hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, lambda_init=0.7)
@@ -55,7 +56,7 @@ def test_link_costs_make_up_the_env_cost(num_obstacles: int) -> None:
     """On a rollout through the hazard, the env's cost is the ``any`` of the link costs recomputed from each
     step's observation, step for step, and different links are inside at different times (with several
     obstacles, a link counts inside any of them)."""
-    from mjx_safe_sac import env as env_lib
+    from mjx_safe_sac.envs import env as env_lib
 
     cfg = EnvConfig(
         max_episode_steps=64,
@@ -379,7 +380,7 @@ def test_the_flag() -> None:
 
 
 def test_per_link_params_round_trip(tmp_path) -> None:
-    from mjx_safe_sac import checkpoint
+    from mjx_safe_sac.training import checkpoint
 
     agent = init_agent(PER_LINK, OBS, ACT, jax.random.PRNGKey(0))
     checkpoint.save_params(tmp_path / "params.msgpack", agent)
@@ -409,7 +410,7 @@ RUN = Config(
 
 @pytest.fixture(scope="module")
 def short_run():
-    from mjx_safe_sac.train import make_trainer
+    from mjx_safe_sac.training.train import make_trainer
 
     trainer = make_trainer(RUN)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
@@ -442,7 +443,7 @@ def test_a_per_link_run_raises_only_the_violating_links_lambda(short_run) -> Non
 def test_a_per_link_state_checkpoints_whole(short_run, tmp_path) -> None:
     """The (6,) lambda, its rule state, the six-head critic and the (capacity, 6) replay costs come back
     from a whole-state checkpoint exactly."""
-    from mjx_safe_sac import checkpoint
+    from mjx_safe_sac.training import checkpoint
 
     state, _ = short_run
     manager = checkpoint.open_manager(tmp_path, keep=1)

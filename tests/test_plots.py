@@ -11,7 +11,7 @@ from matplotlib import image
 
 from mjx_safe_sac import plots
 from mjx_safe_sac.config import Config, SACConfig
-from mjx_safe_sac.metrics import EPISODE_COLUMNS
+from mjx_safe_sac.training.metrics import EPISODE_COLUMNS
 
 
 def make_run(path: Path, seed: int, episodes: int, rng: np.random.Generator, **sac: object) -> Path:

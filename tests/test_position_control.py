@@ -9,10 +9,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_safe_sac import actuation
 from mjx_safe_sac.config import HOME_QPOS, UR5_TORQUE_LIMIT, ConfigError, EnvConfig
-from mjx_safe_sac.env import SafeReachEnv, batch_reset
-from mjx_safe_sac.gym_env import SafeReachGymEnv
+from mjx_safe_sac.envs import actuation
+from mjx_safe_sac.envs.env import SafeReachEnv, batch_reset
+from mjx_safe_sac.envs.gym_env import SafeReachGymEnv
 from mjx_safe_sac.train_cli import build_parser, config_from_args
 
 # Short episodes, so the side-by-side rollout crosses several auto-resets.

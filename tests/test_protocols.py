@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
-from mjx_safe_sac import experiments, protocols, task
+from mjx_safe_sac import experiments, protocols
+from mjx_safe_sac.agents.losses import init_agent, make_losses
+from mjx_safe_sac.agents.networks import MLP, make_networks, sample_action
 from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig
-from mjx_safe_sac.losses import init_agent, make_losses
-from mjx_safe_sac.networks import MLP, make_networks, sample_action
-from mjx_safe_sac.replay import Transition
+from mjx_safe_sac.envs import task
 from mjx_safe_sac.train_cli import build_parser, config_from_args
 from mjx_safe_sac.train_cli import main as train_main
+from mjx_safe_sac.training.replay import Transition
 
 OBS, ACT = 48, 6
 

@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 from twin_steps import assert_twin_step, mjx_trajectory
 
-from mjx_safe_sac import geometry, task, train_cli
+from mjx_safe_sac import train_cli
 from mjx_safe_sac.config import ConfigError, EnvConfig
-from mjx_safe_sac.env import SafeReachEnv
-from mjx_safe_sac.gym_env import SafeReachGymEnv
+from mjx_safe_sac.envs import geometry, task
+from mjx_safe_sac.envs.env import SafeReachEnv
+from mjx_safe_sac.envs.gym_env import SafeReachGymEnv
 
 LO, HI = 0.02, 0.06
 RANDOM = EnvConfig(obstacle_motion="random_bounce", obstacle_speed_range=(LO, HI), max_episode_steps=50)

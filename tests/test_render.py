@@ -17,7 +17,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_safe_sac import config, render
+from mjx_safe_sac import config
+from mjx_safe_sac.evaluation import render
 
 W, H = 160, 120
 STEPS = 24
@@ -348,7 +349,8 @@ def test_write_video_rejects_bad_frames(tmp_path) -> None:
 _CHILD = """
 import json, os
 import numpy as np
-from mjx_safe_sac import config, render
+from mjx_safe_sac import config
+from mjx_safe_sac.evaluation import render
 cfg = config.EnvConfig()
 frame = render.render_frames(cfg, np.asarray([config.HOME_QPOS]), np.asarray([cfg.obstacle_start]), width=32, height=24)
 print(json.dumps({"backend": render.gl_backend(), "env": os.environ.get("MUJOCO_GL"), "std": float(frame.std())}))

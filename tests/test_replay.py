@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import replay
+from mjx_safe_sac.training import replay
 
 OBS, ACT = 4, 2
 

@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import checkpoint
 from mjx_safe_sac.config import Config
-from mjx_safe_sac.metrics import read_metrics
-from mjx_safe_sac.train import make_trainer, tree_is_finite
 from mjx_safe_sac.train_cli import WALL_CLOCK_COLUMNS, main
+from mjx_safe_sac.training import checkpoint
+from mjx_safe_sac.training.metrics import read_metrics
+from mjx_safe_sac.training.train import make_trainer, tree_is_finite
 
 ROOT = Path(__file__).resolve().parent.parent
 TRAIN = ROOT / "train.py"

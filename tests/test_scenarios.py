@@ -8,9 +8,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_safe_sac import task
 from mjx_safe_sac.config import EnvConfig
-from mjx_safe_sac.env import SafeReachEnv, State
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.envs.env import SafeReachEnv, State
 
 # The obstacle sweeping along x at z = 1.548, far above the arm at home and the goal.
 FAR = (0.0, 0.0, 1.25)

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import task
+from mjx_safe_sac.agents.networks import make_networks
 from mjx_safe_sac.config import HOME_EE, Config, EnvConfig, SACConfig, TrainConfig
-from mjx_safe_sac.networks import make_networks
-from mjx_safe_sac.train import completed_episodes, make_trainer
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
 MAX_STEPS = 64
 CFG = Config(

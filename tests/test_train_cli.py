@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac import checkpoint
 from mjx_safe_sac.config import GOAL, HOME_EE, Config
-from mjx_safe_sac.metrics import read_episodes, read_metrics
-from mjx_safe_sac.train import make_trainer
 from mjx_safe_sac.train_cli import main
+from mjx_safe_sac.training import checkpoint
+from mjx_safe_sac.training.metrics import read_episodes, read_metrics
+from mjx_safe_sac.training.train import make_trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 # 32 iterations of 64 env steps, 4 updates each from the 4th (the 256-step warm-up is stored by then).

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_safe_sac.env import SafeReachEnv, State
+from mjx_safe_sac.envs.env import SafeReachEnv, State
 
 
 def mjx_trajectory(env: SafeReachEnv, state: State, actions: np.ndarray) -> State:

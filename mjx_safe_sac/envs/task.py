@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_safe_sac import geometry
 from mjx_safe_sac.config import NUM_LINK_POINTS, EnvConfig
+from mjx_safe_sac.envs import geometry
 
 OBS_SIZE = 48
 ACTION_SIZE = 6

@@ -41,11 +41,11 @@ try:
     from gymnasium import spaces
 except ImportError as exc:  # the optional extra is missing: say how to get it
     raise ImportError(
-        "mjx_safe_sac.gym_env needs gymnasium: pip install 'mjx-safe-sac[gym]' (or pip install gymnasium)"
+        "mjx_safe_sac.envs.gym_env needs gymnasium: pip install 'mjx-safe-sac[gym]' (or pip install gymnasium)"
     ) from exc
 
-from mjx_safe_sac import actuation, geometry, task
 from mjx_safe_sac.config import EnvConfig
+from mjx_safe_sac.envs import actuation, geometry, task
 
 ENV_ID = "mjx_safe_sac/SafeReach-v0"
 

@@ -40,8 +40,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from mjx_safe_sac import geometry
 from mjx_safe_sac.config import EnvConfig
+from mjx_safe_sac.envs import geometry
 
 JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 # 180 deg/s, every joint (rad/s); the torque limits are config.UR5_TORQUE_LIMIT.

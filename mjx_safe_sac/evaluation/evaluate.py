@@ -12,7 +12,7 @@
      ``RUN_DIR/eval/summary.json`` and the per-episode rows in ``RUN_DIR/eval/episodes.csv`` (both
      written atomically), so every figure can be recounted from the rows.
   4. ``render_video`` / ``render_still``: frames replayed in MuJoCo C from the recorded joint angles,
-     obstacle centres and costs (``mjx_safe_sac.render``), so rendering never slows the rollout.
+     obstacle centres and costs (``mjx_safe_sac.evaluation.render``), so rendering never slows the rollout.
 """
 
 from __future__ import annotations
@@ -32,11 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_safe_sac import checkpoint, task
-from mjx_safe_sac import env as env_lib
+from mjx_safe_sac.agents.networks import deterministic_action, make_networks, sample_action
 from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig
-from mjx_safe_sac.networks import deterministic_action, make_networks, sample_action
+from mjx_safe_sac.envs import env as env_lib
+from mjx_safe_sac.envs import task
 from mjx_safe_sac.train_cli import CONFIG_FILE
+from mjx_safe_sac.training import checkpoint
 
 EVAL_DIR = "eval"
 SUMMARY_FILE = "summary.json"
@@ -460,7 +461,7 @@ def render_video(
     fps: float,
 ) -> int:
     """Render the recorded episodes back to back into ``path`` (.mp4 or .gif); returns the frame count."""
-    from mjx_safe_sac import render  # deferred: GL is only needed here
+    from mjx_safe_sac.evaluation import render  # deferred: GL is only needed here
 
     parts = []
     for rec in recordings:
@@ -491,7 +492,7 @@ def render_still(
     """Write the closest-approach frame as a PNG; returns a description of the frame."""
     import imageio.v3 as iio
 
-    from mjx_safe_sac import render
+    from mjx_safe_sac.evaluation import render
 
     ep, t = closest_frame(recordings)
     rec = recordings[ep]

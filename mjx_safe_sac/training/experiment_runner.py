@@ -51,7 +51,7 @@ def machine_info() -> dict[str, Any]:
 
 
 def _write_json(path: Path, value: dict[str, Any]) -> None:
-    from mjx_safe_sac import checkpoint
+    from mjx_safe_sac.training import checkpoint
 
     checkpoint.atomic_write_bytes(path, (json.dumps(value, indent=2) + "\n").encode())
 
@@ -153,7 +153,7 @@ def seed_sharding(num_seeds: int) -> tuple[int, Any]:
 
 def _start_afresh(group: Group, dirs: list[Path]) -> None:
     """Each seed's run directory with its config.json and nothing else of an earlier, unfinished session."""
-    from mjx_safe_sac import metrics as metrics_lib
+    from mjx_safe_sac.training import metrics as metrics_lib
 
     for seed, d in zip(group.seeds, dirs):
         d.mkdir(parents=True, exist_ok=True)
@@ -209,9 +209,9 @@ def run_group(
     import jax.numpy as jnp
     import numpy as np
 
-    from mjx_safe_sac import checkpoint
-    from mjx_safe_sac import metrics as metrics_lib
-    from mjx_safe_sac.train import completed_episodes, make_trainer
+    from mjx_safe_sac.training import checkpoint
+    from mjx_safe_sac.training import metrics as metrics_lib
+    from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
     t_start = time.perf_counter()
     tc = group.config.train

@@ -40,7 +40,7 @@ from mjx_safe_sac.config import EnvConfig, SACConfig
 if TYPE_CHECKING:
     import jax
 
-    from mjx_safe_sac import evaluate
+    from mjx_safe_sac.evaluation import evaluate
 
 # JAX, MJX and the env are imported where used, as in experiment_runner: experiments.py imports this
 # module for its registry, and its --help and --dry-run should not take seconds.
@@ -120,7 +120,7 @@ def variant_env(env: EnvConfig, variant: str) -> EnvConfig:
 def block_columns(num_obstacles: int) -> np.ndarray:
     """(K, 15) observation columns of each obstacle's block, in OBSTACLE_BLOCK_LAYOUT's order (centre,
     surface distances, hazard distances): obstacle 0's are scattered in the 48, the others contiguous."""
-    from mjx_safe_sac import task
+    from mjx_safe_sac.envs import task
 
     rows = []
     for k in range(num_obstacles):
@@ -153,7 +153,7 @@ def adapt_observation(
     the observation through unchanged."""
     import jax.numpy as jnp
 
-    from mjx_safe_sac import task
+    from mjx_safe_sac.envs import task
 
     if env_obstacles == policy_obstacles:
         return obs
@@ -196,7 +196,7 @@ def _adapted(
 
 def variant_policy(sac: SACConfig, train_env: EnvConfig, env: EnvConfig) -> evaluate.Policy:
     """The deterministic policy of a run trained on ``train_env``, reading observations of ``env``."""
-    from mjx_safe_sac import evaluate
+    from mjx_safe_sac.evaluation import evaluate
 
     base = evaluate.make_policy(sac, stochastic=False)
     if env.num_obstacles == train_env.num_obstacles:
@@ -211,7 +211,7 @@ def evaluate_variant(
     run: evaluate.Run, variant: str, episodes: int, num_envs: int, seed: int = 0
 ) -> tuple[dict[str, Any], list[dict[str, float]]]:
     """One run's deterministic policy on one variant: (summary, episode rows)."""
-    from mjx_safe_sac import evaluate
+    from mjx_safe_sac.evaluation import evaluate
 
     env = variant_env(run.cfg.env, variant)
     policy = variant_policy(run.cfg.sac, run.cfg.env, env)
@@ -260,7 +260,7 @@ def read_result(run_dir: Path, variant: str, want: dict[str, Any]) -> dict[str, 
 
 def write_result(run_dir: Path, variant: str, summary: dict[str, Any], episodes: Sequence[dict]) -> None:
     """The episode rows first, then the summary: a summary on disk means its evaluation is complete."""
-    from mjx_safe_sac import evaluate
+    from mjx_safe_sac.evaluation import evaluate
 
     json_path, csv_path = result_paths(run_dir, variant)
     evaluate.atomic_write_text(csv_path, evaluate.episodes_csv(episodes))
@@ -297,7 +297,7 @@ def evaluate_experiment(
 ) -> dict[str, Any]:
     """Evaluate every run on every variant (skipping those already on disk), then write the table files.
     Variants are the outer loop so that the seeds of a configuration share one compiled rollout."""
-    from mjx_safe_sac import evaluate
+    from mjx_safe_sac.evaluation import evaluate
 
     want = settings(episodes, num_envs, seed)
     loaded: dict[Path, evaluate.Run] = {}

@@ -32,8 +32,8 @@ import numpy as np
 from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers.training import VmapWrapper
 
-from mjx_safe_sac import env as safe_env
 from mjx_safe_sac.config import EnvConfig
+from mjx_safe_sac.envs import env as safe_env
 
 STEP_METRICS = ("cost", "collided", "reached_goal")
 

@@ -2,7 +2,7 @@
 
 Control is kinematic by default, as in the paper: ``qpos <- wrap(qpos + action_scale * action)``, then MJX
 forward kinematics. ``control="position"`` moves position servos' target by the same increment and steps
-the physics ``substeps`` times instead (``mjx_safe_sac/actuation.py``). The obstacle moves every step and
+the physics ``substeps`` times instead (``actuation.py``). The obstacle moves every step and
 never resets; when an episode ends (collision, goal, or time limit) ``step`` puts the arm back home in the same call and leaves the obstacle where it is.
 
 Episode bookkeeping works like this: ``metrics`` hold running totals of the current episode including this
@@ -26,8 +26,8 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from mjx_safe_sac import actuation, geometry, task
 from mjx_safe_sac.config import EnvConfig
+from mjx_safe_sac.envs import actuation, geometry, task
 
 
 @struct.dataclass

@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from mjx_safe_sac.agents.losses import AgentState, init_agent
 from mjx_safe_sac.config import SACConfig
-from mjx_safe_sac.losses import AgentState, init_agent
 
 PARAMS_FILE = "params.msgpack"
 CHECKPOINT_DIR = "checkpoints"

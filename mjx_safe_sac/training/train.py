@@ -21,11 +21,19 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mjx_safe_sac import env as env_lib
-from mjx_safe_sac import replay, task
+from mjx_safe_sac.agents.losses import (
+    AgentState,
+    device_mean,
+    device_sum,
+    init_agent,
+    make_update,
+    softplus_beta,
+)
+from mjx_safe_sac.agents.networks import make_networks, sample_action
 from mjx_safe_sac.config import Config
-from mjx_safe_sac.losses import AgentState, device_mean, device_sum, init_agent, make_update, softplus_beta
-from mjx_safe_sac.networks import make_networks, sample_action
+from mjx_safe_sac.envs import env as env_lib
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.training import replay
 
 TOTAL_KEYS = ("episodes", "violations", "collisions", "goals")
 UPDATE_METRIC_KEYS = (

@@ -1,0 +1,2 @@
+"""Replaying trained policies: safety metrics (``evaluate``), videos (``render``), and evaluation across
+task variants (``generalisation``)."""
