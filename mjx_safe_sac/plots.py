@@ -37,10 +37,14 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from mjx_safe_sac.training.metrics import EPISODE_COLUMNS, EPISODES_FILE, METRICS_FILE
+from mjx_safe_sac.training.metrics import (
+    CONFIG_FILE,
+    EPISODE_COLUMNS,
+    EPISODES_FILE,
+    EXPERIMENT_FILE,
+    METRICS_FILE,
+)
 
-CONFIG_FILE = "config.json"
-EXPERIMENT_FILE = "experiment.json"
 PROG = "python -m mjx_safe_sac.plots"
 METHOD_LABELS = {"lagrangian": "LM (lagrangian)", "scalarized": "scalarized + LM"}
 METHOD_COLOURS = {"lagrangian": "tab:blue", "scalarized": "tab:orange"}  # the paper's colours

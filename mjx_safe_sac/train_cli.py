@@ -46,8 +46,8 @@ from mjx_safe_sac.config import (
     TrainConfig,
     check_resumable,
 )
+from mjx_safe_sac.training.metrics import CONFIG_FILE
 
-CONFIG_FILE = "config.json"
 EXIT_WRITE_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_NONFINITE = 3

@@ -15,17 +15,10 @@ import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac import plots, protocols, tables
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig
 from mjx_safe_sac.evaluation import evaluate
-from mjx_safe_sac.experiments import (
-    EXPERIMENT_FILE,
-    PlanError,
-    build_parser,
-    episodes_step_bound,
-    main,
-    parse_seeds,
-    plan_from_args,
-)
+from mjx_safe_sac.experiments import build_parser, main, plan_from_args
 from mjx_safe_sac.training import checkpoint
-from mjx_safe_sac.training.metrics import read_episodes, read_metrics
+from mjx_safe_sac.training.experiment_plan import PlanError, episodes_step_bound, parse_seeds
+from mjx_safe_sac.training.metrics import EXPERIMENT_FILE, read_episodes, read_metrics
 from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -36,8 +36,8 @@ from mjx_safe_sac.agents.networks import deterministic_action, make_networks, sa
 from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig
 from mjx_safe_sac.envs import env as env_lib
 from mjx_safe_sac.envs import task
-from mjx_safe_sac.train_cli import CONFIG_FILE
 from mjx_safe_sac.training import checkpoint
+from mjx_safe_sac.training.metrics import CONFIG_FILE
 
 EVAL_DIR = "eval"
 SUMMARY_FILE = "summary.json"

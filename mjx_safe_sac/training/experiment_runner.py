@@ -14,12 +14,10 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mjx_safe_sac.train_cli import CONFIG_FILE
+from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE
 
 if TYPE_CHECKING:
-    from mjx_safe_sac.experiments import Group, Plan
-
-EXPERIMENT_FILE = "experiment.json"
+    from mjx_safe_sac.training.experiment_plan import Group, Plan
 
 
 class NonFiniteError(RuntimeError):

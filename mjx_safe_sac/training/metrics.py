@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+CONFIG_FILE = "config.json"  # the run's Config, written before its first iteration
+EXPERIMENT_FILE = "experiment.json"  # in an experiment root
 METRICS_FILE = "metrics.jsonl"
 EPISODES_FILE = "episodes.csv"
 TENSORBOARD_DIR = "tensorboard"
