@@ -549,6 +549,15 @@ class Config:
         )
 
     @property
+    def lambda_clock_scale(self) -> float:
+        """The env steps one lambda step stands for on the "env_steps" clock (``num_envs /
+        updates_per_vector_step``: ``env_steps_per_update``, 64 by default); 1 on the "update" clock."""
+        sac, train = self.sac, self.train
+        if sac.lambda_clock == "update" or train.updates_per_vector_step == 0:
+            return 1.0
+        return train.num_envs / train.updates_per_vector_step
+
+    @property
     def lambda_learning_rate_per_step(self) -> float:
         """The Adam learning rate lambda's optimizer actually uses, per lambda step.
 

@@ -20,14 +20,14 @@ PID = SACConfig(multiplier="pid", pid_kp=2.0, pid_ki=0.5, pid_kd=3.0, pid_delay=
                 pid_lambda_max=1.0, cost_limit=0.1)  # fmt: skip
 
 
-def by_hand(rates: list[float]) -> list[float]:
+def by_hand(rates: list[float], clock_scale: float = 1.0) -> list[float]:
     """The PID equations of penalizers.py, step by step in plain Python."""
     integral = e_p = j_d = 0.0
     history = [0.0, 0.0]  # pid_delay = 2
     out = []
     for j in rates:
         e = j - 0.1
-        integral = max(0.0, integral + 0.5 * e)
+        integral = max(0.0, integral + clock_scale * 0.5 * e)
         e_p = 0.5 * e_p + 0.5 * e
         j_d = 0.5 * j_d + 0.5 * j
         d = max(0.0, j_d - history[0])
@@ -81,11 +81,11 @@ AUGMENTED = SACConfig(multiplier="augmented", augmented_penalty=2.0, augmented_p
                       augmented_penalty_max=4.0, cost_limit=0.1)  # fmt: skip
 
 
-def augmented_by_hand(rates: list[float]) -> list[float]:
+def augmented_by_hand(rates: list[float], clock_scale: float = 1.0) -> list[float]:
     lam, c, out = 0.0, 2.0, []
     for j in rates:
-        lam = max(0.0, lam + c * (j - 0.1))
-        c = min(c * 1.5, 4.0)
+        lam = max(0.0, lam + clock_scale * c * (j - 0.1))
+        c = min(c * 1.5**clock_scale, 4.0)
         out.append(lam)
     return out
 
@@ -100,6 +100,28 @@ def test_augmented_steps_match_a_hand_computation() -> None:
         got.append(float(lam))
     np.testing.assert_allclose(got, augmented_by_hand(rates), rtol=1e-6, atol=1e-6)  # float32
     assert min(got) == 0.0 and float(state.penalty) == 4.0  # the floor and the cap were reached
+
+
+@pytest.mark.parametrize("rule", ["pid", "augmented"])
+def test_on_the_env_step_clock_the_accumulating_terms_scale(rule: str) -> None:
+    """With clock_scale k the PID integral and the augmented step (and c's growth) move k times as far
+    per lambda step; the clock's k is the env steps per update (64 at the defaults, 1 per update)."""
+    rates, k = [0.12, 0.3, 0.0, 0.0, 0.2], 0.25  # k < 1 keeps the PID below its cap of 1
+    lam, got = jnp.zeros(()), []
+    state = penalizers.pid_init(PID) if rule == "pid" else penalizers.augmented_init(AUGMENTED)
+    for j in rates:
+        rate = jnp.asarray(j, jnp.float32)
+        if rule == "pid":
+            lam, state = penalizers.pid_step(PID, state, rate, k)
+        else:
+            lam, state = penalizers.augmented_step(AUGMENTED, lam, state, rate, k)
+        got.append(float(lam))
+    hand = by_hand if rule == "pid" else augmented_by_hand
+    np.testing.assert_allclose(got, hand(rates, k), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(got, hand(rates, 1.0))  # the scale changed the steps
+    assert Config().lambda_clock_scale == 64.0
+    assert Config(train=TrainConfig(num_envs=1024)).lambda_clock_scale == 64.0  # 16 updates per vector step
+    assert Config(sac=SACConfig(lambda_clock="update")).lambda_clock_scale == 1.0
 
 
 @pytest.mark.parametrize("rule", ["pid", "augmented"])

@@ -228,11 +228,13 @@ def make_update(
     lambda_learning_rate: float | None = None,
     log_prob_offset: float = 0.0,
     axis_name: str | None = None,
+    lambda_clock_scale: float = 1.0,
 ) -> Callable[[AgentState, Transition, jax.Array], tuple]:
     """One update: critic step, cost-critic step, soft target update, actor step, and a lambda step on
     every ``lambda_update_every``-th update. Returns ``update(agent, batch, key) -> (agent, metrics)``.
     ``lambda_learning_rate`` overrides the config's (see make_optimizers); ``log_prob_offset`` see
-    make_losses.
+    make_losses;
+    ``lambda_clock_scale``: the PID and augmented rules' clock (penalizers; ``Config.lambda_clock_scale``).
 
     ``axis_name``: run data-parallel over that mapped axis (``shard_map``), each device with an equal share
     of the batch. The network gradients are averaged over the devices (their losses are batch means, so the
@@ -282,10 +284,12 @@ def make_update(
             )
             cost_rate = mean(jnp.mean(signal, axis=0))  # the whole batch's, over devices; per link if so
             if cfg.multiplier == "pid":
-                stepped_multiplier, stepped_lambda_opt = penalizers.pid_step(cfg, agent.lambda_opt, cost_rate)
+                stepped_multiplier, stepped_lambda_opt = penalizers.pid_step(
+                    cfg, agent.lambda_opt, cost_rate, lambda_clock_scale
+                )
             else:
                 stepped_multiplier, stepped_lambda_opt = penalizers.augmented_step(
-                    cfg, agent.lagrange_multiplier, agent.lambda_opt, cost_rate
+                    cfg, agent.lagrange_multiplier, agent.lambda_opt, cost_rate, lambda_clock_scale
                 )
         else:
             grad, lambda_metrics = jax.grad(losses["lambda"], has_aux=True)(

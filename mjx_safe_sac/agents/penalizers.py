@@ -28,6 +28,13 @@
   lambda starts at 0. With c fixed this is projected gradient ascent on lambda with step c; what the
   penalty adds is a step that grows over training. Untuned, like the PID gains.
 
+On the env-step clock (``lambda_clock = "env_steps"``, the default) one lambda step stands for
+``clock_scale = env_steps_per_update`` env steps (64 by default), as the paper's one-env code took one per
+env step: the accumulating parts take that many times their step (the PID integral, ``k_i`` times
+``clock_scale``; the augmented step, ``c`` times ``clock_scale``, and c's growth ``growth ** clock_scale``),
+so lambda moves as far per env step at any env count, as the gradient rule's Adam rate is scaled. The PID's
+proportional and derivative terms and its smoothing are per lambda step, unscaled.
+
 With ``per_link_lambda`` lambda is a vector (6,), one per point of L, and every rule's state has that shape
 (``shape`` below; the PID history is (pid_delay, 6)): the rules are elementwise, so each link's multiplier
 takes exactly the scalar rule's step on its own signal J_i.
@@ -59,10 +66,14 @@ def pid_initial_multiplier(cfg: SACConfig, shape: tuple[int, ...] = ()) -> jax.A
     return jnp.zeros(shape, jnp.float32)
 
 
-def pid_step(cfg: SACConfig, state: PIDState, cost_rate: jax.Array) -> tuple[jax.Array, PIDState]:
-    """One PID step on the batch's cost rate (of lambda's shape); returns (lambda, new state)."""
+def pid_step(
+    cfg: SACConfig, state: PIDState, cost_rate: jax.Array, clock_scale: float = 1.0
+) -> tuple[jax.Array, PIDState]:
+    """One PID step on the batch's cost rate (of lambda's shape); returns (lambda, new state).
+    ``clock_scale``: the env steps one lambda step stands for on the env-step clock (the integral moves
+    ``clock_scale`` times as far; ``Config.lambda_clock_scale``), 1 on the update clock."""
     error = cost_rate - cfg.cost_limit
-    integral = jnp.maximum(0.0, state.integral + cfg.pid_ki * error)
+    integral = jnp.maximum(0.0, state.integral + clock_scale * cfg.pid_ki * error)
     smoothed_error = cfg.pid_smoothing * state.smoothed_error + (1.0 - cfg.pid_smoothing) * error
     smoothed_cost = cfg.pid_smoothing * state.smoothed_cost + (1.0 - cfg.pid_smoothing) * cost_rate
     derivative = jnp.maximum(0.0, smoothed_cost - state.history[0])
@@ -83,9 +94,16 @@ def augmented_init(cfg: SACConfig, shape: tuple[int, ...] = ()) -> AugmentedStat
 
 
 def augmented_step(
-    cfg: SACConfig, multiplier: jax.Array, state: AugmentedState, cost_rate: jax.Array
+    cfg: SACConfig,
+    multiplier: jax.Array,
+    state: AugmentedState,
+    cost_rate: jax.Array,
+    clock_scale: float = 1.0,
 ) -> tuple[jax.Array, AugmentedState]:
-    """One multiplier step of the augmented Lagrangian on the batch's cost rate; returns (lambda, state)."""
-    new_multiplier = jnp.maximum(0.0, multiplier + state.penalty * (cost_rate - cfg.cost_limit))
-    penalty = jnp.minimum(state.penalty * cfg.augmented_penalty_growth, cfg.augmented_penalty_max)
+    """One multiplier step of the augmented Lagrangian on the batch's cost rate; returns (lambda, state).
+    ``clock_scale`` as in pid_step: the step is ``clock_scale`` times as long, and c grows by
+    ``growth ** clock_scale``, as over that many one-env-step lambda steps."""
+    new_multiplier = jnp.maximum(0.0, multiplier + clock_scale * state.penalty * (cost_rate - cfg.cost_limit))
+    growth = cfg.augmented_penalty_growth**clock_scale
+    penalty = jnp.minimum(state.penalty * growth, cfg.augmented_penalty_max)
     return new_multiplier, AugmentedState(penalty)
