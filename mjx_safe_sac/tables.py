@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from mjx_safe_sac.config import SACConfig
 from mjx_safe_sac.plots import (
     METHOD_LABELS,
     PAPER_COMPARE,
@@ -84,8 +85,15 @@ def final_lambda(run: Any) -> float:
 def multiplier_markdown(groups: Sequence[Group], n: int) -> str:
     """The multipliers and per_link experiments' table: per group, cumulative violation steps and
     collisions over the first n episodes, each against the first group's (the gradient rule, or one
-    scalar lambda), the final violation rate and reward, and lambda at the end; mean [min, max] over seeds."""
-    first = [Totals.of(r, n) for r in groups[0].runs]
+    scalar lambda), the final violation rate and reward, and lambda at the end; mean [min, max] over seeds.
+    The reference is the group at the default (the gradient rule, one lambda), else the first."""
+    defaults = SACConfig()
+    fields = varying_fields(groups)
+    reference = next(
+        (g for g in groups if all(g.key.get(f) == getattr(defaults, f.partition(".")[2]) for f in fields)),
+        groups[0],
+    )
+    first = [Totals.of(r, n) for r in reference.runs]
     base_violations = float(np.mean([t.violations for t in first]))
     base_collisions = float(np.mean([t.collisions for t in first]))
 
@@ -98,9 +106,9 @@ def multiplier_markdown(groups: Sequence[Group], n: int) -> str:
 
     rows = [
         f"Multiplier rules, first {n:,} episodes: cumulative totals (mean [min, max] over seeds, and the "
-        f"mean's change against {groups[0].label}); final rates over the last 10% of those episodes.",
+        f"mean's change against {reference.label}); final rates over the last 10% of those episodes.",
         "",
-        "| configuration | seeds | violation steps | vs first | collisions | vs first "
+        "| configuration | seeds | violation steps | vs reference | collisions | vs reference "
         "| final violation steps per env step | reward/step (last 10%) | λ at end |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
