@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from mjx_safe_sac.config import SACConfig
-from mjx_safe_sac.plots import (
+from mjx_safe_sac.evaluation.run_groups import (
     METHOD_LABELS,
     PAPER_COMPARE,
     PAPER_TABLE2,
