@@ -160,3 +160,35 @@ def test_a_run_with_each_rule_trains(rule: str) -> None:
     assert float(metrics["lagrange_multiplier"]) >= 0.0
     if rule == "pid":
         assert float(metrics["lagrange_multiplier"]) <= cfg.sac.pid_lambda_max
+
+
+def test_the_trainer_puts_pid_on_the_env_step_clock() -> None:
+    """Through the real trainer: with costs from the first step (the obstacle stands still beside the home
+    flange) the PID's integral moves 8x as far per lambda step on the env-step clock (8 envs, one update
+    per vector step) as on the update clock, so its lambda ends well above."""
+    from mjx_safe_sac.training.train import make_trainer
+
+    goal = EnvConfig().goal
+    env = EnvConfig(
+        max_episode_steps=40,
+        obstacle_speed=0.0,
+        obstacle_start_offset=tuple(c - g for c, g in zip((-0.513, 0.896, 0.237), goal)),
+    )
+    train = TrainConfig(num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096,
+                        warmup_steps=128)  # fmt: skip
+    final = {}
+    for clock in ("env_steps", "update"):
+        sac = SACConfig(
+            multiplier="pid", pid_kp=0.0, hidden_sizes=(16, 16), batch_size=64, lambda_clock=clock
+        )
+        cfg = Config(env=env, sac=sac, train=train)
+        assert cfg.lambda_clock_scale == (8.0 if clock == "env_steps" else 1.0)
+        trainer = make_trainer(cfg)
+        state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+        iteration = jax.jit(trainer.iteration)
+        for _ in range(4):  # 256 env steps: 128 warm-up, then 16 updates
+            state, metrics, _ = iteration(state)
+        assert float(metrics["learning"]) == 1.0
+        final[clock] = float(metrics["lagrange_multiplier"])
+    assert final["update"] > 0.0  # the costs were there, and the integral took them
+    assert final["env_steps"] > 4.0 * final["update"], final
