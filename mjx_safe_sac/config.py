@@ -551,7 +551,8 @@ class Config:
     @property
     def lambda_clock_scale(self) -> float:
         """The env steps one lambda step stands for on the "env_steps" clock (``num_envs /
-        updates_per_vector_step``: ``env_steps_per_update``, 64 by default); 1 on the "update" clock."""
+        updates_per_vector_step``: ``env_steps_per_update``, 64 by default); 1 on the "update" clock.
+        Every multiplier rule scales what it accumulates per lambda step by it (``losses.make_update``)."""
         sac, train = self.sac, self.train
         if sac.lambda_clock == "update" or train.updates_per_vector_step == 0:
             return 1.0
@@ -566,10 +567,7 @@ class Config:
         one update stands for ``num_envs / updates_per_step`` env steps (``env_steps_per_update``, 64 by
         default), so the rate is scaled by that, and lambda moves as far per env step at any env count or
         update ratio (0.001 x 64 by default). On the "update" clock it is ``lambda_learning_rate`` as given."""
-        sac, train = self.sac, self.train
-        if sac.lambda_clock == "update" or train.updates_per_vector_step == 0:
-            return sac.lambda_learning_rate
-        return sac.lambda_learning_rate * train.num_envs / train.updates_per_vector_step
+        return self.sac.lambda_learning_rate * self.lambda_clock_scale
 
     @property
     def log_prob_offset(self) -> float:

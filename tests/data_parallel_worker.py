@@ -53,8 +53,8 @@ def one_update_checks() -> dict:
     key = jax.random.PRNGKey(2)
     half = random_batch(jax.random.PRNGKey(3), 32)
     other = random_batch(jax.random.PRNGKey(4), 32)  # for the lambda check
-    single = jax.jit(make_update(SAC, ACT, 0.01))
-    parallel = make_update(SAC, ACT, 0.01, axis_name=DEVICE_AXIS)
+    single = jax.jit(make_update(SAC, ACT, lambda_clock_scale=10.0))
+    parallel = make_update(SAC, ACT, axis_name=DEVICE_AXIS, lambda_clock_scale=10.0)
     mesh = device_mesh(2)
 
     def sharded(batch_a: Transition, batch_b: Transition):
@@ -91,7 +91,7 @@ def lambda_sum_check(agent, key: jax.Array, batch: Transition, mesh) -> dict:
     lam = float(agent.lagrange_multiplier)
     grad_sum = float(jax.nn.sigmoid(SAC.softplus_beta * lam)) * 64 * SAC.cost_limit
     cfg = SACConfig(batch_size=64, hidden_sizes=(32, 32), lambda_weight_decay=0.75 * grad_sum / abs(lam))
-    parallel = make_update(cfg, ACT, 0.01, axis_name=DEVICE_AXIS)
+    parallel = make_update(cfg, ACT, axis_name=DEVICE_AXIS, lambda_clock_scale=10.0)
     fn = jax.shard_map(
         lambda agent, batch, key: parallel(agent, jax.tree.map(lambda x: x[0], batch), key),
         mesh=mesh, in_specs=(P(), P(DEVICE_AXIS), P()), out_specs=(P(), P()), check_vma=False,
@@ -99,7 +99,7 @@ def lambda_sum_check(agent, key: jax.Array, batch: Transition, mesh) -> dict:
     stacked = jax.tree.map(lambda x: jnp.stack([x, x]), batch)
     split, _ = jax.jit(fn)(agent, stacked, key)
     whole = jax.tree.map(lambda x: jnp.concatenate([x, x]), batch)
-    full, _ = jax.jit(make_update(cfg, ACT, 0.01))(agent, whole, key)
+    full, _ = jax.jit(make_update(cfg, ACT, lambda_clock_scale=10.0))(agent, whole, key)
     return {"split_lambda": float(split.lagrange_multiplier), "whole_batch_lambda": float(full.lagrange_multiplier),
             "lambda_before": lam}  # fmt: skip
 

@@ -43,15 +43,16 @@ def test_rate_per_lambda_step(num_envs, updates_per_step, clock, rate) -> None:
 
 
 def test_first_adam_step_moves_lambda_by_the_scaled_rate() -> None:
-    """Adam's first step is lr * sign(gradient): lambda moves by exactly the rate the trainer passes."""
+    """Adam's first step is lr * sign(gradient): lambda moves by exactly the config's rate times the clock
+    scale the trainer passes (1 and 64: the update clock, and 64 envs with one update per vector step)."""
     sac = SACConfig(lambda_update_every=1, hidden_sizes=(8,), batch_size=4)
     agent = init_agent(sac, OBS, ACT, jax.random.PRNGKey(0))
     batch = Transition(
         obs=jnp.zeros((4, OBS)), action=jnp.zeros((4, ACT)), reward=jnp.zeros(4), cost=jnp.ones(4),
         next_obs=jnp.zeros((4, OBS)), terminal=jnp.zeros(4),
     )  # fmt: skip
-    for rate in (0.001, 0.064):
-        new, _ = jax.jit(make_update(sac, ACT, rate))(agent, batch, jax.random.PRNGKey(1))
+    for scale, rate in ((1.0, 0.001), (64.0, 0.064)):
+        new, _ = jax.jit(make_update(sac, ACT, lambda_clock_scale=scale))(agent, batch, jax.random.PRNGKey(1))
         # every sample costs 1 > d, so lambda rises
         assert float(new.lagrange_multiplier - agent.lagrange_multiplier) == pytest.approx(rate, rel=1e-3)
 
@@ -67,7 +68,7 @@ def test_lambda_min_is_a_floor() -> None:
             lambda_update_every=1, hidden_sizes=(8,), batch_size=4, lambda_init=0.0, lambda_min=floor
         )
         agent = init_agent(sac, OBS, ACT, jax.random.PRNGKey(0))
-        update = jax.jit(make_update(sac, ACT, 0.1))
+        update = jax.jit(make_update(sac, ACT, lambda_clock_scale=100.0))  # Adam at 0.001 x 100
         for i in range(3):
             agent, _ = update(agent, batch, jax.random.PRNGKey(i))
         lam = float(agent.lagrange_multiplier)

@@ -67,8 +67,8 @@ class Optimizers(struct.PyTreeNode):
 
 
 def make_optimizers(cfg: SACConfig, lambda_learning_rate: float | None = None) -> Optimizers:
-    """Adam for the networks; for lambda, Adam at ``lambda_learning_rate`` (default: the config's; the
-    trainer passes ``Config.lambda_learning_rate_per_step``, which puts lambda on the env-step clock)."""
+    """Adam for the networks; for lambda, Adam at ``lambda_learning_rate`` (default: the config's;
+    make_update passes it scaled by lambda's clock)."""
     lambda_lr = cfg.lambda_learning_rate if lambda_learning_rate is None else lambda_learning_rate
     return Optimizers(
         network=optax.adam(cfg.learning_rate),
@@ -225,23 +225,25 @@ def device_sum(tree: Any, axis_name: str | None) -> Any:
 def make_update(
     cfg: SACConfig,
     action_size: int,
-    lambda_learning_rate: float | None = None,
     log_prob_offset: float = 0.0,
     axis_name: str | None = None,
     lambda_clock_scale: float = 1.0,
 ) -> Callable[[AgentState, Transition, jax.Array], tuple]:
     """One update: critic step, cost-critic step, soft target update, actor step, and a lambda step on
     every ``lambda_update_every``-th update. Returns ``update(agent, batch, key) -> (agent, metrics)``.
-    ``lambda_learning_rate`` overrides the config's (see make_optimizers); ``log_prob_offset`` see
-    make_losses;
-    ``lambda_clock_scale``: the PID and augmented rules' clock (penalizers; ``Config.lambda_clock_scale``).
+    ``log_prob_offset`` see make_losses.
+
+    ``lambda_clock_scale``: the env steps one lambda step stands for (``Config.lambda_clock_scale``; the
+    trainer passes it, 1 is the update clock). Every rule scales what it accumulates by it: the gradient
+    rule's Adam rate is ``lambda_learning_rate * lambda_clock_scale``, the PID integral and the augmented
+    step as in ``penalizers``.
 
     ``axis_name``: run data-parallel over that mapped axis (``shard_map``), each device with an equal share
     of the batch. The network gradients are averaged over the devices (their losses are batch means, so the
     average is the whole batch's gradient), lambda's is summed (its loss sums over the batch), and the
     metrics are averaged; every device then takes the same step, so the parameters stay identical."""
     nets = networks(cfg, action_size)
-    opts = make_optimizers(cfg, lambda_learning_rate)
+    opts = make_optimizers(cfg, cfg.lambda_learning_rate * lambda_clock_scale)
     losses = make_losses(cfg, nets, log_prob_offset)
 
     mean = functools.partial(device_mean, axis_name=axis_name)

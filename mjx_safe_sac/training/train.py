@@ -148,10 +148,8 @@ def make_trainer(cfg: Config) -> Trainer:
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)  # the actor's
     per_link = sac.per_link_lambda
-    # lambda's rate per lambda step, from its rate per env step (the env-step clock, Config docs).
-    update = make_update(
-        sac, action_size, cfg.lambda_learning_rate_per_step, cfg.log_prob_offset, axis, cfg.lambda_clock_scale
-    )
+    # lambda's clock: the env steps one lambda step stands for (Config.lambda_clock_scale).
+    update = make_update(sac, action_size, cfg.log_prob_offset, axis, cfg.lambda_clock_scale)
     learning_starts = max(tc.warmup_steps, sac.batch_size)
     noisy = cfg.env.cost_noise != "none"
     # The episode records: the true counts, and with cost noise the observed (noisy) violation count too.
