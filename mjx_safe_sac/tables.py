@@ -19,6 +19,13 @@ from mjx_safe_sac.evaluation.run_groups import (
 )
 from mjx_safe_sac.protocols import ABLATION_FACTORS
 
+
+def mean_range(values: Sequence[float], fmt: str = ",.0f") -> str:
+    """Values over seeds as "mean [min, max]"."""
+    v = np.asarray(values, dtype=float)
+    return f"{v.mean():{fmt}} [{v.min():{fmt}}, {v.max():{fmt}}]"
+
+
 # -- the paper's tables ---------------------------------------------------------------------------------------------
 
 
@@ -37,8 +44,7 @@ def summary_markdown(groups: Sequence[Group], n: int, target: int | None = None)
         t = [Totals.of(r, n) for r in g.runs]
 
         def cell(field: str, fmt: str = ",.0f", t: list[Totals] = t) -> str:
-            v = np.array([getattr(x, field) for x in t])
-            return f"{v.mean():{fmt}} [{v.min():{fmt}}, {v.max():{fmt}}]"
+            return mean_range([getattr(x, field) for x in t], fmt)
 
         lines.append(
             f"| {g.label} | {len(g.runs)} | {cell('violations')} | {cell('collisions')} | {cell('goals')} "
@@ -69,14 +75,6 @@ def summary_markdown(groups: Sequence[Group], n: int, target: int | None = None)
     return "\n".join(lines) + "\n"
 
 
-def final_violation_rate(run: Any, n: int) -> float:
-    """Violation steps per env step over the last 10% of the first n episodes: where training ended up."""
-    tail = max(n // 10, 1)
-    violations = run.episodes["episode_violations"][:n][-tail:]
-    lengths = run.episodes["episode_length"][:n][-tail:]
-    return float(violations.sum() / max(lengths.sum(), 1))
-
-
 def final_lambda(run: Any) -> float:
     """The multiplier at the run's last logged row (per-link runs: their largest lambda_i)."""
     return float(run.metrics[-1]["lagrange_multiplier"]) if run.metrics else float("nan")
@@ -84,9 +82,9 @@ def final_lambda(run: Any) -> float:
 
 def multiplier_markdown(groups: Sequence[Group], n: int) -> str:
     """The multipliers and per_link experiments' table: per group, cumulative violation steps and
-    collisions over the first n episodes, each against the first group's (the gradient rule, or one
-    scalar lambda), the final violation rate and reward, and lambda at the end; mean [min, max] over seeds.
-    The reference is the group at the default (the gradient rule, one lambda), else the first."""
+    collisions over the first n episodes, each against the reference group's (the one at the defaults:
+    the gradient rule, one lambda; else the first), the final violation rate and reward, and lambda at the
+    end; mean [min, max] over seeds."""
     defaults = SACConfig()
     fields = varying_fields(groups)
     reference = next(
@@ -96,10 +94,6 @@ def multiplier_markdown(groups: Sequence[Group], n: int) -> str:
     first = [Totals.of(r, n) for r in reference.runs]
     base_violations = float(np.mean([t.violations for t in first]))
     base_collisions = float(np.mean([t.collisions for t in first]))
-
-    def rng(v: Sequence[float], fmt: str) -> str:
-        v = np.asarray(v, dtype=float)
-        return f"{v.mean():{fmt}} [{v.min():{fmt}}, {v.max():{fmt}}]"
 
     def rel(value: float, base: float) -> str:
         return f"{100.0 * (value / base - 1.0):+.0f}%" if base > 0 else "-"
@@ -117,10 +111,11 @@ def multiplier_markdown(groups: Sequence[Group], n: int) -> str:
         violations = [x.violations for x in t]
         collisions = [x.collisions for x in t]
         rows.append(
-            f"| {g.label} | {len(g.runs)} | {rng(violations, ',.0f')} | {rel(np.mean(violations), base_violations)} "
-            f"| {rng(collisions, ',.0f')} | {rel(np.mean(collisions), base_collisions)} "
-            f"| {rng([final_violation_rate(r, n) for r in g.runs], '.4f')} "
-            f"| {rng([x.reward_per_step for x in t], '.3f')} | {rng([final_lambda(r) for r in g.runs], ',.1f')} |"
+            f"| {g.label} | {len(g.runs)} | {mean_range(violations)} | {rel(np.mean(violations), base_violations)} "
+            f"| {mean_range(collisions)} | {rel(np.mean(collisions), base_collisions)} "
+            f"| {mean_range([x.final_violation_rate for x in t], '.4f')} "
+            f"| {mean_range([x.reward_per_step for x in t], '.3f')} "
+            f"| {mean_range([final_lambda(r) for r in g.runs], ',.1f')} |"
         )
     return "\n".join(rows)
 
@@ -148,8 +143,8 @@ def ablation_markdown(groups: Sequence[Group], n: int) -> str:
     def stat(t: list[Totals] | None, field: str) -> tuple[str, float]:
         if not t:
             return "-", float("nan")
-        v = np.array([getattr(x, field) for x in t])
-        return f"{v.mean():,.0f} [{v.min():,.0f}, {v.max():,.0f}]", float(v.mean())
+        v = [getattr(x, field) for x in t]
+        return mean_range(v), float(np.mean(v))
 
     rows = [
         f"Ablation, first {n:,} episodes: cumulative collisions and violation steps, mean [min, max] over seeds.",

@@ -238,6 +238,7 @@ class Totals:
     collision_free: float
     reached_goal: float
     reward_per_step: float  # mean of the last 10% of episodes
+    final_violation_rate: float  # violation steps per env step over the last 10% of episodes
 
     @classmethod
     def of(cls, run: Run, n: int) -> Totals:
@@ -252,4 +253,7 @@ class Totals:
             collision_free=100.0 * float(np.mean(e["collided"] == 0)),
             reached_goal=100.0 * float(np.mean(e["reached_goal"] > 0)),
             reward_per_step=float(np.mean(reward_per_step(run, n)[-tail:])),
+            final_violation_rate=float(
+                e["episode_violations"][-tail:].sum() / max(e["episode_length"][-tail:].sum(), 1)
+            ),
         )
