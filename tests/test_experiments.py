@@ -525,3 +525,24 @@ def test_generalisation_evaluate_only_refuses_another_experiment(tmp_path, capsy
         main(["generalisation", "--evaluate-only", "--out", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and len(err.splitlines()) == 1 and "not generalisation" in err, err
+
+
+def test_evidence_script_skips_done_experiments_and_lists_the_rest(tiny_compare, tmp_path):
+    """scripts/evidence.sh --dry-run: a finished experiment (the tiny compare, really run) is skipped, the
+    two sweeps are expanded at full length with their caps, and nothing is trained or written."""
+    root = tmp_path / "evidence"
+    root.mkdir()
+    (root / "compare").symlink_to(tiny_compare, target_is_directory=True)
+    env = dict(os.environ, PYTHON=sys.executable)
+    result = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "evidence.sh"), str(root), "--", "--dry-run"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert f"evidence: {root / 'compare'} is done, skipped" in out
+    assert "experiment alpha_sweep: 5 configurations x 5 seeds = 25 runs" in out
+    assert "6,000 episodes per seed, at most 20,000,000 env steps per seed" in out
+    assert "experiment cost_limit_sweep: 4 configurations x 5 seeds = 20 runs" in out
+    assert "10,000 episodes per seed, at most 5,000,000 env steps per seed" in out
+    assert sorted(p.name for p in root.iterdir()) == ["compare"]

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The paper's evidence at full length, as one command: the comparison (10,000 episodes per seed), the
+# alpha sweep (Table 2, 6,000 episodes) and the cost-limit sweep (Fig. 5, 10,000 episodes), 5 seeds each,
+# then their figures and tables.
+#
+#   bash scripts/evidence.sh [ROOT] [-- EXTRA FLAGS FOR EVERY EXPERIMENT, e.g. --protocol paper]
+#
+# Run it again after a stop (a closed session, Ctrl-C): finished experiments are skipped and the
+# interrupted one resumes from its checkpoints (`experiments.py --resume`). Each experiment's wall-clock,
+# per configuration, is in ROOT/NAME/experiment.json. The step caps are set so that every seed can reach
+# its episode count (LM's and large alpha's episodes run long); RESULTS.md says how long each part took.
+set -euo pipefail
+
+ROOT=${1:-runs/evidence}
+shift || true
+if [[ ${1:-} == "--" ]]; then shift; fi
+EXTRA=("$@")
+PY=${PYTHON:-python}
+DRY_RUN=0  # --dry-run among the flags: list the plans, train nothing
+if [[ " ${EXTRA[*]} " == *" --dry-run "* ]]; then DRY_RUN=1; fi
+
+status() {  # prints missing, running or done for experiment root $1
+    if [[ ! -f $1/experiment.json ]]; then echo missing; return; fi
+    "$PY" -c 'import json, sys; print(json.load(open(sys.argv[1])).get("status", "running"))' \
+        "$1/experiment.json"
+}
+
+experiment() {  # NAME ARGS...: start, resume or skip the experiment rooted at ROOT/NAME
+    local name=$1 dir="$ROOT/$1"
+    shift
+    case $(status "$dir") in
+        done) echo "evidence: $dir is done, skipped" ;;
+        missing) "$PY" -m mjx_safe_sac.experiments "$@" "${EXTRA[@]}" --checkpoint-every 500 --out "$dir" ;;
+        *)
+            echo "evidence: resuming $dir"
+            if ((!DRY_RUN)); then "$PY" -m mjx_safe_sac.experiments --resume "$dir"; fi
+            ;;
+    esac
+}
+
+SECONDS=0
+experiment compare compare --seeds 5 --episodes 10000 --total-steps 40000000
+experiment alpha_sweep alpha_sweep --seeds 5 --episodes 6000 --total-steps 20000000
+experiment cost_limit_sweep cost_limit_sweep --seeds 5 --episodes 10000 --total-steps 5000000
+if ((DRY_RUN)); then exit 0; fi
+for name in compare alpha_sweep cost_limit_sweep; do
+    "$PY" -m mjx_safe_sac.plots "$ROOT/$name" --out "$ROOT/$name/figures"
+done
+echo "evidence: done in $((SECONDS / 60)) min this session; figures and summary.md under $ROOT/*/figures"
