@@ -305,6 +305,14 @@ class SACConfig:
     independent_targets: bool = False  # targets initialised on their own (the original) instead of copied
     entropy_units: str = "action"  # see ENTROPY_UNITS
     batch_size: int = 256
+    # Cost-balanced batches (beyond the paper): this fraction of every batch is drawn from the transitions
+    # with a cost among cost_batch_candidates uniform draws from the replay (uniform ones fill in where
+    # too few are found); the rest of the batch is uniform. Hazard transitions are ~1% of the replay, so a
+    # uniform batch of 256 holds ~2.5 of them, and in the scalarized objective only those teach the actor
+    # to leave H. Lambda steps on the uniform rows only, so its cost rate stays the replay's. 0: uniform
+    # batches, as the paper.
+    cost_batch_fraction: float = 0.0
+    cost_batch_candidates: int = 16_384
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     # One lambda, one cost and one cost-critic head per point of L (the coupled CMDP of SPEC section 4);
@@ -318,6 +326,11 @@ class SACConfig:
     def num_costs(self) -> int:
         """Costs per transition, cost-critic heads and multipliers: one, or one per point of L."""
         return NUM_LINK_POINTS if self.per_link_lambda else 1
+
+    def cost_batch_rows(self, batch_size: int) -> int:
+        """Rows of a batch of ``batch_size`` (one device's share) drawn from the cost transitions; the
+        sampler and the update both take the split from here."""
+        return int(round(self.cost_batch_fraction * batch_size))
 
     @property
     def cost_shape(self) -> tuple[int, ...]:
@@ -400,6 +413,20 @@ class SACConfig:
             f"must be one or more positive integers, got {sizes!r}",
         )
         _check_int(self, "batch_size", 1)
+        fraction = _check_number(self, "cost_batch_fraction", nonneg=True)
+        _check(fraction < 1, "cost_batch_fraction", f"must be in [0, 1), got {fraction}")
+        _check_int(self, "cost_batch_candidates", 1)
+        rows = self.cost_batch_rows(self.batch_size)
+        _check(
+            rows < self.batch_size,
+            "cost_batch_fraction",
+            f"leaves no uniform rows in a batch of {self.batch_size} (lambda steps on those)",
+        )
+        _check(
+            rows <= self.cost_batch_candidates,
+            "cost_batch_candidates",
+            f"must be at least the {rows} cost rows of a batch, got {self.cost_batch_candidates}",
+        )
         _check_number(self, "log_std_min")
         _check_number(self, "log_std_max")
         _check(self.log_std_min < self.log_std_max, "log_std_max", "must exceed log_std_min")

@@ -112,6 +112,10 @@ HELP = {
     "entropy_units": f"units of log pi, one of {', '.join(ENTROPY_UNITS)} (joint: of the joint increment in "
     "radians, the original code's, 6 log(1/action_scale) nats higher)",
     "batch_size": "minibatch size",
+    "cost_batch_fraction": "fraction of every batch drawn from the replay's transitions with a cost (found "
+    "among --cost-batch-candidates uniform draws); lambda steps on the uniform rest only. 0: uniform "
+    "batches (the paper)",
+    "cost_batch_candidates": "uniform draws per update searched for the cost rows of --cost-batch-fraction",
     "log_std_min": "lower clip of the policy's log std",
     "log_std_max": "upper clip of the policy's log std",
     # env

@@ -277,12 +277,16 @@ def make_update(
         grads = mean(grads)
         actor_params, actor_opt = step(opts.network, agent.actor_params, agent.actor_opt, grads)
 
+        # Lambda sees the uniform rows only: a cost-balanced batch's last rows are drawn for their cost
+        # (replay.sample_cost_balanced), and would inflate the cost rate lambda steps on.
+        uniform_rows = batch.reward.shape[0] - cfg.cost_batch_rows(batch.reward.shape[0])
+        lambda_batch = jax.tree.map(lambda x: x[:uniform_rows], batch)
         if cfg.multiplier in ("pid", "augmented"):  # no gradient: the loss is reported only
-            _, lambda_metrics = losses["lambda"](agent.lagrange_multiplier, cost_params, batch)
+            _, lambda_metrics = losses["lambda"](agent.lagrange_multiplier, cost_params, lambda_batch)
             signal = (
-                batch.cost
+                lambda_batch.cost
                 if cfg.lambda_signal == "cost"
-                else nets.cost_critic.apply(cost_params, batch.obs, batch.action)
+                else nets.cost_critic.apply(cost_params, lambda_batch.obs, lambda_batch.action)
             )
             cost_rate = mean(jnp.mean(signal, axis=0))  # the whole batch's, over devices; per link if so
             if cfg.multiplier == "pid":
@@ -295,7 +299,7 @@ def make_update(
                 )
         else:
             grad, lambda_metrics = jax.grad(losses["lambda"], has_aux=True)(
-                agent.lagrange_multiplier, cost_params, batch
+                agent.lagrange_multiplier, cost_params, lambda_batch
             )
             grad = total(grad)
             stepped_multiplier, stepped_lambda_opt = step(

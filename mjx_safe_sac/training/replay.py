@@ -70,3 +70,23 @@ def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
     """Uniform sample (with replacement) over the filled slots only. Needs size > 0."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
     return jax.tree.map(lambda store: store[idx], buffer.data)
+
+
+def sample_cost_balanced(
+    buffer: ReplayBuffer, key: jax.Array, batch_size: int, cost_rows: int, candidates: int
+) -> Transition:
+    """A batch whose first ``batch_size - cost_rows`` rows are uniform and whose last ``cost_rows`` rows
+    are transitions with a cost (any link's, per link), each a uniform draw among the cost transitions:
+    the cost rows of ``candidates`` uniform draws, in random order. Where fewer are found, the rest of those
+    rows are other candidates (uniform). Reading ``candidates`` costs is cheap beside an update, and
+    nothing has to be indexed at insert, so the buffer is the plain ring."""
+    k_uniform, k_candidates, k_order = jax.random.split(key, 3)
+    high = jnp.maximum(buffer.size, 1)
+    uniform = jax.random.randint(k_uniform, (batch_size - cost_rows,), 0, high)
+    drawn = jax.random.randint(k_candidates, (candidates,), 0, high)
+    cost = buffer.data.cost[drawn]
+    has_cost = (cost.reshape(candidates, -1) > 0).any(axis=-1)
+    # Cost candidates first, each group in random order: top_k of (has_cost + u), u ~ U[0, 1).
+    _, first = jax.lax.top_k(has_cost + jax.random.uniform(k_order, (candidates,)), cost_rows)
+    idx = jnp.concatenate([uniform, drawn[first]])
+    return jax.tree.map(lambda store: store[idx], buffer.data)

@@ -145,6 +145,7 @@ def make_trainer(cfg: Config) -> Trainer:
     axis = DEVICE_AXIS if n_devices > 1 else None
     local_envs, local_capacity = n_envs // n_devices, tc.buffer_size // n_devices
     local_batch = sac.batch_size // n_devices
+    cost_rows = sac.cost_batch_rows(local_batch)  # 0: uniform batches
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)  # the actor's
     per_link = sac.per_link_lambda
@@ -207,7 +208,12 @@ def make_trainer(cfg: Config) -> Trainer:
     ) -> tuple[AgentState, dict]:
         def one_update(agent: AgentState, key: jax.Array) -> tuple[AgentState, dict]:
             k_sample, k_update = jax.random.split(key)
-            batch = replay.sample(buffer, k_sample, local_batch)
+            if cost_rows:
+                batch = replay.sample_cost_balanced(
+                    buffer, k_sample, local_batch, cost_rows, sac.cost_batch_candidates
+                )
+            else:
+                batch = replay.sample(buffer, k_sample, local_batch)
             return update(agent, batch, k_update)
 
         return jax.lax.scan(one_update, agent, jax.random.split(key, n_updates))
