@@ -8,7 +8,7 @@
 # Run it again after a stop (a closed session, Ctrl-C): finished experiments are skipped and the
 # interrupted one resumes from its checkpoints (`experiments.py --resume`). Each experiment's wall-clock,
 # per configuration, is in ROOT/NAME/experiment.json. The step caps are set so that every seed can reach
-# its episode count (LM's and large alpha's episodes run long); RESULTS.md says how long each part took.
+# its episode count (LM's, large alpha's and d = 0.1's episodes run long); RESULTS.md estimates the cost.
 set -euo pipefail
 
 ROOT=${1:-runs/evidence}
@@ -41,7 +41,7 @@ experiment() {  # NAME ARGS...: start, resume or skip the experiment rooted at R
 SECONDS=0
 experiment compare compare --seeds 5 --episodes 10000 --total-steps 40000000
 experiment alpha_sweep alpha_sweep --seeds 5 --episodes 6000 --total-steps 20000000
-experiment cost_limit_sweep cost_limit_sweep --seeds 5 --episodes 10000 --total-steps 5000000
+experiment cost_limit_sweep cost_limit_sweep --seeds 5 --episodes 10000 --total-steps 8000000
 if ((DRY_RUN)); then exit 0; fi
 for name in compare alpha_sweep cost_limit_sweep; do
     "$PY" -m mjx_safe_sac.plots "$ROOT/$name" --out "$ROOT/$name/figures"

@@ -544,5 +544,5 @@ def test_evidence_script_skips_done_experiments_and_lists_the_rest(tiny_compare,
     assert "experiment alpha_sweep: 5 configurations x 5 seeds = 25 runs" in out
     assert "6,000 episodes per seed, at most 20,000,000 env steps per seed" in out
     assert "experiment cost_limit_sweep: 4 configurations x 5 seeds = 20 runs" in out
-    assert "10,000 episodes per seed, at most 5,000,000 env steps per seed" in out
+    assert "10,000 episodes per seed, at most 8,000,000 env steps per seed" in out
     assert sorted(p.name for p in root.iterdir()) == ["compare"]
