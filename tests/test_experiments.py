@@ -276,14 +276,16 @@ def test_ablation_plan_sets_each_factor(tmp_path):
 
 
 def test_ablation_runs_and_tabulates(tmp_path):
-    """A tiny ablation run (one factor, LM, one seed): the plots' ablation table recounted from the run's
-    own episode rows."""
+    """A tiny ablation run (two factors, LM, one seed): the plots' ablation table recounted from the run's
+    own episode rows, and the groups labelled by their factor (the paper protocol differs in ~10 fields,
+    too many to list in a legend)."""
     root = tmp_path / "ablation"
-    argv = ["ablation", "--methods", "lagrangian", "--factors", "lm_x10", "--seeds", "1"]
+    argv = ["ablation", "--methods", "lagrangian", "--factors", "lm_x10", "paper", "--seeds", "1"]
     assert main([*argv, *TINY, "--out", str(root), "--quiet"]) == 0
     run = root / "lagrangian-lm_x10" / "seed0"
     assert Config.from_dict(json.loads((run / "config.json").read_text())).sac.lambda_term_scale == 10.0
     groups, _ = plots.load_groups([root])
+    assert sorted(g.label for g in groups) == ["lagrangian-lm_x10", "lagrangian-paper"]
     table = tables.ablation_markdown(groups, 12)
     episodes = read_episodes(run)[:12]
     collisions = sum(int(r["collided"]) for r in episodes)

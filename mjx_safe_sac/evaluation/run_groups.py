@@ -54,6 +54,10 @@ class Run:
         return len(self.episodes["episode_return"])
 
 
+# A group label listing the differing fields longer than this is replaced by its configuration's name.
+MAX_FIELD_LABEL = 60
+
+
 @dataclasses.dataclass
 class Group:
     label: str
@@ -126,6 +130,12 @@ def _read_metrics(path: Path) -> list[dict[str, Any]]:
 
 def find_runs(path: Path) -> tuple[list[Path], int | None]:
     """The run directories an input names, and the experiment's episode target if it is a root."""
+    runs, target, _ = _find_runs(path)
+    return runs, target
+
+
+def _find_runs(path: Path) -> tuple[list[Path], int | None, dict[Path, str]]:
+    """find_runs, and the configuration name of each run an experiment root lists."""
     if not path.exists():
         raise PlotError(f"{path}: no such file or directory")
     if not path.is_dir():
@@ -133,27 +143,29 @@ def find_runs(path: Path) -> tuple[list[Path], int | None]:
     if (path / EXPERIMENT_FILE).is_file():
         try:
             record = json.loads((path / EXPERIMENT_FILE).read_text())
-            runs = [path / r for c in record["configurations"] for r in c["runs"]]
+            names = {path / r: str(c["name"]) for c in record["configurations"] for r in c["runs"]}
             target = record.get("stop", {}).get("episodes")
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise PlotError(f"{path / EXPERIMENT_FILE}: unreadable ({type(exc).__name__}: {exc})") from None
-        return runs, target
+        return list(names), target, names
     if (path / CONFIG_FILE).is_file():
-        return [path], None
+        return [path], None, {}
     runs = sorted(p.parent for p in path.rglob(CONFIG_FILE))
     if not runs:
         raise PlotError(f"{path}: no run directories ({CONFIG_FILE}) found")
-    return runs, None
+    return runs, None, {}
 
 
 def load_groups(inputs: Sequence[Path]) -> tuple[list[Group], int | None]:
     """Read every run, group them by config (seed aside), and label the groups by what differs."""
     paths: list[Path] = []
     targets = set()
+    names: dict[Path, str] = {}
     for p in inputs:
-        found, target = find_runs(Path(p))
+        found, target, found_names = _find_runs(Path(p))
         paths += [r for r in found if r not in paths]
         targets.add(target)
+        names.update(found_names)
     runs = [read_run(p) for p in paths]
     groups: list[Group] = []
     for run in runs:
@@ -169,6 +181,12 @@ def load_groups(inputs: Sequence[Path]) -> tuple[list[Group], int | None]:
         if len(set(seeds)) != len(seeds):
             raise PlotError(f"{g.runs[0].path}: seed {seeds[0]} appears twice among runs with this config")
     _label(groups)
+    for g in groups:
+        # Named variants (the ablation's factors, the multiplier rules) differ in many fields at once:
+        # their configuration's name reads better than the list of every field that differs.
+        group_names = {names.get(r.path) for r in g.runs}
+        if len(g.label) > MAX_FIELD_LABEL and len(group_names) == 1 and None not in group_names:
+            g.label = group_names.pop()
     target = targets.pop() if len(targets) == 1 else None
     return groups, target
 
