@@ -261,3 +261,21 @@ def test_nonfinite_quantities_names_the_culprits(template):
     row.update(lambda_loss=float("nan"), lagrange_multiplier=-10.0)
     assert not bool(tree_is_finite(agent))
     assert nonfinite_quantities(row, agent) == ["lambda_loss", "critic_target"]
+
+
+def test_checkpoint_error_keeps_the_os_reason_from_the_middle_of_a_long_message():
+    """tensorstore sometimes puts the OS reason mid-line, before a long spec (CI met one on a full disk):
+    the one-line error keeps it although the cut drops the middle."""
+    from mjx_safe_sac.training.checkpoint import _one_line
+
+    spec = '{"driver":"zarr","metadata":{"shape":[]}' + ',"x":1' * 80 + "}"
+    message = (
+        'RESOURCE_EXHAUSTED: Error opening "zarr" driver: Error writing "totals.episodes/.zarray" in OCDBT '
+        'database at local file "/tmp/run/checkpoints/5/state/": Error writing local file "/tmp/run/d/x": '
+        f"[OS error: No space left on device] [source locations='tensorstore/kvstore/file'] {spec}"
+    )
+    line = _one_line(ValueError(message))
+    assert line.startswith("ValueError: RESOURCE_EXHAUSTED: Error opening") and " ... " in line
+    assert "No space left on device" in line and len(line) < 400
+    short = _one_line(OSError("cannot write: No space left on device"))
+    assert short == "OSError: cannot write: No space left on device"  # nothing added twice

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import re
 import sys
 import tempfile
 import zlib
@@ -99,13 +100,22 @@ def load_params(path: Path, sac: SACConfig, obs_size: int, action_size: int) -> 
 # -- whole-state checkpoints ----------------------------------------------------------------------------
 
 
+# The operating system's reason inside a tensorstore message, wherever the message puts it.
+_OS_REASON = re.compile(r"\[OS error[^\]]*\]|No space left on device|Read-only file system|Permission denied")
+
+
 def _one_line(exc: BaseException) -> str:
-    """Orbax and tensorstore errors run over many lines (a whole TensorStore spec), and their first line
-    starts with what failed and ends with why (``... No space left on device``): keep both ends."""
-    text = str(exc).strip().splitlines()
+    """Orbax and tensorstore errors run over many lines (a whole TensorStore spec). Their first line starts
+    with what failed and usually ends with why (``... No space left on device``): keep both ends. Some put
+    the reason in the middle, before a spec; it is added where the cut would drop it."""
+    whole = str(exc).strip()
+    text = whole.splitlines()
     first = (text[0] if text else "").split(" See full TensorStore details")[0]
     if len(first) > 300:
         first = f"{first[:140]} ... {first[-140:]}"
+    reason = _OS_REASON.search(whole)
+    if reason and reason.group(0).strip("[]") not in first:
+        first = f"{first} [{reason.group(0).strip('[]')}]"
     return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
 
 
