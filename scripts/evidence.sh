@@ -26,7 +26,7 @@ status() {  # prints missing, running or done for experiment root $1
 }
 
 experiment() {  # NAME ARGS...: start, resume or skip the experiment rooted at ROOT/NAME
-    local name=$1 dir="$ROOT/$1"
+    local dir="$ROOT/$1"
     shift
     case $(status "$dir") in
         done) echo "evidence: $dir is done, skipped" ;;

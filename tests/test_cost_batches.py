@@ -3,6 +3,7 @@ bad settings refused, and a real trainer run with them."""
 
 import dataclasses
 
+import costly_start
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,9 +12,8 @@ from jax.flatten_util import ravel_pytree
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac.agents.losses import init_agent, make_update
-from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig, TrainConfig
+from mjx_safe_sac.config import ConfigError, SACConfig
 from mjx_safe_sac.training import replay
-from mjx_safe_sac.training.train import make_trainer
 
 OBS, ACT = 8, 6
 
@@ -128,23 +128,11 @@ def test_the_trainer_draws_cost_balanced_batches():
     """Through the real trainer, with a still obstacle beside the home flange (costs from the start): the
     setting reaches the loop (the same seed learns other parameters than with uniform batches), every
     leaf stays finite, and lambda rises on the uniform rows' cost rate as it does with uniform batches."""
-    goal = EnvConfig().goal
-    env = EnvConfig(
-        max_episode_steps=40,
-        obstacle_speed=0.0,
-        obstacle_start_offset=tuple(c - g for c, g in zip((-0.513, 0.896, 0.237), goal)),
-    )
-    train = TrainConfig(num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096,
-                        warmup_steps=128)  # fmt: skip
     runs = {}
     for fraction in (0.0, 0.25):
         sac = SACConfig(hidden_sizes=(16, 16), batch_size=64, lambda_init=0.0, cost_batch_fraction=fraction,
                         cost_batch_candidates=1024)  # fmt: skip
-        trainer = make_trainer(Config(env=env, sac=sac, train=train))
-        state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-        iteration = jax.jit(trainer.iteration)
-        for _ in range(4):  # 256 env steps: 128 warm-up, then 16 updates
-            state, metrics, _ = iteration(state)
+        _, state, metrics = costly_start.run(sac)
         assert float(metrics["learning"]) == 1.0
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.agent))
         runs[fraction] = state.agent

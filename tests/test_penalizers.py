@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import costly_start
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -166,28 +167,13 @@ def test_the_trainer_puts_pid_on_the_env_step_clock() -> None:
     """Through the real trainer: with costs from the first step (the obstacle stands still beside the home
     flange) the PID's integral moves 8x as far per lambda step on the env-step clock (8 envs, one update
     per vector step) as on the update clock, so its lambda ends well above."""
-    from mjx_safe_sac.training.train import make_trainer
-
-    goal = EnvConfig().goal
-    env = EnvConfig(
-        max_episode_steps=40,
-        obstacle_speed=0.0,
-        obstacle_start_offset=tuple(c - g for c, g in zip((-0.513, 0.896, 0.237), goal)),
-    )
-    train = TrainConfig(num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096,
-                        warmup_steps=128)  # fmt: skip
     final = {}
     for clock in ("env_steps", "update"):
         sac = SACConfig(
             multiplier="pid", pid_kp=0.0, hidden_sizes=(16, 16), batch_size=64, lambda_clock=clock
         )
-        cfg = Config(env=env, sac=sac, train=train)
+        cfg, state, metrics = costly_start.run(sac)
         assert cfg.lambda_clock_scale == (8.0 if clock == "env_steps" else 1.0)
-        trainer = make_trainer(cfg)
-        state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-        iteration = jax.jit(trainer.iteration)
-        for _ in range(4):  # 256 env steps: 128 warm-up, then 16 updates
-            state, metrics, _ = iteration(state)
         assert float(metrics["learning"]) == 1.0
         final[clock] = float(metrics["lagrange_multiplier"])
     assert final["update"] > 0.0  # the costs were there, and the integral took them

@@ -128,14 +128,9 @@ def _read_metrics(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def find_runs(path: Path) -> tuple[list[Path], int | None]:
-    """The run directories an input names, and the experiment's episode target if it is a root."""
-    runs, target, _ = _find_runs(path)
-    return runs, target
-
-
-def _find_runs(path: Path) -> tuple[list[Path], int | None, dict[Path, str]]:
-    """find_runs, and the configuration name of each run an experiment root lists."""
+def find_runs(path: Path) -> tuple[list[Path], int | None, dict[Path, str]]:
+    """The run directories an input names, the experiment's episode target if it is a root, and the
+    configuration name of each run such a root lists."""
     if not path.exists():
         raise PlotError(f"{path}: no such file or directory")
     if not path.is_dir():
@@ -162,7 +157,7 @@ def load_groups(inputs: Sequence[Path]) -> tuple[list[Group], int | None]:
     targets = set()
     names: dict[Path, str] = {}
     for p in inputs:
-        found, target, found_names = _find_runs(Path(p))
+        found, target, found_names = find_runs(Path(p))
         paths += [r for r in found if r not in paths]
         targets.add(target)
         names.update(found_names)
