@@ -287,9 +287,7 @@ class SACConfig:
     lambda_signal: str = "cost"  # "cost": sampled c - d (the code); "qc": Q_c(s, a) - d (the paper's text)
     lambda_term_scale: float = 1.0  # the original LM code multiplied the lambda term by 10
     lambda_min: float | None = None  # a floor lambda is clipped to after each step (None: no floor)
-    # See MULTIPLIER_RULES; the pid_* fields are the "pid" rule's. "pid" since 0.5: with 1 update per 16 env
-    # steps it is what met the safe-scaling targets at 64 envs (README, "The defaults' safety").
-    multiplier: str = "pid"
+    multiplier: str = "gradient"  # see MULTIPLIER_RULES; the pid_* fields are the "pid" rule's
     pid_kp: float = 10.0  # on the smoothed error J - d
     pid_ki: float = 1.0  # integral gain per lambda step
     pid_kd: float = 0.0  # on the rise of the smoothed cost over pid_delay lambda steps
@@ -448,9 +446,7 @@ class TrainConfig:
     # per env step at any env count (with steps_per_iteration given, the nearest whole number of updates
     # per iteration, at least one). A number given here wins over env_steps_per_update.
     updates_per_step: float | None = None
-    # One update per 16 env steps over all envs (4 per vector step at 64) since 0.5; 64 before (4x cheaper,
-    # ~4x the training collisions at 64 envs; ``--protocol fast``).
-    env_steps_per_update: float = 16.0
+    env_steps_per_update: float = 64.0  # one update per 64 env steps over all envs (1 per vector step at 64)
     buffer_size: int = 300_000
     warmup_steps: int = 10_000  # env steps of uniform random actions before the policy acts
     seed: int = 0
@@ -582,7 +578,7 @@ class Config:
     @property
     def lambda_clock_scale(self) -> float:
         """The env steps one lambda step stands for on the "env_steps" clock (``num_envs /
-        updates_per_vector_step``: ``env_steps_per_update``, 16 by default); 1 on the "update" clock.
+        updates_per_vector_step``: ``env_steps_per_update``, 64 by default); 1 on the "update" clock.
         Every multiplier rule scales what it accumulates per lambda step by it (``losses.make_update``)."""
         sac, train = self.sac, self.train
         if sac.lambda_clock == "update" or train.updates_per_vector_step == 0:
@@ -595,9 +591,9 @@ class Config:
 
         On the "env_steps" clock, ``lambda_learning_rate`` is what it was in the paper's one-env code, with
         one update per env step: lambda then moved ~lr (Adam) per ``lambda_update_every`` env steps. Here
-        one update stands for ``num_envs / updates_per_step`` env steps (``env_steps_per_update``, 16 by
+        one update stands for ``num_envs / updates_per_step`` env steps (``env_steps_per_update``, 64 by
         default), so the rate is scaled by that, and lambda moves as far per env step at any env count or
-        update ratio (0.001 x 16 by default). On the "update" clock it is ``lambda_learning_rate`` as given."""
+        update ratio (0.001 x 64 by default). On the "update" clock it is ``lambda_learning_rate`` as given."""
         return self.sac.lambda_learning_rate * self.lambda_clock_scale
 
     @property

@@ -1,7 +1,5 @@
-"""Named sets of settings: ``default`` (the config's own defaults), ``paper`` (what the authors' code did,
-read from their notebooks, so a run can be compared with the paper's numbers on its own terms) and ``fast``
-(the defaults before 0.5: the gradient rule and one update per 64 env steps, a quarter of the updates at
-about four times the training-time collisions; what RESULTS.md's 0.3/0.4 sections ran).
+"""Named sets of settings: ``default`` (the config's own defaults) and ``paper`` (what the authors' code did,
+read from their notebooks, so a run can be compared with the paper's numbers on its own terms).
 
 A protocol only chooses values of ordinary config fields, each of which also has its own flag; flags given
 on the command line win over the protocol. Some values depend on the method (the original ran LM and the
@@ -15,11 +13,7 @@ from typing import Any
 
 from mjx_safe_sac.config import METHODS, MULTIPLIER_RULES, Config, ConfigError
 
-PROTOCOLS = ("default", "paper", "fast")
-
-# The learning budget the paper protocol and the 0.4 defaults were measured at: the gradient rule, one update
-# per 64 env steps (the original code made one update per env step, 64x the cost; the ablation's utd_1_1).
-_FAST_TRAIN = {"env_steps_per_update": 64.0, "updates_per_step": None}
+PROTOCOLS = ("default", "paper")
 
 
 def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
@@ -30,8 +24,6 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
         raise ConfigError(f"method: unknown method {method!r}, expected one of {METHODS}")
     if protocol == "default":
         return {}
-    if protocol == "fast":
-        return {"sac": {"multiplier": "gradient"}, "train": dict(_FAST_TRAIN)}
     lagrangian = method == "lagrangian"
     return {
         "sac": {
@@ -41,7 +33,6 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             "hidden_sizes": (128, 128, 128),
             "network_init": "xavier",
             "independent_targets": True,
-            "multiplier": "gradient",  # Adam on lambda's loss
         },
         "env": {
             # EE within 0.03 m of the nearest vertex of a radius-0.08 m sphere mesh around the target
@@ -49,8 +40,7 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             "goal_shell_radius": 0.08,
             "max_episode_steps": 5000 if lagrangian else 3000,
         },
-        # No random warm-up; learning starts at batch_size (256) transitions.
-        "train": {"warmup_steps": 0, **_FAST_TRAIN},
+        "train": {"warmup_steps": 0},  # no random warm-up; learning starts at batch_size (256) transitions
     }
 
 
@@ -65,7 +55,7 @@ Overrides = dict[str, dict[str, Any]]
 
 
 def _factor_utd(env_steps_per_update: float) -> Any:
-    """One update per ``env_steps_per_update`` env steps (16 by default) at any env count; an explicit
+    """One update per ``env_steps_per_update`` env steps (64 by default) at any env count; an explicit
     ``updates_per_step`` of the base is dropped, or it would win."""
 
     def overrides_for(method: str, base: Config) -> Overrides:
@@ -79,8 +69,6 @@ def _factor_utd(env_steps_per_update: float) -> Any:
 ABLATION_FACTORS: dict[str, Any] = {
     "defaults": lambda method, base: {},
     "lambda_clock_update": lambda method, base: {"sac": {"lambda_clock": "update"}},
-    "multiplier_gradient": lambda method, base: {"sac": {"multiplier": "gradient"}},
-    "utd_1_64": _factor_utd(64.0),
     "utd_1_8": _factor_utd(8.0),
     "utd_1_1": _factor_utd(1.0),
     "entropy_joint": lambda method, base: {"sac": {"entropy_units": "joint"}},

@@ -261,10 +261,9 @@ def add_protocol_option(parser: argparse.ArgumentParser) -> None:
         "--protocol",
         choices=protocols.PROTOCOLS,
         default=None,
-        help="a named set of settings under the flags given: default; paper (the original code's: LM "
+        help="a named set of settings under the flags given: default, or paper (the original code's: LM "
         "x10, entropy in joint units, its goal region and time limits, no warm-up, 3 x 128 Xavier networks, "
-        "the gradient rule, lambda on the env-step clock, one update per 64 env steps); or fast (the defaults "
-        "before 0.5: the gradient rule and one update per 64 env steps, a quarter of the updates; see README)",
+        "lambda on the env-step clock; see README)",
     )
 
 

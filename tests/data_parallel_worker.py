@@ -4,7 +4,6 @@ differences and facts; the test asserts on them."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 
@@ -23,7 +22,7 @@ from mjx_safe_sac.training.replay import Transition  # noqa: E402
 from mjx_safe_sac.training.train import DEVICE_AXIS, device_mesh, make_trainer  # noqa: E402
 
 P = jax.sharding.PartitionSpec
-SAC = SACConfig(batch_size=64, hidden_sizes=(32, 32), multiplier="gradient")  # lambda_sum_check needs Adam
+SAC = SACConfig(batch_size=64, hidden_sizes=(32, 32))
 OBS, ACT = 48, 6
 
 
@@ -91,7 +90,7 @@ def lambda_sum_check(agent, key: jax.Array, batch: Transition, mesh) -> dict:
     batch = batch._replace(cost=jnp.zeros_like(batch.cost))  # 32 transitions per device, 64 in all
     lam = float(agent.lagrange_multiplier)
     grad_sum = float(jax.nn.sigmoid(SAC.softplus_beta * lam)) * 64 * SAC.cost_limit
-    cfg = dataclasses.replace(SAC, lambda_weight_decay=0.75 * grad_sum / abs(lam))
+    cfg = SACConfig(batch_size=64, hidden_sizes=(32, 32), lambda_weight_decay=0.75 * grad_sum / abs(lam))
     parallel = make_update(cfg, ACT, axis_name=DEVICE_AXIS, lambda_clock_scale=10.0)
     fn = jax.shard_map(
         lambda agent, batch, key: parallel(agent, jax.tree.map(lambda x: x[0], batch), key),

@@ -17,27 +17,23 @@ def train(**kwargs) -> TrainConfig:
     return TrainConfig(**kwargs)
 
 
-def test_defaults_at_64_envs() -> None:
+def test_defaults_at_64_envs_are_the_runs_before_the_automatic_ratio() -> None:
     tc = TrainConfig()
-    assert (tc.vector_steps_per_iteration, tc.updates_per_vector_step) == (16, 4.0)
-    assert (tc.env_steps_per_iteration, tc.updates_per_iteration) == (1024, 64)
-    # The defaults before 0.5 (``--protocol fast``): one update per vector step at 64 envs.
-    fast = train(env_steps_per_update=64.0)
-    assert (fast.vector_steps_per_iteration, fast.updates_per_iteration) == (16, 16)
+    assert (tc.vector_steps_per_iteration, tc.updates_per_vector_step) == (16, 1.0)
+    assert (tc.env_steps_per_iteration, tc.updates_per_iteration) == (1024, 16)
 
 
-@pytest.mark.parametrize("ratio", [16, 64])
 @pytest.mark.parametrize("num_envs", [1, 3, 4, 16, 100, 256, 1024, 1000, 4096])
-def test_one_update_per_ratio_env_steps_at_any_env_count(num_envs: int, ratio: int) -> None:
-    tc = train(num_envs=num_envs, env_steps_per_update=float(ratio))
-    assert Fraction(tc.updates_per_iteration, tc.env_steps_per_iteration) == Fraction(1, ratio)
-    # An iteration is about ITERATION_ENV_STEPS env steps: the smallest multiple of ratio / gcd(num_envs,
-    # ratio) vector steps (what makes num_envs x steps / ratio whole) at or above the ~1,024-env-step length.
+def test_one_update_per_64_env_steps_at_any_env_count(num_envs: int) -> None:
+    tc = train(num_envs=num_envs)
+    assert Fraction(tc.updates_per_iteration, tc.env_steps_per_iteration) == Fraction(1, 64)
+    # An iteration is about ITERATION_ENV_STEPS env steps: the smallest multiple of 64 / gcd(num_envs, 64)
+    # vector steps (what makes num_envs x steps / 64 whole) at or above the ~1,024-env-step length.
     wanted = max(1, round(ITERATION_ENV_STEPS / num_envs))
-    step = ratio // math.gcd(num_envs, ratio)
+    step = 64 // math.gcd(num_envs, 64)
     assert tc.vector_steps_per_iteration == -(-wanted // step) * step
     # lambda's rate per lambda step is the same, so it moves as far per env step at any env count.
-    assert Config(train=tc).lambda_learning_rate_per_step == pytest.approx(0.001 * ratio)
+    assert Config(train=tc).lambda_learning_rate_per_step == pytest.approx(0.064)
 
 
 def test_the_ratio_is_a_field_and_explicit_values_win() -> None:
@@ -57,7 +53,7 @@ def test_a_given_iteration_length_gets_the_nearest_whole_number_of_updates(num_e
     """A tiny run (2 envs, 16 vector steps: 32 env steps, half an update at 1 per 64) still trains: the
     iteration's updates are rounded to the nearest whole number, at least one, and lambda's rate follows
     the ratio actually used."""
-    tc = train(num_envs=num_envs, steps_per_iteration=steps, env_steps_per_update=64.0)
+    tc = train(num_envs=num_envs, steps_per_iteration=steps)
     assert (tc.vector_steps_per_iteration, tc.updates_per_iteration) == (steps, updates)
     env_steps_per_update = num_envs * steps / updates
     assert Config(train=tc).lambda_learning_rate_per_step == pytest.approx(0.001 * env_steps_per_update)
@@ -93,4 +89,4 @@ def test_a_config_json_written_before_the_automatic_ratio_reads_as_it_ran() -> N
 
 def test_replacing_num_envs_rescales_the_automatic_values() -> None:
     tc = dataclasses.replace(TrainConfig(), num_envs=4096, buffer_size=300_000)
-    assert (tc.vector_steps_per_iteration, tc.updates_per_iteration) == (1, 256)
+    assert (tc.vector_steps_per_iteration, tc.updates_per_iteration) == (1, 64)

@@ -268,12 +268,6 @@ def test_ablation_plan_sets_each_factor(tmp_path):
     assert configs["scalarized-lambda_clock_update"].sac.lambda_clock == "update"
     assert configs["scalarized-utd_1_8"].train.updates_per_vector_step == 8.0  # 64 envs: 1 per 8 env steps
     assert configs["scalarized-utd_1_1"].train.updates_per_vector_step == 64.0
-    assert configs["scalarized-utd_1_64"].train.updates_per_vector_step == 1.0  # the 0.4 default
-    assert configs["lagrangian-multiplier_gradient"].sac.multiplier == "gradient"
-    assert base.sac.multiplier == "pid" and base.train.updates_per_vector_step == 4.0
-    # the paper protocol's learning budget: the gradient rule at 1 per 64 env steps
-    assert configs["scalarized-paper"].sac.multiplier == "gradient"
-    assert configs["scalarized-paper"].train.updates_per_vector_step == 1.0
     assert configs["lagrangian-entropy_joint"].sac.entropy_units == "joint"
     assert configs["lagrangian-goal_shell"].env.goal_shell_radius == 0.08
     assert configs["scalarized-phase_random"].env.obstacle_phase == "random"
@@ -352,8 +346,7 @@ def test_safe_scaling_runs_and_its_table_recounts_the_episodes(tmp_path):
     runs = {n: root / f"scalarized-envs{n}" / "seed0" for n in (4, 8)}
     for n, run in runs.items():
         tc = Config.from_dict(json.loads((run / "config.json").read_text())).train
-        # the default ratio (1 per 16) at both counts
-        assert tc.num_envs == n and tc.updates_per_iteration * 16 == tc.env_steps_per_iteration
+        assert tc.num_envs == n and tc.updates_per_iteration * 64 == tc.env_steps_per_iteration  # 1 per 64
     out = tmp_path / "figures"
     assert plots.main([str(root), "--out", str(out), "--window", "4"]) == 0
     assert (out / "scaling.png").stat().st_size > 10_000

@@ -20,11 +20,9 @@ OBS, ACT = 48, 6
 
 def config(num_envs: int, clock: str, **train) -> Config:
     # The defaults that decide when lambda can rise (lambda_init -10, 10,000 warm-up steps, which give the
-    # buffer its first costs), with small networks and batch so that one env's updates stay quick; the
-    # gradient rule (Adam on lambda's loss, whose rate the clock scales) at one update per 64 env steps.
-    train.setdefault("env_steps_per_update", 64.0)
+    # buffer its first costs), with small networks and batch so that one env's 30k updates stay quick.
     return Config(
-        sac=SACConfig(lambda_clock=clock, hidden_sizes=(16, 16), batch_size=128, multiplier="gradient"),
+        sac=SACConfig(lambda_clock=clock, hidden_sizes=(16, 16), batch_size=128),
         train=TrainConfig(num_envs=num_envs, buffer_size=100_000, **train),
     )
 
@@ -47,7 +45,7 @@ def test_rate_per_lambda_step(num_envs, updates_per_step, clock, rate) -> None:
 def test_first_adam_step_moves_lambda_by_the_scaled_rate() -> None:
     """Adam's first step is lr * sign(gradient): lambda moves by exactly the config's rate times the clock
     scale the trainer passes (1 and 64: the update clock, and 64 envs with one update per vector step)."""
-    sac = SACConfig(lambda_update_every=1, hidden_sizes=(8,), batch_size=4, multiplier="gradient")
+    sac = SACConfig(lambda_update_every=1, hidden_sizes=(8,), batch_size=4)
     agent = init_agent(sac, OBS, ACT, jax.random.PRNGKey(0))
     batch = Transition(
         obs=jnp.zeros((4, OBS)), action=jnp.zeros((4, ACT)), reward=jnp.zeros(4), cost=jnp.ones(4),
@@ -67,12 +65,7 @@ def test_lambda_min_is_a_floor() -> None:
     )  # fmt: skip
     for floor in (None, 0.0):
         sac = SACConfig(
-            lambda_update_every=1,
-            hidden_sizes=(8,),
-            batch_size=4,
-            lambda_init=0.0,
-            lambda_min=floor,
-            multiplier="gradient",
+            lambda_update_every=1, hidden_sizes=(8,), batch_size=4, lambda_init=0.0, lambda_min=floor
         )
         agent = init_agent(sac, OBS, ACT, jax.random.PRNGKey(0))
         update = jax.jit(make_update(sac, ACT, lambda_clock_scale=100.0))  # Adam at 0.001 x 100

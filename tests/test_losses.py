@@ -22,10 +22,7 @@ from mjx_safe_sac.config import SACConfig
 from mjx_safe_sac.training.replay import Transition
 
 OBS, ACT, B = 48, 6, 32
-# The paper's rule (Adam on lambda's loss, Eq. 11), which the hand computations below follow.
-CFG = SACConfig(
-    hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, lambda_init=0.7, multiplier="gradient"
-)
+CFG = SACConfig(hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, lambda_init=0.7)
 
 
 def mlp_np(params: dict, x: np.ndarray) -> np.ndarray:

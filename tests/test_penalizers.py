@@ -59,13 +59,9 @@ def _batch(cost: float) -> Transition:
     )  # fmt: skip
 
 
-def test_the_pid_rule_is_the_default_and_the_gradient_rule_starts_at_lambda_init() -> None:
-    assert SACConfig().multiplier == "pid"
-    assert (
-        float(init_agent(SACConfig(hidden_sizes=(8,)), 48, 6, jax.random.PRNGKey(0)).lagrange_multiplier)
-        == 0.0
-    )
-    agent = init_agent(SACConfig(hidden_sizes=(8,), multiplier="gradient"), 48, 6, jax.random.PRNGKey(0))
+def test_the_gradient_rule_is_the_default() -> None:
+    assert SACConfig().multiplier == "gradient"
+    agent = init_agent(SACConfig(hidden_sizes=(8,)), 48, 6, jax.random.PRNGKey(0))
     assert float(agent.lagrange_multiplier) == -10.0  # lambda_init, Adam's state beside it
 
 
@@ -110,7 +106,7 @@ def test_augmented_steps_match_a_hand_computation() -> None:
 @pytest.mark.parametrize("rule", ["pid", "augmented"])
 def test_on_the_env_step_clock_the_accumulating_terms_scale(rule: str) -> None:
     """With clock_scale k the PID integral and the augmented step (and c's growth) move k times as far
-    per lambda step; the clock's k is the env steps per update (16 at the defaults, 1 per update)."""
+    per lambda step; the clock's k is the env steps per update (64 at the defaults, 1 per update)."""
     rates, k = [0.12, 0.3, 0.0, 0.0, 0.2], 0.25  # k < 1 keeps the PID below its cap of 1
     lam, got = jnp.zeros(()), []
     state = penalizers.pid_init(PID) if rule == "pid" else penalizers.augmented_init(AUGMENTED)
@@ -124,8 +120,8 @@ def test_on_the_env_step_clock_the_accumulating_terms_scale(rule: str) -> None:
     hand = by_hand if rule == "pid" else augmented_by_hand
     np.testing.assert_allclose(got, hand(rates, k), rtol=1e-5, atol=1e-6)
     assert not np.allclose(got, hand(rates, 1.0))  # the scale changed the steps
-    assert Config().lambda_clock_scale == 16.0
-    assert Config(train=TrainConfig(num_envs=1024)).lambda_clock_scale == 16.0  # 64 updates per vector step
+    assert Config().lambda_clock_scale == 64.0
+    assert Config(train=TrainConfig(num_envs=1024)).lambda_clock_scale == 64.0  # 16 updates per vector step
     assert Config(sac=SACConfig(lambda_clock="update")).lambda_clock_scale == 1.0
 
 

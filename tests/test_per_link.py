@@ -22,10 +22,7 @@ from mjx_safe_sac.envs import task
 from mjx_safe_sac.training.replay import Transition, init_buffer
 
 OBS, ACT, B, K = 48, 6, 32, 6
-# The paper's rule (Adam on lambda's loss) unless a test names another.
-SCALAR = SACConfig(
-    hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, lambda_init=0.7, multiplier="gradient"
-)
+SCALAR = SACConfig(hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, lambda_init=0.7)
 PER_LINK = dataclasses.replace(SCALAR, per_link_lambda=True)
 
 
@@ -404,7 +401,7 @@ RUN = Config(
         obstacle_speed=0.0,
         obstacle_start_offset=tuple(c - g for c, g in zip(_CENTRE, EnvConfig().goal)),
     ),
-    sac=SACConfig(hidden_sizes=(32, 32), batch_size=64, per_link_lambda=True, multiplier="gradient"),
+    sac=SACConfig(hidden_sizes=(32, 32), batch_size=64, per_link_lambda=True),
     train=TrainConfig(
         num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096, warmup_steps=256
     ),

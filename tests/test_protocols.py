@@ -37,11 +37,6 @@ def test_paper_protocol_per_method_and_flags_win() -> None:
         assert cfg.sac.hidden_sizes == (128, 128, 128) and cfg.sac.network_init == "xavier"
         assert cfg.sac.independent_targets and cfg.train.warmup_steps == 0
         assert (cfg.env.goal_tolerance, cfg.env.goal_shell_radius) == (0.03, 0.08)
-        # the learning budget it was measured at, not the 0.5 defaults' (PID, 1 update per 16 env steps)
-        assert (
-            cfg.sac.multiplier == "gradient"
-            and cfg.train.updates_per_iteration * 64 == cfg.train.env_steps_per_iteration
-        )
     assert (scalarized.env.max_episode_steps, scalarized.sac.lambda_term_scale) == (3000, 1.0)
     assert (lagrangian.env.max_episode_steps, lagrangian.sac.lambda_term_scale) == (5000, 10.0)
     # A flag given on the command line wins over the protocol; the default protocol is the defaults.
@@ -49,20 +44,6 @@ def test_paper_protocol_per_method_and_flags_win() -> None:
     assert cli_config("--protocol", "default") == cli_config() == Config()
     with pytest.raises(ConfigError, match="protocol"):
         protocols.overrides("papr", "scalarized")
-
-
-def test_fast_protocol_is_the_defaults_before_0_5() -> None:
-    fast, default = cli_config("--protocol", "fast"), Config()
-    assert (default.sac.multiplier, default.train.env_steps_per_update) == ("pid", 16.0)
-    assert fast.sac.multiplier == "gradient" and fast.train.updates_per_iteration == 16  # 1 per vector step
-    # only those two fields differ; a flag still wins
-    assert (
-        protocols.apply_overrides(
-            fast, {"sac": {"multiplier": "pid"}, "train": {"env_steps_per_update": 16.0}}
-        )
-        == default
-    )
-    assert cli_config("--protocol", "fast", "--env-steps-per-update", "8").train.updates_per_iteration == 128
 
 
 def test_experiment_protocol_is_applied_per_method(tmp_path: Path) -> None:

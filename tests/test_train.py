@@ -18,7 +18,7 @@ from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
 MAX_STEPS = 64
 CFG = Config(
-    sac=SACConfig(hidden_sizes=(32, 32), batch_size=64, learning_rate=1e-3, multiplier="gradient"),
+    sac=SACConfig(hidden_sizes=(32, 32), batch_size=64, learning_rate=1e-3),
     train=TrainConfig(
         num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096, warmup_steps=256, seed=3
     ),

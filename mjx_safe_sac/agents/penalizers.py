@@ -29,7 +29,7 @@
   penalty adds is a step that grows over training. Untuned, like the PID gains.
 
 On the env-step clock (``lambda_clock = "env_steps"``, the default) one lambda step stands for
-``clock_scale = env_steps_per_update`` env steps (16 by default), as the paper's one-env code took one per
+``clock_scale = env_steps_per_update`` env steps (64 by default), as the paper's one-env code took one per
 env step: the accumulating parts take that many times their step (the PID integral, ``k_i`` times
 ``clock_scale``; the augmented step, ``c`` times ``clock_scale``, and c's growth ``growth ** clock_scale``),
 so lambda moves as far per env step at any env count, as the gradient rule's Adam rate is scaled. The PID's
