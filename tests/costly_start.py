@@ -1,16 +1,18 @@
-"""A short real training run where costs come from the first step: the obstacle stands still beside the
-home flange. Shared by the tests that check what the trainer does with costs (penalizers, cost batches)."""
+"""A short real training run where costs come from the first step: the obstacle stands still 0.27 m beside
+the home flange, so the wrist and flange points start every episode inside H (not inside O) and the upper
+arm's centre of mass, 0.8 m away, never gets near. Shared by the tests that check what the trainer does with
+costs (penalizers, cost batches, per-link multipliers)."""
 
 import jax
 
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig, TrainConfig
 from mjx_safe_sac.training.train import make_trainer
 
-HOME_FLANGE = (-0.513, 0.896, 0.237)
+OBSTACLE_CENTRE = (-0.513, 0.896, 0.237)
 ENV = EnvConfig(
     max_episode_steps=40,
     obstacle_speed=0.0,
-    obstacle_start_offset=tuple(c - g for c, g in zip(HOME_FLANGE, EnvConfig().goal)),
+    obstacle_start_offset=tuple(c - g for c, g in zip(OBSTACLE_CENTRE, EnvConfig().goal)),
 )
 # 8 envs, one update per vector step: 4 iterations are 256 env steps, 128 of warm-up, then 16 updates.
 TRAIN = TrainConfig(

@@ -404,9 +404,16 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path, capsy
     assert exc.value.code == 2 and "sac.alpha was 0.3" in err, err
     assert (part / "lagrangian" / "seed1" / "metrics.jsonl").read_bytes() == rows_before
     config_file.write_text(original)
+    # The killed sitting's wall-clock, as its checkpoint carries it: the resumed configuration counts it.
+    lagrangian_dir = part / "lagrangian"
+    killed = checkpoint.read_meta(lagrangian_dir, checkpoint.checkpoint_steps(lagrangian_dir)[-1])
+    killed_wall_s = killed["config"]["wall_clock_s"]
     assert main(["--resume", str(part), "--quiet"]) == 0
     record = json.loads((part / EXPERIMENT_FILE).read_text())
     assert record["status"] == "done" and [c["status"] for c in record["configurations"]] == ["done", "done"]
+    resumed = record["configurations"][1]
+    assert resumed["wall_clock_s"] >= killed_wall_s + resumed["compile_s"] > 0
+    assert resumed["wall_clock_s"] >= resumed["train_s"] + resumed["compile_s"]
     assert not checkpoints.exists()
     for method in ("scalarized", "lagrangian"):
         for seed in (0, 1):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import costly_start
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -392,15 +393,9 @@ def test_per_link_params_round_trip(tmp_path) -> None:
 
 # -- a short run ------------------------------------------------------------------------------------------------
 
-# The obstacle stands still 0.27 m beside the home flange: the wrist and flange points start every episode
-# inside H (not inside O), the upper arm's centre of mass (link 0) is 0.8 m away and never gets near.
-_CENTRE = (-0.513, 0.896, 0.237)
+# costly_start's still obstacle: the wrist and flange points start every episode inside H, link 0 never.
 RUN = Config(
-    env=EnvConfig(
-        max_episode_steps=40,
-        obstacle_speed=0.0,
-        obstacle_start_offset=tuple(c - g for c, g in zip(_CENTRE, EnvConfig().goal)),
-    ),
+    env=costly_start.ENV,
     sac=SACConfig(hidden_sizes=(32, 32), batch_size=64, per_link_lambda=True),
     train=TrainConfig(
         num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096, warmup_steps=256

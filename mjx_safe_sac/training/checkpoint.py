@@ -113,9 +113,10 @@ def _one_line(exc: BaseException) -> str:
     first = (text[0] if text else "").split(" See full TensorStore details")[0]
     if len(first) > 300:
         first = f"{first[:140]} ... {first[-140:]}"
-    reason = _OS_REASON.search(whole)
-    if reason and reason.group(0).strip("[]") not in first:
-        first = f"{first} [{reason.group(0).strip('[]')}]"
+    found = _OS_REASON.search(whole)
+    reason = found.group(0).strip("[]") if found else ""
+    if reason and reason not in first:
+        first = f"{first} [{reason}]"
     return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
 
 

@@ -229,7 +229,9 @@ def run_group(
     slots, sharding = seed_sharding(len(group.seeds))
     padding = (group.seeds[-1],) * (slots - len(group.seeds))  # computed, never written
     seeds = (*group.seeds, *padding)
-    done_iterations, earlier_train_s = 0, 0.0
+    # Training and wall-clock time of earlier sittings, carried in the checkpoint, so that a configuration
+    # resumed across sessions reports its whole cost.
+    done_iterations, earlier_train_s, earlier_wall_s = 0, 0.0, 0.0
     if saved:
         _check_same_configs(group, dirs)
         step = saved[-1]
@@ -254,7 +256,9 @@ def run_group(
                 metrics_lib.truncate(d / metrics_lib.EPISODES_FILE, keep_episodes)
         except (checkpoint.CheckpointError, metrics_lib.RunFilesError) as exc:
             raise ResumeError(f"--resume: {exc}") from None
-        done_iterations, earlier_train_s = step, float(meta["config"].get("train_s", 0.0))
+        done_iterations = step
+        earlier_train_s = float(meta["config"].get("train_s", 0.0))
+        earlier_wall_s = float(meta["config"].get("wall_clock_s", 0.0))
         if not quiet:
             print(f"[{label}] resuming from its checkpoint at iteration {step:,}", flush=True)
     else:
@@ -312,9 +316,13 @@ def run_group(
             if done_iterations % checkpoint_every == 0 and done_iterations < tc.num_iterations:
                 for logger in loggers:
                     logger.sync()  # the rows a checkpoint vouches for are on disk before it is
-                so_far = earlier_train_s + time.perf_counter() - t_train
+                now = time.perf_counter()
+                so_far = {
+                    "train_s": earlier_train_s + now - t_train,
+                    "wall_clock_s": earlier_wall_s + now - t_start,
+                }
                 real_seeds = jax.tree.map(lambda x: x[: len(dirs)], state) if padding else state
-                checkpoint.save_checkpoint(manager, real_seeds, {"group": group.name, "train_s": so_far})
+                checkpoint.save_checkpoint(manager, real_seeds, {"group": group.name, **so_far})
         train_s = earlier_train_s + time.perf_counter() - t_train
         if not quiet:
             print(
@@ -335,7 +343,7 @@ def run_group(
     shutil.rmtree(checkpoint.checkpoint_dir(group_dir), ignore_errors=True)
     learning_rates = [r for r in rates if r[1] > 0] or rates
     return {
-        "wall_clock_s": time.perf_counter() - t_start,
+        "wall_clock_s": earlier_wall_s + time.perf_counter() - t_start,
         "devices": 1 if sharding is None else len(sharding.mesh.devices),
         "seed_slots": slots,
         "compile_s": compile_s,
