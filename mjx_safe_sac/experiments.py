@@ -27,9 +27,11 @@ and discarded). Each seed gets its own run directory,
 episodes.csv, params.msgpack), so plots and evaluation treat both alike. ``ROOT/experiment.json``
 records the expansion, the machine, and the wall-clock time of each configuration.
 
-Stopping: ``--episodes N`` stops a configuration once every seed has finished N episodes (checked on the
-host between iterations); ``--total-steps`` caps the env steps per seed. When the run stops, each seed's
-config.json gets ``total_steps`` = the env steps it actually ran, so that config describes the run.
+Stopping: ``--episodes N`` stops each seed once it has finished N episodes (checked on the host between
+iterations): it leaves the program there, and the seeds still short of N go on in a program recompiled
+without it, so its share of the devices goes to them; ``--total-steps`` caps the env steps per seed. When a
+seed stops, its config.json gets ``total_steps`` = the env steps it actually ran, so that config describes
+the run, and its params.msgpack is the policy at that step.
 
 Same seed, same numbers? An experiment rerun gives the same files bit for bit. ``train.py`` with a seed's
 config.json runs the same computation but not bit for bit: XLA:CPU fuses the update differently once it
@@ -81,7 +83,7 @@ PROG = "python -m mjx_safe_sac.experiments"
 
 EXPERIMENT_HELP = {
     "seeds": "seed count N (seeds 0..N-1), or a list: '0 3 7' or '0,3,7' ('7,' is seed 7 alone) (default: 5)",
-    "episodes": "stop once every seed has finished this many episodes (default: the paper's, {paper:,}, "
+    "episodes": "stop each seed once it has finished this many episodes (default: the paper's, {paper:,}, "
     "unless --total-steps is given)",
     "total_steps": "env steps per seed at most (default: enough to finish --episodes for certain)",
     "out": "experiment root: ROOT/experiment.json and ROOT/CONFIG/seedS run directories "

@@ -49,16 +49,20 @@ def test_compare_writes_experiment_and_runs(tiny_compare):
         assert conf["status"] == "done" and conf["reached_episodes"]
         assert conf["wall_clock_s"] >= conf["train_s"] + conf["compile_s"] > 0
         assert all(e >= 12 for e in conf["episodes_per_seed"])
-        assert conf["env_steps_per_seed"] <= 1216  # stopped on episodes (1,200 rounded up to an iteration)
+        # Each seed stopped on its own episodes (1,200 env steps at most, rounded up to an iteration).
+        assert all(s <= 1216 for s in conf["env_steps_per_seed"])
+        assert max(conf["env_steps_per_seed"]) == conf["iterations"] * 64
         assert conf["runs"] == [f"{conf['name']}/seed0", f"{conf['name']}/seed1"]
         for seed, rel in enumerate(conf["runs"]):
             run = tiny_compare / rel
             cfg = Config.from_dict(json.loads((run / "config.json").read_text()))
             assert cfg.train.seed == seed and cfg.sac.method == conf["name"]
-            assert cfg.train.total_steps == conf["env_steps_per_seed"]  # what it ran
+            assert cfg.train.total_steps == conf["env_steps_per_seed"][seed]  # what it ran
             rows = read_metrics(run)
-            assert len(rows) == conf["iterations"] == cfg.train.num_iterations
+            assert len(rows) == cfg.train.num_iterations
             assert rows[-1]["cum_episodes"] == len(read_episodes(run)) == conf["episodes_per_seed"][seed]
+            # It left the program at the first iteration at which it had its 12 episodes.
+            assert rows[-1]["cum_episodes"] >= 12 and (len(rows) == 1 or rows[-2]["cum_episodes"] < 12)
             assert TIMING_KEYS <= rows[-1].keys()
             params = checkpoint.load_params(run / checkpoint.PARAMS_FILE, cfg.sac, 48, 6)
             assert set(params) >= {"actor_params", "lagrange_multiplier"}
@@ -432,6 +436,61 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path, capsy
             main(bad)
         err = capsys.readouterr().err.strip()
         assert exc.value.code == 2 and message in err and "\n" not in err, (bad, err)
+
+
+# A wide goal (0.3 m) makes some random-policy episodes end early at the goal, and which ones differs by
+# seed: seed 1 has its 13th episode about 900 env steps before seeds 0 and 2 (the others run to the limit).
+UNEVEN = [
+    "compare", "--methods", "scalarized", "--seeds", "3", "--num-envs", "4", "--total-steps", "4096",
+    "--episodes", "13", "--steps-per-iteration", "16", "--updates-per-step", "1", "--buffer-size", "4096",
+    "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16", "--max-episode-steps", "200",
+    "--goal-tolerance", "0.3", "--checkpoint-every", "1", "--quiet",
+]  # fmt: skip
+
+
+def test_a_finished_seed_leaves_and_a_stop_after_it_resumes_to_the_same_runs(tmp_path, monkeypatch):
+    """Each seed stops at its own 13th episode, the others go on without it; an experiment interrupted
+    (Ctrl-C) just after a checkpoint written once a seed had left resumes to the uninterrupted files."""
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert main([*UNEVEN, "--out", str(whole)]) == 0
+    conf = json.loads((whole / EXPERIMENT_FILE).read_text())["configurations"][0]
+    steps = conf["env_steps_per_seed"]
+    assert steps[1] < min(steps[0], steps[2]), steps  # the premise: seed 1 finishes first
+    assert conf["reached_episodes"] and conf["iterations"] * 64 == max(steps)
+    for seed in range(3):
+        run = whole / "scalarized" / f"seed{seed}"
+        rows = read_metrics(run)
+        assert len(rows) * 64 == steps[seed] == rows[-1]["env_steps"]
+        assert rows[-1]["cum_episodes"] >= 13 > rows[-2]["cum_episodes"]  # it left at its 13th episode
+        assert (
+            Config.from_dict(json.loads((run / "config.json").read_text())).train.total_steps == steps[seed]
+        )
+
+    save = checkpoint.save_checkpoint
+    seen: list[dict] = []
+
+    def save_then_stop(manager, state, config):  # a Ctrl-C right after the first checkpoint with a seed gone
+        step = save(manager, state, config)
+        seen.append(config)
+        if config["finished"]:
+            raise KeyboardInterrupt
+        return step
+
+    monkeypatch.setattr(checkpoint, "save_checkpoint", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        main([*UNEVEN, "--out", str(part)])
+    assert seen[-1]["active"] == [0, 2] and list(seen[-1]["finished"]) == ["1"]
+    monkeypatch.setattr(checkpoint, "save_checkpoint", save)
+    assert main(["--resume", str(part), "--quiet"]) == 0
+    resumed = json.loads((part / EXPERIMENT_FILE).read_text())["configurations"][0]
+    assert (
+        resumed["env_steps_per_seed"] == steps and resumed["episodes_per_seed"] == conf["episodes_per_seed"]
+    )
+    for seed in range(3):
+        a, b = whole / "scalarized" / f"seed{seed}", part / "scalarized" / f"seed{seed}"
+        assert _rows_without_timing(a / "metrics.jsonl") == _rows_without_timing(b / "metrics.jsonl")
+        assert (a / "episodes.csv").read_text() == (b / "episodes.csv").read_text()
+        assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
 
 
 # -- generalisation -------------------------------------------------------------------------------------

@@ -200,7 +200,10 @@ def run_group(
 ) -> dict:
     """Train all seeds of one configuration as one vmapped, jitted program; write one run dir per seed.
 
-    Every ``checkpoint_every`` iterations the whole vmapped state is checkpointed in ROOT/CONFIG/checkpoints
+    With an episode stop, a seed that has finished its episodes leaves the program there (its parameters
+    and config.json written at that step) and the others go on, recompiled for the smaller seed axis: its
+    slots go to the seeds still short, instead of to training that no table counts. Every
+    ``checkpoint_every`` iterations the seeds still training are checkpointed in ROOT/CONFIG/checkpoints
     (the newest kept, all removed once the configuration is done). With ``resume``, a configuration with a
     checkpoint continues from it, its seeds' rows cut back to it; one without starts afresh."""
     import jax
@@ -222,13 +225,9 @@ def run_group(
         _start_afresh(group, dirs)
 
     trainer = make_trainer(group.config)
-    # init runs once, so it need not be vmapped: jit(vmap(init)) takes ~5x longer to compile (batched
-    # network initialisers) than jit(init), and stacking per-seed states makes them bit-identical to
-    # train.py's initial states by construction.
-    init = jax.jit(trainer.init)
-    slots, sharding = seed_sharding(len(group.seeds))
-    padding = (group.seeds[-1],) * (slots - len(group.seeds))  # computed, never written
-    seeds = (*group.seeds, *padding)
+    # Positions (in group.seeds) of the seeds still training, and what each finished seed ran.
+    active = list(range(len(group.seeds)))
+    finished: dict[int, dict[str, int]] = {}
     # Training and wall-clock time of earlier sittings, carried in the checkpoint, so that a configuration
     # resumed across sessions reports its whole cost.
     done_iterations, earlier_train_s, earlier_wall_s = 0, 0.0, 0.0
@@ -237,123 +236,176 @@ def run_group(
         step = saved[-1]
         try:
             meta = checkpoint.read_meta(group_dir, step)
-            # A checkpoint holds the real seeds only, so it resumes on any device count: the padding
-            # slots are copies of the last seed again.
+            active = [int(i) for i in meta["config"].get("active", active)]
+            finished = {int(i): v for i, v in meta["config"].get("finished", {}).items()}
+            # A checkpoint holds the seeds still training only, so it resumes on any device count: the
+            # padding slots are made again.
             template = jax.eval_shape(
                 lambda: jax.tree.map(
-                    lambda *xs: jnp.stack(xs), *[trainer.init(jax.random.PRNGKey(s)) for s in group.seeds]
+                    lambda *xs: jnp.stack(xs),
+                    *[trainer.init(jax.random.PRNGKey(group.seeds[i])) for i in active],
                 )
             )
             state = checkpoint.restore_checkpoint(group_dir, step, template, meta)
-            if padding:
-                state = jax.tree.map(lambda x: jnp.concatenate([x] + [x[-1:]] * len(padding)), state)
-            for s, d in enumerate(dirs):
-                keep_metrics = metrics_lib.metrics_rows_to_keep(d, step)
+            for j, i in enumerate(active):
+                keep_metrics = metrics_lib.metrics_rows_to_keep(dirs[i], step)
                 keep_episodes = metrics_lib.episode_rows_to_keep(
-                    d, meta["env_steps"], meta["episodes"][s], columns
+                    dirs[i], meta["env_steps"], meta["episodes"][j], columns
                 )
-                metrics_lib.truncate(d / metrics_lib.METRICS_FILE, keep_metrics)
-                metrics_lib.truncate(d / metrics_lib.EPISODES_FILE, keep_episodes)
-        except (checkpoint.CheckpointError, metrics_lib.RunFilesError) as exc:
-            raise ResumeError(f"--resume: {exc}") from None
+                metrics_lib.truncate(dirs[i] / metrics_lib.METRICS_FILE, keep_metrics)
+                metrics_lib.truncate(dirs[i] / metrics_lib.EPISODES_FILE, keep_episodes)
+        except (checkpoint.CheckpointError, metrics_lib.RunFilesError, KeyError, IndexError) as exc:
+            raise ResumeError(
+                f"--resume: {checkpoint.checkpoint_dir(group_dir) / str(step)}: {exc}"
+            ) from None
         done_iterations = step
         earlier_train_s = float(meta["config"].get("train_s", 0.0))
         earlier_wall_s = float(meta["config"].get("wall_clock_s", 0.0))
         if not quiet:
             print(f"[{label}] resuming from its checkpoint at iteration {step:,}", flush=True)
     else:
-        states = [init(jax.random.PRNGKey(s)) for s in seeds]
+        # init runs once, so it need not be vmapped: jit(vmap(init)) takes ~5x longer to compile (batched
+        # network initialisers) than jit(init), and stacking per-seed states makes them bit-identical to
+        # train.py's initial states by construction.
+        init = jax.jit(trainer.init)
+        states = [init(jax.random.PRNGKey(s)) for s in group.seeds]
         state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
         del states
-    if sharding is not None:
-        state = jax.device_put(state, sharding)
+
+    def compile_program(real_state: Any) -> tuple[Any, Any, int, Any, float]:
+        """The iteration compiled for the seeds of ``real_state`` (its leading axis), padded to the slots
+        the devices take with copies of the last seed (computed, never written)."""
+        n = len(jax.tree.leaves(real_state)[0])
+        slots, sharding = seed_sharding(n)
+        if slots > n:
+            real_state = jax.tree.map(lambda x: jnp.concatenate([x] + [x[-1:]] * (slots - n)), real_state)
+        if sharding is not None:
+            real_state = jax.device_put(real_state, sharding)
+        t = time.perf_counter()
+        shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
+        # Donating the state lets XLA update the replay buffers in place instead of copying them.
+        program = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, **shardings).lower(real_state)
+        return program.compile(), real_state, slots, sharding, time.perf_counter() - t
+
     if not quiet:
-        where = f" over {len(sharding.mesh.devices)} devices" if sharding is not None else ""
+        devices = seed_sharding(len(active))[1]
+        where = f" over {len(devices.mesh.devices)} devices" if devices is not None else ""
         print(
-            f"[{label}] {len(dirs)} seeds x {tc.num_envs} envs as one program{where}; compiling...",
+            f"[{label}] {len(active)} seeds x {tc.num_envs} envs as one program{where}; compiling...",
             flush=True,
         )
-    # Donating the state lets XLA update the replay buffers in place instead of copying them.
-    t_compile = time.perf_counter()
-    shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
-    iteration = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, **shardings).lower(state).compile()
-    compile_s = time.perf_counter() - t_compile
+    iteration, state, slots, sharding, compile_s = compile_program(state)
+    first_slots, first_sharding = slots, sharding
+
+    def real(tree: Any, keep: Any = None) -> Any:
+        """The seeds still training of a padded tree (or those of them at positions ``keep``)."""
+        index = slice(len(active)) if keep is None else jnp.asarray(keep)
+        return jax.tree.map(lambda x: x[index], tree)
+
+    def write_final(i: int, agent: Any, env_steps: int, episodes: int) -> None:
+        checkpoint.save_params(dirs[i] / checkpoint.PARAMS_FILE, agent)
+        # The env steps it ran: the config then says how long this run trained.
+        _write_json(dirs[i] / CONFIG_FILE, group.seed_config(group.seeds[i], total_steps=env_steps).to_dict())
+        finished[i] = {"env_steps": env_steps, "episodes": episodes}
 
     purge = done_iterations * tc.env_steps_per_iteration + 1 if done_iterations else None
-    loggers = [
-        metrics_lib.RunLogger(d, tensorboard=tensorboard, purge_step=purge, columns=columns) for d in dirs
-    ]
+    loggers = {
+        i: metrics_lib.RunLogger(dirs[i], tensorboard=tensorboard, purge_step=purge, columns=columns)
+        for i in active
+    }
     progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet)
-    steps, reached = done_iterations * tc.env_steps_per_iteration, None if plan.episodes is None else False
+    steps = done_iterations * tc.env_steps_per_iteration
     rates: list[tuple[float, float]] = []
     manager = checkpoint.open_manager(group_dir, keep=1)
     try:
         t_train = t_last = time.perf_counter()
         for _ in range(done_iterations, tc.num_iterations):
             state, metrics, episodes = iteration(state)
-            metrics, episodes = jax.device_get((metrics, episodes))
-            if padding:  # the padded slots are copies of the last seed: drop them
-                metrics, episodes = jax.tree.map(lambda x: x[: len(dirs)], (metrics, episodes))
+            metrics, episodes = jax.device_get(real((metrics, episodes)))
             now = time.perf_counter()
             dt, t_last = now - t_last, now
             learning = bool(metrics["learning"][0])
             rate = (tc.env_steps_per_iteration / dt, tc.updates_per_iteration / dt if learning else 0.0)
             rates.append(rate)
-            for s, logger in enumerate(loggers):
-                row = {k: v[s] for k, v in metrics.items()}
+            for j, i in enumerate(active):
+                row = {k: v[j] for k, v in metrics.items()}
                 row.update(env_steps_per_s=rate[0], updates_per_s=rate[1], wall_time=dt)
-                logger.log(row, completed_episodes(_seed_slice(episodes, s), steps, tc.num_envs))
+                loggers[i].log(row, completed_episodes(_seed_slice(episodes, j), steps, tc.num_envs))
             steps += tc.env_steps_per_iteration
             done_iterations += 1
             if "all_finite" in metrics and not np.all(metrics["all_finite"]):
-                bad = [seed for seed, ok in zip(group.seeds, metrics["all_finite"]) if not ok]
+                bad = [group.seeds[i] for i, ok in zip(active, metrics["all_finite"]) if not ok]
                 raise NonFiniteError(f"{label}: seeds {bad} went non-finite at iteration {done_iterations}")
             if done_iterations % tc.log_every == 0:
                 progress.line(metrics, rate)
-            if plan.episodes is not None and np.min(metrics["cum_episodes"]) >= plan.episodes:
-                reached = True
-                break
+            episodes_now = [int(e) for e in metrics["cum_episodes"]]
+            if plan.episodes is not None and max(episodes_now) >= plan.episodes:
+                done = [j for j, e in enumerate(episodes_now) if e >= plan.episodes]
+                agents = jax.device_get(real(state.agent))
+                for j in done:
+                    write_final(active[j], _seed_slice(agents, j), steps, episodes_now[j])
+                    loggers.pop(active[j]).close()
+                keep = [j for j in range(len(active)) if j not in done]
+                if not keep:
+                    active = []
+                    break
+                gone = ", ".join(str(group.seeds[active[j]]) for j in done)
+                state = real(state, keep)
+                active = [active[j] for j in keep]
+                if not quiet:
+                    print(
+                        f"[{label}] seed{'s' if len(done) > 1 else ''} {gone} finished {plan.episodes:,} "
+                        f"episodes at {steps:,} env steps; "
+                        f"{len(active)} go on, recompiling...",
+                        flush=True,
+                    )
+                iteration, state, slots, sharding, more_s = compile_program(state)
+                compile_s += more_s
             if done_iterations % checkpoint_every == 0 and done_iterations < tc.num_iterations:
-                for logger in loggers:
+                for logger in loggers.values():
                     logger.sync()  # the rows a checkpoint vouches for are on disk before it is
                 now = time.perf_counter()
-                so_far = {
+                meta_config = {
+                    "group": group.name,
                     "train_s": earlier_train_s + now - t_train,
                     "wall_clock_s": earlier_wall_s + now - t_start,
+                    "active": active,
+                    "finished": {str(i): v for i, v in finished.items()},
                 }
-                real_seeds = jax.tree.map(lambda x: x[: len(dirs)], state) if padding else state
-                checkpoint.save_checkpoint(manager, real_seeds, {"group": group.name, **so_far})
+                checkpoint.save_checkpoint(manager, real(state), meta_config)
         train_s = earlier_train_s + time.perf_counter() - t_train
+        if active:  # stopped by the step cap: the seeds still short of their episodes end here
+            agents = jax.device_get(real(state.agent))
+            for j, i in enumerate(active):
+                write_final(i, _seed_slice(agents, j), steps, int(metrics["cum_episodes"][j]))
+        steps_by_seed = [finished[i]["env_steps"] for i in range(len(group.seeds))]
+        episodes_by_seed = [finished[i]["episodes"] for i in range(len(group.seeds))]
         if not quiet:
             print(
-                f"[{label}] done: {done_iterations:,} iterations, {steps:,} env steps per seed, episodes per "
-                f"seed {[int(e) for e in metrics['cum_episodes']]}, {train_s:.0f} s training + "
-                f"{compile_s:.0f} s compiling",
+                f"[{label}] done: {done_iterations:,} iterations; env steps per seed {steps_by_seed}, "
+                f"episodes per seed {episodes_by_seed}; {train_s:.0f} s training + {compile_s:.0f} s compiling",
                 flush=True,
             )
-        for s, d in enumerate(dirs):
-            checkpoint.save_params(d / checkpoint.PARAMS_FILE, _seed_slice(state.agent, s))
-            # The env steps it ran: the config then says how long this run trained.
-            _write_json(d / CONFIG_FILE, group.seed_config(group.seeds[s], total_steps=steps).to_dict())
     finally:
         manager.close()
-        for logger in loggers:
+        for logger in loggers.values():
             logger.close()
     # Finished: its run directories hold everything; the checkpoint (the whole buffer of every seed) goes.
     shutil.rmtree(checkpoint.checkpoint_dir(group_dir), ignore_errors=True)
     learning_rates = [r for r in rates if r[1] > 0] or rates
     return {
         "wall_clock_s": earlier_wall_s + time.perf_counter() - t_start,
-        "devices": 1 if sharding is None else len(sharding.mesh.devices),
-        "seed_slots": slots,
+        "devices": 1 if first_sharding is None else len(first_sharding.mesh.devices),
+        "seed_slots": first_slots,
         "compile_s": compile_s,
         "train_s": train_s,
         "iterations": done_iterations,
-        "env_steps_per_seed": steps,
-        "episodes_per_seed": [int(e) for e in metrics["cum_episodes"]],
-        "reached_episodes": reached,
-        # Each seed's own rate: the seeds run side by side, so the machine did len(seeds) times this.
-        "env_steps_per_s_per_seed": steps / train_s,
+        "env_steps_per_seed": steps_by_seed,
+        "episodes_per_seed": episodes_by_seed,
+        "reached_episodes": None if plan.episodes is None else min(episodes_by_seed) >= plan.episodes,
+        # The seeds' env steps per second of training, averaged: the machine did len(seeds) times this.
+        "env_steps_per_s_per_seed": sum(steps_by_seed) / len(group.seeds) / train_s,
+        # Median over the learning iterations; it rises as finished seeds leave the program.
         "updates_per_s_per_seed": float(np.median([r[1] for r in learning_rates])),
     }
 
