@@ -614,3 +614,22 @@ def test_evidence_script_skips_done_experiments_and_lists_the_rest(tiny_compare,
     assert "experiment cost_limit_sweep: 4 configurations x 5 seeds = 20 runs" in out
     assert "10,000 episodes per seed, at most 8,000,000 env steps per seed" in out
     assert sorted(p.name for p in root.iterdir()) == ["compare"]
+
+
+def test_progress_eta_counts_only_this_sitting(monkeypatch):
+    """A configuration resumed at 40% that trains 10% more in 60 s has 5 min left, not ~0 (the ETA once
+    divided the whole run's fraction by this sitting's time)."""
+    from mjx_safe_sac.training import experiment_runner
+
+    clock = iter([1000.0, 1060.0])
+    monkeypatch.setattr(experiment_runner.time, "perf_counter", lambda: next(clock))
+
+    def metrics(episodes: int) -> dict:
+        keys = ("avg_reward_per_step", "cum_violations", "cum_collisions", "cum_goals", "lagrange_multiplier")
+        return {"env_steps": np.array([0]), "cum_episodes": np.array([episodes, episodes + 5])} | {
+            k: np.zeros(2) for k in keys
+        }
+
+    progress = experiment_runner.GroupProgress("resumed", 1000, 10**9, quiet=True, resumed=True)
+    assert progress.line(metrics(400), (1.0, 1.0)).endswith("ETA ?")
+    assert progress.line(metrics(500), (1.0, 1.0)).endswith("ETA 5m00s")

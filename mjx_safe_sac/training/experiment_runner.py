@@ -313,7 +313,7 @@ def run_group(
         i: metrics_lib.RunLogger(dirs[i], tensorboard=tensorboard, purge_step=purge, columns=columns)
         for i in active
     }
-    progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet)
+    progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet, resumed=done_iterations > 0)
     steps = done_iterations * tc.env_steps_per_iteration
     rates: list[tuple[float, float]] = []
     manager = checkpoint.open_manager(group_dir, keep=1)
@@ -418,14 +418,18 @@ def _duration(seconds: float) -> str:
 class GroupProgress:
     """The progress line of a vmapped configuration: means over seeds, the slowest seed's episodes."""
 
-    def __init__(self, label: str, episodes: int | None, total_steps: int, quiet: bool) -> None:
+    def __init__(
+        self, label: str, episodes: int | None, total_steps: int, quiet: bool, resumed: bool = False
+    ) -> None:
         self.label, self.episodes, self.total_steps, self.quiet = label, episodes, total_steps, quiet
-        self._t0 = time.perf_counter()
+        # The ETA's origin: (time, fraction done). A resumed run's is its first line, as this sitting has
+        # trained only since then (from the start of the run, the ETA read ~0 at once).
+        self._origin: tuple[float, float] | None = None if resumed else (time.perf_counter(), 0.0)
 
     def line(self, metrics: dict, rate: tuple[float, float]) -> str:
         import numpy as np
 
-        elapsed = time.perf_counter() - self._t0
+        now = time.perf_counter()
         steps = int(metrics["env_steps"][0])
         episodes = int(np.min(metrics["cum_episodes"]))
         # Episodes get shorter as the policy learns, so an episode-based ETA is only a rough guide.
@@ -435,7 +439,10 @@ class GroupProgress:
         else:
             frac = steps / self.total_steps
             goal = f"ep {episodes:,} (slowest seed)"
-        eta = elapsed * (1 - frac) / frac if frac > 0 else float("inf")
+        if self._origin is None:
+            self._origin = (now, frac)
+        t0, frac0 = self._origin
+        eta = (now - t0) * (1 - frac) / (frac - frac0) if frac > frac0 else float("inf")
         mean = lambda k: float(np.mean(metrics[k]))  # noqa: E731
         text = (
             f"[{self.label}] [{100 * frac:5.1f}%] steps {steps:,}/seed | {goal}"
