@@ -457,6 +457,8 @@ def test_a_finished_seed_leaves_and_a_stop_after_it_resumes_to_the_same_runs(tmp
     steps = conf["env_steps_per_seed"]
     assert steps[1] < min(steps[0], steps[2]), steps  # the premise: seed 1 finishes first
     assert conf["reached_episodes"] and conf["iterations"] * 64 == max(steps)
+    # The recompile once seed 1 had left counts as compiling, not training.
+    assert conf["wall_clock_s"] >= conf["train_s"] + conf["compile_s"] > 0
     for seed in range(3):
         run = whole / "scalarized" / f"seed{seed}"
         rows = read_metrics(run)

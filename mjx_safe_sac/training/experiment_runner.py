@@ -319,6 +319,7 @@ def run_group(
     manager = checkpoint.open_manager(group_dir, keep=1)
     try:
         t_train = t_last = time.perf_counter()
+        recompile_s = 0.0
         for _ in range(done_iterations, tc.num_iterations):
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get(real((metrics, episodes)))
@@ -361,19 +362,21 @@ def run_group(
                     )
                 iteration, state, slots, sharding, more_s = compile_program(state)
                 compile_s += more_s
+                recompile_s += more_s  # not training time, nor the next iteration's
+                t_last = time.perf_counter()
             if done_iterations % checkpoint_every == 0 and done_iterations < tc.num_iterations:
                 for logger in loggers.values():
                     logger.sync()  # the rows a checkpoint vouches for are on disk before it is
                 now = time.perf_counter()
                 meta_config = {
                     "group": group.name,
-                    "train_s": earlier_train_s + now - t_train,
+                    "train_s": earlier_train_s + now - t_train - recompile_s,
                     "wall_clock_s": earlier_wall_s + now - t_start,
                     "active": active,
                     "finished": {str(i): v for i, v in finished.items()},
                 }
                 checkpoint.save_checkpoint(manager, real(state), meta_config)
-        train_s = earlier_train_s + time.perf_counter() - t_train
+        train_s = earlier_train_s + time.perf_counter() - t_train - recompile_s
         if active:  # stopped by the step cap: the seeds still short of their episodes end here
             agents = jax.device_get(real(state.agent))
             for j, i in enumerate(active):
