@@ -168,7 +168,7 @@ class Plan:
     experiment: Experiment
     root: Path
     groups: tuple[Group, ...]
-    episodes: int | None  # stop once every seed has finished this many episodes
+    episodes: int | None  # each seed stops once it has finished this many episodes
     total_steps: int  # env steps per seed at most (the largest configuration's cap)
 
     def run_dirs(self) -> list[Path]:
