@@ -28,8 +28,8 @@ episodes.csv, params.msgpack), so plots and evaluation treat both alike. ``ROOT/
 records the expansion, the machine, and the wall-clock time of each configuration.
 
 Stopping: ``--episodes N`` stops each seed once it has finished N episodes (checked on the host between
-iterations): it leaves the program there, and the seeds still short of N go on in a program recompiled
-without it, so its share of the devices goes to them; ``--total-steps`` caps the env steps per seed. When a
+iterations): nothing of it is written after that step, and at the next checkpoint it leaves the program,
+the seeds still short of N going on in one recompiled without it, so its share of the devices goes to them; ``--total-steps`` caps the env steps per seed. When a
 seed stops, its config.json gets ``total_steps`` = the env steps it actually ran, so that config describes
 the run, and its params.msgpack is the policy at that step.
 

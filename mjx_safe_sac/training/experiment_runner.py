@@ -200,9 +200,10 @@ def run_group(
 ) -> dict:
     """Train all seeds of one configuration as one vmapped, jitted program; write one run dir per seed.
 
-    With an episode stop, a seed that has finished its episodes leaves the program there (its parameters
-    and config.json written at that step) and the others go on, recompiled for the smaller seed axis: its
-    slots go to the seeds still short, instead of to training that no table counts. Every
+    With an episode stop, a seed that has finished its episodes stops there (its parameters and
+    config.json written at that step, no rows after it) and leaves the program at the next checkpoint,
+    where the others go on recompiled for the smaller seed axis: its slots go to the seeds still short,
+    instead of to training that no table counts. Every
     ``checkpoint_every`` iterations the seeds still training are checkpointed in ROOT/CONFIG/checkpoints
     (the newest kept, all removed once the configuration is done). With ``resume``, a configuration with a
     checkpoint continues from it, its seeds' rows cut back to it; one without starts afresh."""
@@ -329,42 +330,58 @@ def run_group(
             rate = (tc.env_steps_per_iteration / dt, tc.updates_per_iteration / dt if learning else 0.0)
             rates.append(rate)
             for j, i in enumerate(active):
+                if i in finished:  # computed until the next checkpoint drops it, never written
+                    continue
                 row = {k: v[j] for k, v in metrics.items()}
                 row.update(env_steps_per_s=rate[0], updates_per_s=rate[1], wall_time=dt)
                 loggers[i].log(row, completed_episodes(_seed_slice(episodes, j), steps, tc.num_envs))
             steps += tc.env_steps_per_iteration
             done_iterations += 1
             if "all_finite" in metrics and not np.all(metrics["all_finite"]):
-                bad = [group.seeds[i] for i, ok in zip(active, metrics["all_finite"]) if not ok]
-                raise NonFiniteError(f"{label}: seeds {bad} went non-finite at iteration {done_iterations}")
+                bad = [
+                    group.seeds[i]
+                    for i, ok in zip(active, metrics["all_finite"])
+                    if not ok and i not in finished
+                ]
+                if bad:
+                    raise NonFiniteError(
+                        f"{label}: seeds {bad} went non-finite at iteration {done_iterations}"
+                    )
             if done_iterations % tc.log_every == 0:
                 progress.line(metrics, rate)
             episodes_now = [int(e) for e in metrics["cum_episodes"]]
-            if plan.episodes is not None and max(episodes_now) >= plan.episodes:
-                done = [j for j, e in enumerate(episodes_now) if e >= plan.episodes]
-                agents = jax.device_get(real(state.agent))
-                for j in done:
-                    write_final(active[j], _seed_slice(agents, j), steps, episodes_now[j])
-                    loggers.pop(active[j]).close()
-                keep = [j for j in range(len(active)) if j not in done]
-                if not keep:
+            if plan.episodes is not None:
+                done = [
+                    j for j, i in enumerate(active) if i not in finished and episodes_now[j] >= plan.episodes
+                ]
+                if done:
+                    agents = jax.device_get(real(state.agent))
+                    for j in done:
+                        write_final(active[j], _seed_slice(agents, j), steps, episodes_now[j])
+                        loggers.pop(active[j]).close()
+                    if not quiet and len(finished) < len(group.seeds):
+                        gone = ", ".join(str(group.seeds[active[j]]) for j in done)
+                        print(
+                            f"[{label}] seed{'s' if len(done) > 1 else ''} {gone} finished "
+                            f"{plan.episodes:,} episodes at {steps:,} env steps; it leaves the program at "
+                            "the next checkpoint",
+                            flush=True,
+                        )
+                if len(finished) == len(group.seeds):
                     active = []
                     break
-                gone = ", ".join(str(group.seeds[active[j]]) for j in done)
-                state = real(state, keep)
-                active = [active[j] for j in keep]
-                if not quiet:
-                    print(
-                        f"[{label}] seed{'s' if len(done) > 1 else ''} {gone} finished {plan.episodes:,} "
-                        f"episodes at {steps:,} env steps; "
-                        f"{len(active)} go on, recompiling...",
-                        flush=True,
-                    )
-                iteration, state, slots, sharding, more_s = compile_program(state)
-                compile_s += more_s
-                recompile_s += more_s  # not training time, nor the next iteration's
-                t_last = time.perf_counter()
             if done_iterations % checkpoint_every == 0 and done_iterations < tc.num_iterations:
+                # Finished seeds leave the program here, so it recompiles (~12 s) at most once per
+                # checkpoint interval, and a resumed run has the shapes the uninterrupted one had.
+                keep = [j for j, i in enumerate(active) if i not in finished]
+                if len(keep) < len(active):
+                    state = real(state, keep)
+                    active = [active[j] for j in keep]
+                    if not quiet:
+                        print(f"[{label}] {len(active)} seeds go on, recompiling...", flush=True)
+                    iteration, state, slots, sharding, more_s = compile_program(state)
+                    compile_s += more_s
+                    recompile_s += more_s  # not training time, nor the next iteration's
                 for logger in loggers.values():
                     logger.sync()  # the rows a checkpoint vouches for are on disk before it is
                 now = time.perf_counter()
@@ -376,11 +393,13 @@ def run_group(
                     "finished": {str(i): v for i, v in finished.items()},
                 }
                 checkpoint.save_checkpoint(manager, real(state), meta_config)
+                t_last = time.perf_counter()  # the next iteration's wall_time is its own
         train_s = earlier_train_s + time.perf_counter() - t_train - recompile_s
         if active:  # stopped by the step cap: the seeds still short of their episodes end here
             agents = jax.device_get(real(state.agent))
             for j, i in enumerate(active):
-                write_final(i, _seed_slice(agents, j), steps, int(metrics["cum_episodes"][j]))
+                if i not in finished:
+                    write_final(i, _seed_slice(agents, j), steps, int(metrics["cum_episodes"][j]))
         steps_by_seed = [finished[i]["env_steps"] for i in range(len(group.seeds))]
         episodes_by_seed = [finished[i]["episodes"] for i in range(len(group.seeds))]
         if not quiet:
