@@ -444,18 +444,20 @@ UNEVEN = [
     "compare", "--methods", "scalarized", "--seeds", "3", "--num-envs", "4", "--total-steps", "4096",
     "--episodes", "13", "--steps-per-iteration", "16", "--updates-per-step", "1", "--buffer-size", "4096",
     "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16", "--max-episode-steps", "200",
-    "--goal-tolerance", "0.3", "--checkpoint-every", "1", "--quiet",
+    "--goal-tolerance", "0.3", "--checkpoint-every", "4", "--quiet",
 ]  # fmt: skip
 
 
 def test_a_finished_seed_leaves_and_a_stop_after_it_resumes_to_the_same_runs(tmp_path, monkeypatch):
-    """Each seed stops at its own 13th episode, the others go on without it; an experiment interrupted
-    (Ctrl-C) just after a checkpoint written once a seed had left resumes to the uninterrupted files."""
+    """Each seed stops at its own 13th episode: nothing of it is written after that, and at the next
+    checkpoint (every 4 iterations) it leaves the program; an experiment interrupted (Ctrl-C) just after
+    the checkpoint at which a seed left resumes to the uninterrupted files."""
     whole, part = tmp_path / "whole", tmp_path / "part"
     assert main([*UNEVEN, "--out", str(whole)]) == 0
     conf = json.loads((whole / EXPERIMENT_FILE).read_text())["configurations"][0]
     steps = conf["env_steps_per_seed"]
-    assert steps[1] < min(steps[0], steps[2]), steps  # the premise: seed 1 finishes first
+    assert steps[1] < min(steps[0], steps[2]), steps  # the premise: seed 1 finishes first,
+    assert steps[1] // 64 % 4 != 0, steps  # between checkpoints, so it is computed a while unwritten
     assert conf["reached_episodes"] and conf["iterations"] * 64 == max(steps)
     # The recompile once seed 1 had left counts as compiling, not training.
     assert conf["wall_clock_s"] >= conf["train_s"] + conf["compile_s"] > 0

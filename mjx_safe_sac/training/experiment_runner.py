@@ -273,7 +273,7 @@ def run_group(
         state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
         del states
 
-    def compile_program(real_state: Any) -> tuple[Any, Any, int, Any, float]:
+    def compile_program(real_state: Any) -> tuple[Any, Any, float]:
         """The iteration compiled for the seeds of ``real_state`` (its leading axis), padded to the slots
         the devices take with copies of the last seed (computed, never written)."""
         n = len(jax.tree.leaves(real_state)[0])
@@ -286,17 +286,17 @@ def run_group(
         shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
         # Donating the state lets XLA update the replay buffers in place instead of copying them.
         program = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, **shardings).lower(real_state)
-        return program.compile(), real_state, slots, sharding, time.perf_counter() - t
+        return program.compile(), real_state, time.perf_counter() - t
 
+    # The first program's seed slots and devices, for the record (later ones only have fewer seeds).
+    first_slots, first_sharding = seed_sharding(len(active))
     if not quiet:
-        devices = seed_sharding(len(active))[1]
-        where = f" over {len(devices.mesh.devices)} devices" if devices is not None else ""
+        where = f" over {len(first_sharding.mesh.devices)} devices" if first_sharding is not None else ""
         print(
             f"[{label}] {len(active)} seeds x {tc.num_envs} envs as one program{where}; compiling...",
             flush=True,
         )
-    iteration, state, slots, sharding, compile_s = compile_program(state)
-    first_slots, first_sharding = slots, sharding
+    iteration, state, compile_s = compile_program(state)
 
     def real(tree: Any, keep: Any = None) -> Any:
         """The seeds still training of a padded tree (or those of them at positions ``keep``)."""
@@ -347,8 +347,9 @@ def run_group(
                     raise NonFiniteError(
                         f"{label}: seeds {bad} went non-finite at iteration {done_iterations}"
                     )
-            if done_iterations % tc.log_every == 0:
-                progress.line(metrics, rate)
+            if done_iterations % tc.log_every == 0:  # over the seeds still training
+                training = [j for j, i in enumerate(active) if i not in finished]
+                progress.line({k: v[training] for k, v in metrics.items()}, rate)
             episodes_now = [int(e) for e in metrics["cum_episodes"]]
             if plan.episodes is not None:
                 done = [
@@ -379,7 +380,7 @@ def run_group(
                     active = [active[j] for j in keep]
                     if not quiet:
                         print(f"[{label}] {len(active)} seeds go on, recompiling...", flush=True)
-                    iteration, state, slots, sharding, more_s = compile_program(state)
+                    iteration, state, more_s = compile_program(state)
                     compile_s += more_s
                     recompile_s += more_s  # not training time, nor the next iteration's
                 for logger in loggers.values():
