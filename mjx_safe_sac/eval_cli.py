@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn
 
+from mjx_safe_sac.cli_options import OneLineParser
 from mjx_safe_sac.config import OBSTACLE_PHASES
 from mjx_safe_sac.evaluation.evaluate import (
     EPISODES_FILE,
@@ -29,7 +30,6 @@ from mjx_safe_sac.evaluation.evaluate import (
     render_video,
     write_outputs,
 )
-from mjx_safe_sac.train_cli import OneLineParser
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -43,7 +43,6 @@ different samples of the same training after a few tens of learning iterations.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -51,17 +50,16 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from mjx_safe_sac import protocols
-from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
-from mjx_safe_sac.evaluation import generalisation
-from mjx_safe_sac.train_cli import (
-    SECTIONS,
+from mjx_safe_sac.cli_options import (
     OneLineParser,
-    _add_field,
+    add_config_options,
     add_protocol_option,
     config_error_message,
     config_from_args,
     flag,
 )
+from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
+from mjx_safe_sac.evaluation import generalisation
 from mjx_safe_sac.training.experiment_plan import (
     EXPERIMENTS,
     OWN_FIELDS,
@@ -162,13 +160,7 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
         _add_evaluation_options(p)
     # Every other TrainConfig/SACConfig/EnvConfig field passes through, with train.py's flags and help.
     skip = OWN_FIELDS | {exp.field} | ({"method"} if exp.per_method else set()) | exp.fixed_fields
-    for section, cls in SECTIONS:
-        group = p.add_argument_group(f"{section} options (passed to every run)")
-        for field in dataclasses.fields(cls):
-            if field.name in skip:
-                continue
-            default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-            _add_field(group, field, default)
+    add_config_options(p, skip, note=" (passed to every run)")
 
 
 def _add_evaluation_options(p: argparse.ArgumentParser) -> None:
