@@ -637,3 +637,14 @@ def test_progress_eta_counts_only_this_sitting(monkeypatch):
     progress = experiment_runner.GroupProgress("resumed", 1000, 10**9, quiet=True, resumed=True)
     assert progress.line(metrics(400), (1.0, 1.0)).endswith("ETA ?")
     assert progress.line(metrics(500), (1.0, 1.0)).endswith("ETA 5m00s")
+
+
+def test_a_non_finite_seed_stops_the_experiment_and_is_named(tmp_path, capsys):
+    """--learning-rate 1e30 throws every weight to ~1e30 at the first update, so both seeds overflow: the
+    experiment stops with exit code 1 and names them and the iteration; the rows before it are kept."""
+    root = tmp_path / "diverging"
+    argv = ["compare", "--methods", "scalarized", "--seeds", "2", *TINY, "--learning-rate", "1e30"]
+    assert main([*argv, "--out", str(root), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "seeds [0, 1] went non-finite at iteration" in err and "runs so far are kept" in err, err
+    assert read_metrics(root / "scalarized" / "seed0")  # the rows up to the bad iteration

@@ -329,32 +329,27 @@ def run_group(
             learning = bool(metrics["learning"][0])
             rate = (tc.env_steps_per_iteration / dt, tc.updates_per_iteration / dt if learning else 0.0)
             rates.append(rate)
-            for j, i in enumerate(active):
-                if i in finished:  # computed until the next checkpoint drops it, never written
-                    continue
+            # Positions of the seeds still training: a finished one is computed until the next checkpoint
+            # drops it from the program, and nothing of it is written, checked or counted.
+            training = [j for j, i in enumerate(active) if i not in finished]
+            for j in training:
+                i = active[j]
                 row = {k: v[j] for k, v in metrics.items()}
                 row.update(env_steps_per_s=rate[0], updates_per_s=rate[1], wall_time=dt)
                 loggers[i].log(row, completed_episodes(_seed_slice(episodes, j), steps, tc.num_envs))
             steps += tc.env_steps_per_iteration
             done_iterations += 1
-            if "all_finite" in metrics and not np.all(metrics["all_finite"]):
-                bad = [
-                    group.seeds[i]
-                    for i, ok in zip(active, metrics["all_finite"])
-                    if not ok and i not in finished
-                ]
+            if "all_finite" in metrics:
+                bad = [group.seeds[active[j]] for j in training if not metrics["all_finite"][j]]
                 if bad:
                     raise NonFiniteError(
                         f"{label}: seeds {bad} went non-finite at iteration {done_iterations}"
                     )
-            if done_iterations % tc.log_every == 0:  # over the seeds still training
-                training = [j for j, i in enumerate(active) if i not in finished]
+            if done_iterations % tc.log_every == 0:
                 progress.line({k: v[training] for k, v in metrics.items()}, rate)
             episodes_now = [int(e) for e in metrics["cum_episodes"]]
             if plan.episodes is not None:
-                done = [
-                    j for j, i in enumerate(active) if i not in finished and episodes_now[j] >= plan.episodes
-                ]
+                done = [j for j in training if episodes_now[j] >= plan.episodes]
                 if done:
                     agents = jax.device_get(real(state.agent))
                     for j in done:
@@ -372,14 +367,15 @@ def run_group(
                     active = []
                     break
             if done_iterations % checkpoint_every == 0 and done_iterations < tc.num_iterations:
-                # Finished seeds leave the program here, so it recompiles (~12 s) at most once per
+                # Finished seeds leave the program here, so it recompiles (~18 s) at most once per
                 # checkpoint interval, and a resumed run has the shapes the uninterrupted one had.
                 keep = [j for j, i in enumerate(active) if i not in finished]
                 if len(keep) < len(active):
                     state = real(state, keep)
                     active = [active[j] for j in keep]
                     if not quiet:
-                        print(f"[{label}] {len(active)} seeds go on, recompiling...", flush=True)
+                        go_on = f"{len(active)} seed{'s go' if len(active) > 1 else ' goes'} on"
+                        print(f"[{label}] {go_on}, recompiling...", flush=True)
                     iteration, state, more_s = compile_program(state)
                     compile_s += more_s
                     recompile_s += more_s  # not training time, nor the next iteration's
