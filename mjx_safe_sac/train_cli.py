@@ -215,6 +215,10 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
             flush=True,
         )
     state = jax.jit(trainer.init, out_shardings=trainer.state_sharding)(jax.random.PRNGKey(tc.seed))
+    if trainer.state_sharding is None:
+        # Committed to the device, as a restored checkpoint's arrays are: the iteration then compiles to
+        # the same program from scratch and on resume, so JAX_COMPILATION_CACHE_DIR serves a resumed run.
+        state = jax.device_put(state, jax.local_devices()[0])
     return train_loop(cfg, out, trainer, state, tensorboard=tensorboard, quiet=quiet)
 
 
@@ -294,6 +298,8 @@ def resume(args: argparse.Namespace) -> int:
         state = checkpoint.restore_checkpoint(run_dir, step, template, meta)
         if trainer.state_sharding is not None:  # a run split over devices: each gets its shard back
             state = distributed.place(state, trainer.state_sharding)
+        else:  # every leaf committed (the zero-size ones come back uncommitted), as in run()
+            state = jax.device_put(state, jax.local_devices()[0])
     except (checkpoint.CheckpointError, metrics.RunFilesError) as exc:
         fail(str(exc))
     if (int(state.iteration), int(state.env_steps)) != (step, meta["env_steps"]):
