@@ -43,6 +43,9 @@ HELP = {
     "num-envs / env-steps-per-update)",
     "env_steps_per_update": "one gradient update per this many env steps over all envs, at any env count (the "
     "update-to-data ratio's inverse); --updates-per-step wins when given",
+    "early_env_steps": "env steps (over all envs) of an early phase with --early-env-steps-per-update in "
+    "place of --env-steps-per-update, e.g. 300000 (0: none)",
+    "early_env_steps_per_update": "the early phase's ratio: one update per this many env steps",
     "buffer_size": "replay buffer capacity (transitions)",
     "warmup_steps": "env steps of uniform random actions before the policy acts and learning starts",
     "seed": "PRNG seed (same seed and config: identical run)",

@@ -447,6 +447,11 @@ class TrainConfig:
     # per iteration, at least one). A number given here wins over env_steps_per_update.
     updates_per_step: float | None = None
     env_steps_per_update: float = 64.0  # one update per 64 env steps over all envs (1 per vector step at 64)
+    # An early phase of more updates: for the first early_env_steps env steps (over all envs), one update per
+    # early_env_steps_per_update env steps, then the ratio above. The learner is least trained when the arm
+    # first meets the obstacle, which is when most collisions happen (RESULTS.md). 0: no early phase.
+    early_env_steps: int = 0
+    early_env_steps_per_update: float = 4.0
     buffer_size: int = 300_000
     warmup_steps: int = 10_000  # env steps of uniform random actions before the policy acts
     seed: int = 0
@@ -489,6 +494,8 @@ class TrainConfig:
                 f"gives {float(ups):g} updates per vector step, which needs {steps} vector steps per iteration "
                 "for a whole number of updates; choose a rounder value or set steps_per_iteration",
             )
+        _check_int(self, "early_env_steps", 0)
+        _check_number(self, "early_env_steps_per_update", positive=True)
         _check_int(self, "buffer_size", 1)
         _check(
             self.buffer_size >= self.num_envs * steps,
@@ -546,6 +553,24 @@ class TrainConfig:
     def num_iterations(self) -> int:
         return -(-self.total_steps // self.env_steps_per_iteration)
 
+    def early_phase(self) -> TrainConfig | None:
+        """The early phase's loop (None without one): ``early_env_steps_per_update`` in place of the ratio,
+        on this loop's iterations (the same vector steps, the nearest whole number of updates, at least
+        one), so iteration counts and the checkpoints mean the same env steps in both phases."""
+        if self.early_env_steps == 0:
+            return None
+        return dataclasses.replace(
+            self,
+            env_steps_per_update=self.early_env_steps_per_update,
+            updates_per_step=None,
+            steps_per_iteration=self.vector_steps_per_iteration,
+            early_env_steps=0,
+        )
+
+    def in_early_phase(self, env_steps: int) -> bool:
+        """Whether the iteration that starts after ``env_steps`` env steps belongs to the early phase."""
+        return env_steps < self.early_env_steps
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
@@ -574,6 +599,12 @@ class Config:
             "per_link_lambda",
             f"is not supported with cost_noise {self.env.cost_noise!r} (only with cost_noise 'none')",
         )
+
+    def early_phase(self) -> Config | None:
+        """This config with the early phase's training loop (``TrainConfig.early_phase``); None without one.
+        Its ``lambda_clock_scale`` follows the early ratio, so lambda moves as far per env step in both."""
+        train = self.train.early_phase()
+        return None if train is None else dataclasses.replace(self, train=train)
 
     @property
     def lambda_clock_scale(self) -> float:

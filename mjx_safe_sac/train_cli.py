@@ -211,7 +211,7 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
             f"training {cfg.sac.method} on {tc.num_envs} envs for {tc.total_steps:,} env steps "
             f"({tc.num_iterations} iterations of {tc.env_steps_per_iteration} steps and "
             f"{tc.updates_per_iteration} updates{_update_ratio(tc)}; lambda's Adam rate {cfg.lambda_learning_rate_per_step:g} per "
-            f"lambda step on the {cfg.sac.lambda_clock} clock); compiling...",
+            f"lambda step on the {cfg.sac.lambda_clock} clock){_early_phase(cfg)}; compiling...",
             flush=True,
         )
     state = jax.jit(trainer.init, out_shardings=trainer.state_sharding)(jax.random.PRNGKey(tc.seed))
@@ -238,6 +238,16 @@ def _update_ratio(tc: TrainConfig) -> str:
     if tc.updates_per_iteration == 0:
         return ""
     return f", one per {tc.env_steps_per_iteration / tc.updates_per_iteration:g} env steps"
+
+
+def _early_phase(cfg: Config) -> str:
+    early = cfg.early_phase()
+    if early is None:
+        return ""
+    return (
+        f"; the first {cfg.train.early_env_steps:,} env steps with {early.train.updates_per_iteration} "
+        f"updates per iteration{_update_ratio(early.train)} (lambda's rate {early.lambda_learning_rate_per_step:g})"
+    )
 
 
 def _write_config(out: Path, cfg: Config, atomic_write_bytes: Any) -> None:
@@ -348,7 +358,10 @@ def train_loop(
 
     tc = cfg.train
     # Donating the state lets XLA update the replay buffer in place instead of copying it each iteration.
-    iteration = jax.jit(trainer.iteration, donate_argnums=0)
+    # With an early phase its program runs first; the main one compiles when the phase ends.
+    main_program = jax.jit(trainer.iteration, donate_argnums=0)
+    early = cfg.early_phase()
+    early_program = jax.jit(trainer.early_iteration, donate_argnums=0) if early else None
     saved_config = cfg.to_dict()
     # In a multi-process run the others compute, take part in gathering each checkpoint, and write nothing.
     main_process = distributed.is_main_process()
@@ -372,6 +385,8 @@ def train_loop(
         t_last = time.perf_counter()
         for i in range(first, tc.num_iterations + 1):
             steps_before = int(state.env_steps)
+            in_early = early is not None and tc.in_early_phase(steps_before)
+            phase, iteration = (early, early_program) if in_early else (cfg, main_program)
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get((metrics, episodes))
             if not metrics["all_finite"]:
@@ -386,7 +401,7 @@ def train_loop(
             dt, t_last = now - t_last, now
             row = dict(metrics)
             row["env_steps_per_s"] = tc.env_steps_per_iteration / dt
-            row["updates_per_s"] = (tc.updates_per_iteration / dt) if row["learning"] else 0.0
+            row["updates_per_s"] = (phase.train.updates_per_iteration / dt) if row["learning"] else 0.0
             row["wall_time"] = dt
             row = logger.log(row, completed_episodes(episodes, steps_before, tc.num_envs))
             if i % tc.checkpoint_every == 0 or i == tc.num_iterations:

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE
 
 if TYPE_CHECKING:
+    from mjx_safe_sac.config import Config
     from mjx_safe_sac.training.experiment_plan import Group, Plan
 
 
@@ -273,9 +274,10 @@ def run_group(
         state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
         del states
 
-    def compile_program(real_state: Any) -> tuple[Any, Any, float]:
-        """The iteration compiled for the seeds of ``real_state`` (its leading axis), padded to the slots
-        the devices take with copies of the last seed (computed, never written)."""
+    def compile_program(real_state: Any, phase: Config) -> tuple[Any, Any, float]:
+        """``phase``'s iteration (the early phase's or the main one) compiled for the seeds of
+        ``real_state`` (its leading axis), padded to the slots the devices take with copies of the last
+        seed (computed, never written)."""
         n = len(jax.tree.leaves(real_state)[0])
         slots, sharding = seed_sharding(n)
         if slots > n:
@@ -285,7 +287,8 @@ def run_group(
         t = time.perf_counter()
         shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
         # Donating the state lets XLA update the replay buffers in place instead of copying them.
-        program = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, **shardings).lower(real_state)
+        iteration = trainer.early_iteration if phase is early else trainer.iteration
+        program = jax.jit(jax.vmap(iteration), donate_argnums=0, **shardings).lower(real_state)
         return program.compile(), real_state, time.perf_counter() - t
 
     # The first program's seed slots and devices, for the record (later ones only have fewer seeds).
@@ -296,7 +299,11 @@ def run_group(
             f"[{label}] {len(active)} seeds x {tc.num_envs} envs as one program{where}; compiling...",
             flush=True,
         )
-    iteration, state, compile_s = compile_program(state)
+    # An early phase (train.early_env_steps) runs its own program; the main one compiles when it ends.
+    early = group.config.early_phase()
+    steps = done_iterations * tc.env_steps_per_iteration
+    phase = early if early is not None and tc.in_early_phase(steps) else group.config
+    iteration, state, compile_s = compile_program(state, phase)
 
     def real(tree: Any, keep: Any = None) -> Any:
         """The seeds still training of a padded tree (or those of them at positions ``keep``)."""
@@ -315,19 +322,29 @@ def run_group(
         for i in active
     }
     progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet, resumed=done_iterations > 0)
-    steps = done_iterations * tc.env_steps_per_iteration
     rates: list[tuple[float, float]] = []
     manager = checkpoint.open_manager(group_dir, keep=1)
     try:
         t_train = t_last = time.perf_counter()
         recompile_s = 0.0
         for _ in range(done_iterations, tc.num_iterations):
+            if phase is early and not tc.in_early_phase(steps):
+                phase = group.config
+                if not quiet:
+                    print(
+                        f"[{label}] the early phase ends at {steps:,} env steps; recompiling...", flush=True
+                    )
+                iteration, state, more_s = compile_program(real(state), phase)
+                compile_s += more_s
+                recompile_s += more_s
+                t_last = time.perf_counter()
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get(real((metrics, episodes)))
             now = time.perf_counter()
             dt, t_last = now - t_last, now
             learning = bool(metrics["learning"][0])
-            rate = (tc.env_steps_per_iteration / dt, tc.updates_per_iteration / dt if learning else 0.0)
+            updates = phase.train.updates_per_iteration
+            rate = (tc.env_steps_per_iteration / dt, updates / dt if learning else 0.0)
             rates.append(rate)
             # Positions of the seeds still training: a finished one is computed until the next checkpoint
             # drops it from the program, and nothing of it is written, checked or counted.
@@ -376,7 +393,7 @@ def run_group(
                     if not quiet:
                         go_on = f"{len(active)} seed{'s go' if len(active) > 1 else ' goes'} on"
                         print(f"[{label}] {go_on}, recompiling...", flush=True)
-                    iteration, state, more_s = compile_program(state)
+                    iteration, state, more_s = compile_program(state, phase)
                     compile_s += more_s
                     recompile_s += more_s  # not training time, nor the next iteration's
                 for logger in loggers.values():

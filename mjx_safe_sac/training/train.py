@@ -5,7 +5,8 @@ One iteration, top to bottom:
      (uniform random actions until ``warmup_steps`` env steps have been taken);
   2. insert the iteration's transitions into the device replay buffer (a ring);
   3. a ``lax.scan`` of ``updates_per_iteration`` gradient updates on uniform samples of the buffer
-     (skipped until the buffer holds ``max(warmup_steps, batch_size)`` transitions);
+     (skipped until the buffer holds ``max(warmup_steps, batch_size)`` transitions; during an early phase,
+     ``early_env_steps``, the early phase's own number: a second program, which the host loop picks);
   4. reduce the iteration's metrics on the device.
 The whole training state is one pytree, so it can be checkpointed whole and vmapped over seeds.
 The Python loop around it (in the CLI) only logs and saves.
@@ -102,13 +103,20 @@ def nonfinite_quantities(metrics: dict, agent: AgentState) -> list[str]:
     ]
 
 
+# One compiled iteration: (train_state) -> (train_state, metrics, episodes).
+Iteration = Callable[[TrainState], tuple[TrainState, dict, dict]]
+
+
 class Trainer(NamedTuple):
     init: Callable[[jax.Array], TrainState]
-    iteration: Callable[[TrainState], tuple[TrainState, dict, dict]]
+    iteration: Iteration
     env: env_lib.SafeReachEnv
     # None on one device. Split over devices: a TrainState of NamedShardings, for jit's out_shardings and
     # for placing a restored checkpoint (buffer, env states and keys have a leading device axis).
     state_sharding: Any = None
+    # The early phase's iteration (train.early_env_steps > 0): the same, with its own number of updates
+    # and lambda clock (Config.early_phase). None without an early phase.
+    early_iteration: Iteration | None = None
 
 
 DEVICE_AXIS = "devices"
@@ -137,10 +145,12 @@ def make_trainer(cfg: Config) -> Trainer:
     With ``train.devices`` > 1 the run is data parallel under ``shard_map``: each device steps its
     ``num_envs / devices`` envs, writes its own replay shard, samples ``batch_size / devices`` per update,
     and the update averages gradients over devices (losses.make_update), so the agent stays replicated.
-    Episode counts and other metrics are summed over devices. ``devices`` = 1 is the plain program."""
+    Episode counts and other metrics are summed over devices. ``devices`` = 1 is the plain program.
+    With ``train.early_env_steps`` > 0 there is a second iteration, ``early_iteration``, which differs only
+    in its number of updates and lambda's clock; the caller runs it while ``TrainConfig.in_early_phase``."""
     env = env_lib.SafeReachEnv(cfg.env)
     sac, tc = cfg.sac, cfg.train
-    n_envs, n_steps, n_updates = tc.num_envs, tc.vector_steps_per_iteration, tc.updates_per_iteration
+    n_envs, n_steps = tc.num_envs, tc.vector_steps_per_iteration
     n_devices = tc.devices
     axis = DEVICE_AXIS if n_devices > 1 else None
     local_envs, local_capacity = n_envs // n_devices, tc.buffer_size // n_devices
@@ -149,8 +159,6 @@ def make_trainer(cfg: Config) -> Trainer:
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)  # the actor's
     per_link = sac.per_link_lambda
-    # lambda's clock: the env steps one lambda step stands for (Config.lambda_clock_scale).
-    update = make_update(sac, action_size, cfg.log_prob_offset, axis, cfg.lambda_clock_scale)
     learning_starts = max(tc.warmup_steps, sac.batch_size)
     noisy = cfg.env.cost_noise != "none"
     # The episode records: the true counts, and with cost noise the observed (noisy) violation count too.
@@ -204,7 +212,7 @@ def make_trainer(cfg: Config) -> Trainer:
         return (next_state, env_steps + n_envs), (transition, episode, next_state.cost, link_costs)
 
     def run_updates(
-        agent: AgentState, buffer: replay.ReplayBuffer, key: jax.Array
+        agent: AgentState, buffer: replay.ReplayBuffer, key: jax.Array, n_updates: int, update: Callable
     ) -> tuple[AgentState, dict]:
         def one_update(agent: AgentState, key: jax.Array) -> tuple[AgentState, dict]:
             k_sample, k_update = jax.random.split(key)
@@ -218,7 +226,7 @@ def make_trainer(cfg: Config) -> Trainer:
 
         return jax.lax.scan(one_update, agent, jax.random.split(key, n_updates))
 
-    def local_iteration(ts: TrainState) -> tuple[TrainState, dict, dict]:
+    def local_iteration(ts: TrainState, n_updates: int, update: Callable) -> tuple[TrainState, dict, dict]:
         """One iteration on one device's share (all of it on one device)."""
         key, k_collect, k_update = jax.random.split(ts.key, 3)
 
@@ -241,7 +249,8 @@ def make_trainer(cfg: Config) -> Trainer:
             # Every shard holds the same count; pmin makes that one value for all devices' lax.cond.
             filled = buffer.size if axis is None else jax.lax.pmin(buffer.size, axis)
             ready = filled * n_devices >= learning_starts
-            agent, update_metrics = jax.lax.cond(ready, run_updates, skip, ts.agent, buffer, k_update)
+            updates = functools.partial(run_updates, n_updates=n_updates, update=update)
+            agent, update_metrics = jax.lax.cond(ready, updates, skip, ts.agent, buffer, k_update)
         else:
             ready = jnp.zeros((), bool)
             agent, update_metrics = skip(ts.agent, buffer, k_update)
@@ -305,38 +314,70 @@ def make_trainer(cfg: Config) -> Trainer:
         )
         return new_state, metrics, episodes
 
-    if axis is None:
-        return Trainer(init=init, iteration=local_iteration, env=env)
-
     # Split over devices: what each device keeps for itself (buffer, envs, key) has a leading device
     # axis, sharded; the agent, counters and totals are replicated.
     P = jax.sharding.PartitionSpec
-    specs = TrainState(
-        agent=P(), buffer=P(axis), env_state=P(axis), key=P(axis), env_steps=P(), iteration=P(), totals=P()
-    )
-    mesh = device_mesh(n_devices)
     own_fields = ("buffer", "env_state", "key")
 
-    def per_device(ts: TrainState) -> tuple[TrainState, dict, dict]:
-        # shard_map hands each device a leading axis of 1 on its own fields: drop it, and put it back.
-        ts = ts.replace(**{f: jax.tree.map(lambda x: x[0], getattr(ts, f)) for f in own_fields})
-        ts, metrics, episodes = local_iteration(ts)
-        ts = ts.replace(**{f: jax.tree.map(lambda x: x[None], getattr(ts, f)) for f in own_fields})
-        # Episode records (n_steps, local_envs) per device join on the env axis, in global env order, on
-        # every device: the host logs them, and in a multi-process run a process sees only its own devices.
-        episodes = jax.tree.map(lambda x: jax.lax.all_gather(x, axis, axis=1, tiled=True), episodes)
-        return ts, metrics, episodes
+    def state_specs() -> TrainState:
+        return TrainState(
+            agent=P(),
+            buffer=P(axis),
+            env_state=P(axis),
+            key=P(axis),
+            env_steps=P(),
+            iteration=P(),
+            totals=P(),
+        )
 
-    # The replication checker is off: MJX's zero-size arrays lose their device-varying type inside its step
-    # (the agent, counters, metrics and episodes are replicated by construction: pmean'd gradients, psum'd
-    # counts, gathered records).
-    iteration = jax.shard_map(
-        per_device, mesh=mesh, in_specs=(specs,), out_specs=(specs, P(), P()), check_vma=False
+    def shard_iteration(local: Iteration) -> Iteration:
+        """``local`` (one device's iteration) run on every device of the mesh under shard_map."""
+
+        def per_device(ts: TrainState) -> tuple[TrainState, dict, dict]:
+            # shard_map hands each device a leading axis of 1 on its own fields: drop it, and put it back.
+            ts = ts.replace(**{f: jax.tree.map(lambda x: x[0], getattr(ts, f)) for f in own_fields})
+            ts, metrics, episodes = local(ts)
+            ts = ts.replace(**{f: jax.tree.map(lambda x: x[None], getattr(ts, f)) for f in own_fields})
+            # Episode records (n_steps, local_envs) per device join on the env axis, in global env order, on
+            # every device: the host logs them, and in a multi-process run a process sees only its own devices.
+            episodes = jax.tree.map(lambda x: jax.lax.all_gather(x, axis, axis=1, tiled=True), episodes)
+            return ts, metrics, episodes
+
+        # The replication checker is off: MJX's zero-size arrays lose their device-varying type inside its
+        # step (the agent, counters, metrics and episodes are replicated by construction: pmean'd gradients,
+        # psum'd counts, gathered records).
+        specs = state_specs()
+        return jax.shard_map(
+            per_device, mesh=device_mesh(n_devices), in_specs=(specs,), out_specs=(specs, P(), P()),
+            check_vma=False,
+        )  # fmt: skip
+
+    def build_iteration(phase: Config) -> Iteration:
+        """One iteration with ``phase``'s number of updates and lambda clock (the rest is ``cfg``'s)."""
+        n_updates = phase.train.updates_per_iteration
+        # lambda's clock: the env steps one lambda step stands for (Config.lambda_clock_scale).
+        update = make_update(sac, action_size, phase.log_prob_offset, axis, phase.lambda_clock_scale)
+        local = functools.partial(local_iteration, n_updates=n_updates, update=update)
+        if axis is None:
+            return local
+        return shard_iteration(local)
+
+    sharding = None
+    if axis is not None:
+        mesh = device_mesh(n_devices)
+        sharding = jax.tree.map(
+            lambda spec: jax.sharding.NamedSharding(mesh, spec),
+            state_specs(),
+            is_leaf=lambda x: isinstance(x, P),
+        )
+    early = cfg.early_phase()
+    return Trainer(
+        init=init,
+        iteration=build_iteration(cfg),
+        env=env,
+        state_sharding=sharding,
+        early_iteration=build_iteration(early) if early else None,
     )
-    sharding = jax.tree.map(
-        lambda spec: jax.sharding.NamedSharding(mesh, spec), specs, is_leaf=lambda x: isinstance(x, P)
-    )
-    return Trainer(init=init, iteration=iteration, env=env, state_sharding=sharding)
 
 
 def completed_episodes(episodes: dict, env_steps_before: int, num_envs: int) -> list[dict[str, float]]:

@@ -1,0 +1,97 @@
+"""An early phase of more updates (``--early-env-steps``): its iterations are those of a run at the early
+ratio throughout (updates and lambda's clock), the rest have the main ratio's updates; a stop inside the
+early phase resumes across the switch to the uninterrupted run; an experiment runs it as train.py does."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mjx_safe_sac  # noqa: F401
+from mjx_safe_sac.config import Config, ConfigError, TrainConfig
+from mjx_safe_sac.experiments import main as experiments_main
+from mjx_safe_sac.train_cli import WALL_CLOCK_COLUMNS
+from mjx_safe_sac.train_cli import main as train_main
+
+# 16 iterations of 64 env steps; learning from the 2nd. The first 8 are the early phase: 32 updates each
+# (one per 2 env steps), then 8 (one per 8).
+BASE = [
+    "--num-envs", "8", "--steps-per-iteration", "8", "--buffer-size", "4096", "--warmup-steps", "128",
+    "--batch-size", "32", "--hidden-sizes", "16", "16", "--max-episode-steps", "40", "--total-steps", "1024",
+]  # fmt: skip
+EARLY = ["--env-steps-per-update", "8", "--early-env-steps", "512", "--early-env-steps-per-update", "2"]
+RUN = ["--no-tensorboard", "--quiet"]
+EARLY_ITERATIONS, EARLY_UPDATES, MAIN_UPDATES = 8, 32, 8
+
+
+def _rows(run: Path) -> list[dict]:
+    return [
+        {k: v for k, v in json.loads(line).items() if k not in WALL_CLOCK_COLUMNS}
+        for line in (run / "metrics.jsonl").open()
+    ]
+
+
+def _same_run(a: Path, b: Path) -> None:
+    assert _rows(a) == _rows(b)
+    assert (a / "episodes.csv").read_text() == (b / "episodes.csv").read_text()
+    assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
+
+
+@pytest.fixture(scope="module")
+def early_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("early") / "run"
+    assert train_main([*BASE, *EARLY, *RUN, "--out", str(out)]) == 0
+    return out
+
+
+def test_the_phase_is_a_loop_of_its_own_on_the_same_iterations():
+    tc = TrainConfig(num_envs=64, early_env_steps=300_000)
+    early = Config(train=tc).early_phase()
+    assert (early.train.updates_per_iteration, tc.updates_per_iteration) == (256, 16)
+    assert early.train.env_steps_per_iteration == tc.env_steps_per_iteration == 1024
+    # lambda's clock follows each phase's ratio, so lambda moves as far per env step in both.
+    assert (early.lambda_clock_scale, Config(train=tc).lambda_clock_scale) == (4.0, 64.0)
+    assert tc.in_early_phase(299_008) and not tc.in_early_phase(300_032)
+    assert Config().early_phase() is None
+    with pytest.raises(ConfigError, match="early_env_steps"):
+        TrainConfig(early_env_steps=-1)
+    with pytest.raises(ConfigError, match="early_env_steps_per_update"):
+        TrainConfig(early_env_steps=1024, early_env_steps_per_update=0.0)
+
+
+def test_updates_follow_the_phase(early_run):
+    rows = _rows(early_run)
+    assert len(rows) == 16 and rows[0]["updates"] == 0  # learning starts in iteration 2
+    added = np.diff([0] + [r["updates"] for r in rows])
+    assert list(added) == [0] + [EARLY_UPDATES] * (EARLY_ITERATIONS - 1) + [MAIN_UPDATES] * 8
+
+
+def test_the_early_phase_is_the_run_at_the_early_ratio(early_run, tmp_path):
+    """Its first 8 iterations equal, bit for bit, a run at one update per 2 env steps throughout (so its
+    lambda steps on that ratio's clock); the iterations after them do not."""
+    plain = tmp_path / "plain"
+    assert train_main([*BASE, "--env-steps-per-update", "2", *RUN, "--out", str(plain)]) == 0
+    early, throughout = _rows(early_run), _rows(plain)
+    assert early[:EARLY_ITERATIONS] == throughout[:EARLY_ITERATIONS]
+    assert early[EARLY_ITERATIONS]["updates"] < throughout[EARLY_ITERATIONS]["updates"]
+    assert early[-1]["lagrange_multiplier"] != throughout[-1]["lagrange_multiplier"]
+
+
+def test_a_stop_in_the_early_phase_resumes_across_the_switch(early_run, tmp_path):
+    part = tmp_path / "part"
+    assert train_main([*BASE[:-2], "--total-steps", "384", *EARLY, *RUN, "--out", str(part)]) == 0
+    assert train_main(["--resume", str(part), "--total-steps", "1024", *RUN]) == 0
+    _same_run(part, early_run)
+
+
+def test_an_experiment_runs_the_phases_as_train_py(early_run, tmp_path, capsys):
+    root = tmp_path / "exp"
+    argv = ["compare", "--methods", "scalarized", "--seeds", "1", "--episodes", "100000"]
+    assert experiments_main([*argv, *BASE, *EARLY, "--out", str(root), "--quiet"]) == 0
+    seeded = [json.loads(line) for line in (root / "scalarized" / "seed0" / "metrics.jsonl").open()]
+    single = _rows(early_run)
+    assert [r["updates"] for r in seeded] == [r["updates"] for r in single]
+    # vmapped over seeds the same program is compiled apart, so float rounding may differ slightly
+    for key in ("lagrange_multiplier", "critic_loss", "cum_violations"):
+        np.testing.assert_allclose([r[key] for r in seeded], [r[key] for r in single], rtol=1e-3, atol=1e-4)
