@@ -10,7 +10,8 @@
 - A persistent XLA compilation cache for the whole session (a fresh temporary directory, removed at exit,
   inherited by the subprocesses the tests start): many tests build the same tiny training programs, and a
   program loaded from the cache is the same executable, so the same numbers. Compiling is most of the
-  suite's time. ``JAX_COMPILATION_CACHE_DIR`` set by the caller is kept.
+  suite's time. ``JAX_COMPILATION_CACHE_DIR`` set by the caller is kept. Under pytest-xdist (the README's
+  test command) the controlling process sets it before it starts the workers, so they share one cache.
 """
 
 from __future__ import annotations
