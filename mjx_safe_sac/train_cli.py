@@ -385,7 +385,7 @@ def train_loop(
         t_last = time.perf_counter()
         for i in range(first, tc.num_iterations + 1):
             steps_before = int(state.env_steps)
-            in_early = early is not None and tc.in_early_phase(steps_before)
+            in_early = tc.in_early_phase(steps_before)  # never without an early phase
             phase, iteration = (early, early_program) if in_early else (cfg, main_program)
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get((metrics, episodes))

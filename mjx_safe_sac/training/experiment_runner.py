@@ -274,6 +274,9 @@ def run_group(
         state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
         del states
 
+    # An early phase (train.early_env_steps) runs its own program; the main one compiles when it ends.
+    early = group.config.early_phase()
+
     def compile_program(real_state: Any, phase: Config) -> tuple[Any, Any, float]:
         """``phase``'s iteration (the early phase's or the main one) compiled for the seeds of
         ``real_state`` (its leading axis), padded to the slots the devices take with copies of the last
@@ -299,10 +302,8 @@ def run_group(
             f"[{label}] {len(active)} seeds x {tc.num_envs} envs as one program{where}; compiling...",
             flush=True,
         )
-    # An early phase (train.early_env_steps) runs its own program; the main one compiles when it ends.
-    early = group.config.early_phase()
     steps = done_iterations * tc.env_steps_per_iteration
-    phase = early if early is not None and tc.in_early_phase(steps) else group.config
+    phase = early if tc.in_early_phase(steps) else group.config  # never early without an early phase
     iteration, state, compile_s = compile_program(state, phase)
 
     def real(tree: Any, keep: Any = None) -> Any:

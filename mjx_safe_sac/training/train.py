@@ -318,17 +318,10 @@ def make_trainer(cfg: Config) -> Trainer:
     # axis, sharded; the agent, counters and totals are replicated.
     P = jax.sharding.PartitionSpec
     own_fields = ("buffer", "env_state", "key")
-
-    def state_specs() -> TrainState:
-        return TrainState(
-            agent=P(),
-            buffer=P(axis),
-            env_state=P(axis),
-            key=P(axis),
-            env_steps=P(),
-            iteration=P(),
-            totals=P(),
-        )
+    specs = TrainState(
+        agent=P(), buffer=P(axis), env_state=P(axis), key=P(axis), env_steps=P(), iteration=P(), totals=P()
+    )  # fmt: skip
+    mesh = device_mesh(n_devices) if axis is not None else None
 
     def shard_iteration(local: Iteration) -> Iteration:
         """``local`` (one device's iteration) run on every device of the mesh under shard_map."""
@@ -346,11 +339,9 @@ def make_trainer(cfg: Config) -> Trainer:
         # The replication checker is off: MJX's zero-size arrays lose their device-varying type inside its
         # step (the agent, counters, metrics and episodes are replicated by construction: pmean'd gradients,
         # psum'd counts, gathered records).
-        specs = state_specs()
         return jax.shard_map(
-            per_device, mesh=device_mesh(n_devices), in_specs=(specs,), out_specs=(specs, P(), P()),
-            check_vma=False,
-        )  # fmt: skip
+            per_device, mesh=mesh, in_specs=(specs,), out_specs=(specs, P(), P()), check_vma=False
+        )
 
     def build_iteration(phase: Config) -> Iteration:
         """One iteration with ``phase``'s number of updates and lambda clock (the rest is ``cfg``'s)."""
@@ -363,12 +354,9 @@ def make_trainer(cfg: Config) -> Trainer:
         return shard_iteration(local)
 
     sharding = None
-    if axis is not None:
-        mesh = device_mesh(n_devices)
+    if mesh is not None:
         sharding = jax.tree.map(
-            lambda spec: jax.sharding.NamedSharding(mesh, spec),
-            state_specs(),
-            is_leaf=lambda x: isinstance(x, P),
+            lambda spec: jax.sharding.NamedSharding(mesh, spec), specs, is_leaf=lambda x: isinstance(x, P)
         )
     early = cfg.early_phase()
     return Trainer(
