@@ -379,7 +379,7 @@ def train_loop(
     except (checkpoint.CheckpointError, OSError) as exc:
         fail(str(exc), EXIT_WRITE_FAILED)
     last_saved = manager.latest_step()
-    progress = Progress(tc.total_steps, start_steps=int(state.env_steps))
+    progress = Progress(tc.total_steps, start_steps=int(state.env_steps), early_env_steps=tc.early_env_steps)
     first = int(state.iteration) + 1
     try:
         t_last = time.perf_counter()
@@ -387,6 +387,12 @@ def train_loop(
             steps_before = int(state.env_steps)
             in_early = tc.in_early_phase(steps_before)  # never without an early phase
             phase, iteration = (early, early_program) if in_early else (cfg, main_program)
+            if (
+                early is not None
+                and not in_early
+                and tc.in_early_phase(steps_before - tc.env_steps_per_iteration)
+            ):
+                progress.restart(steps_before)  # the first main iteration: its pace, not the early one's
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get((metrics, episodes))
             if not metrics["all_finite"]:

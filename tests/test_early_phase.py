@@ -95,3 +95,42 @@ def test_an_experiment_runs_the_phases_as_train_py(early_run, tmp_path, capsys):
     # vmapped over seeds the same program is compiled apart, so float rounding may differ slightly
     for key in ("lagrange_multiplier", "critic_loss", "cum_violations"):
         np.testing.assert_allclose([r[key] for r in seeded], [r[key] for r in single], rtol=1e-3, atol=1e-4)
+
+
+def test_progress_says_when_the_early_phase_ends_then_restarts_the_eta(monkeypatch):
+    """While the early phase lasts the line gives the time to its end at its own pace (the whole run's ETA
+    at that pace would be several times too long); at the switch the run's ETA is measured afresh."""
+    import io
+
+    from mjx_safe_sac.training import metrics as metrics_lib
+
+    clock = iter([0.0, 100.0, 200.0, 300.0])
+    monkeypatch.setattr(metrics_lib.time, "perf_counter", lambda: next(clock))
+    row = {k: 0 for k in ("cum_episodes", "avg_reward_per_step", "cum_violations", "cum_collisions")}
+    row |= {"cum_goals": 0, "lagrange_multiplier": 0.0}
+    progress = metrics_lib.Progress(10_000, stream=io.StringIO(), early_env_steps=1_000)
+    # 250 env steps in 100 s: 750 left of the early phase.
+    assert progress.line(row | {"env_steps": 250}, 0.0, 0.0).endswith("early phase ends in 5m00s")
+    progress.restart(1_000)  # at 200 s
+    # 1,000 env steps in 100 s of the main phase: 8,000 left.
+    assert progress.line(row | {"env_steps": 2_000}, 0.0, 0.0).endswith("ETA 13m20s")
+
+
+def test_an_experiments_progress_says_when_the_early_phase_ends(monkeypatch):
+    from mjx_safe_sac.training import experiment_runner
+
+    clock = iter([0.0, 100.0, 200.0, 300.0])
+    monkeypatch.setattr(experiment_runner.time, "perf_counter", lambda: next(clock))
+
+    def metrics(steps: int, episodes: int) -> dict:
+        keys = ("avg_reward_per_step", "cum_violations", "cum_collisions", "cum_goals", "lagrange_multiplier")
+        return {"env_steps": np.array([steps]), "cum_episodes": np.array([episodes])} | {
+            k: np.zeros(1) for k in keys
+        }
+
+    progress = experiment_runner.GroupProgress("early", 1_000, 10_000, quiet=True, early_env_steps=1_000)
+    assert progress.line(metrics(250, 0), (1.0, 1.0)).endswith("early phase ends in 5m00s")
+    progress.restart()  # the next line is the main phase's origin (200 s, 1,000 steps: 10% done)
+    assert progress.line(metrics(1_000, 0), (1.0, 1.0)).endswith("ETA ?")
+    # 10% more in 100 s of the main phase, 80% left.
+    assert progress.line(metrics(2_000, 100), (1.0, 1.0)).endswith("ETA 13m20s")

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE
+from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE, duration
 
 if TYPE_CHECKING:
     from mjx_safe_sac.config import Config
@@ -322,7 +322,14 @@ def run_group(
         i: metrics_lib.RunLogger(dirs[i], tensorboard=tensorboard, purge_step=purge, columns=columns)
         for i in active
     }
-    progress = GroupProgress(label, plan.episodes, tc.total_steps, quiet, resumed=done_iterations > 0)
+    progress = GroupProgress(
+        label,
+        plan.episodes,
+        tc.total_steps,
+        quiet,
+        resumed=done_iterations > 0,
+        early_env_steps=tc.early_env_steps,
+    )
     rates: list[tuple[float, float]] = []
     manager = checkpoint.open_manager(group_dir, keep=1)
     try:
@@ -339,6 +346,7 @@ def run_group(
                 compile_s += more_s
                 recompile_s += more_s
                 t_last = time.perf_counter()
+                progress.restart()
             state, metrics, episodes = iteration(state)
             metrics, episodes = jax.device_get(real((metrics, episodes)))
             now = time.perf_counter()
@@ -447,21 +455,30 @@ def run_group(
     }
 
 
-def _duration(seconds: float) -> str:
-    h, rem = divmod(int(max(seconds, 0)), 3600)
-    return f"{h}h{rem // 60:02d}m{rem % 60:02d}s" if h else f"{rem // 60}m{rem % 60:02d}s"
-
-
 class GroupProgress:
     """The progress line of a vmapped configuration: means over seeds, the slowest seed's episodes."""
 
     def __init__(
-        self, label: str, episodes: int | None, total_steps: int, quiet: bool, resumed: bool = False
+        self,
+        label: str,
+        episodes: int | None,
+        total_steps: int,
+        quiet: bool,
+        resumed: bool = False,
+        early_env_steps: int = 0,
     ) -> None:
         self.label, self.episodes, self.total_steps, self.quiet = label, episodes, total_steps, quiet
         # The ETA's origin: (time, fraction done). A resumed run's is its first line, as this sitting has
         # trained only since then (from the start of the run, the ETA read ~0 at once).
         self._origin: tuple[float, float] | None = None if resumed else (time.perf_counter(), 0.0)
+        # An early phase is several times slower per env step than the rest: while it lasts the line says
+        # when it ends (from its own pace), and the whole run's ETA starts over when it gives way.
+        self.early_env_steps = early_env_steps
+        self._early_origin: tuple[float, int] | None = None
+
+    def restart(self) -> None:
+        """Measure the pace from the next line on (the early phase has given way to the main one)."""
+        self._origin = None
 
     def line(self, metrics: dict, rate: tuple[float, float]) -> str:
         import numpy as np
@@ -480,13 +497,20 @@ class GroupProgress:
             self._origin = (now, frac)
         t0, frac0 = self._origin
         eta = (now - t0) * (1 - frac) / (frac - frac0) if frac > frac0 else float("inf")
+        early = steps < self.early_env_steps
+        if early:
+            if self._early_origin is None:
+                self._early_origin = (now, steps) if self._origin[1] > 0.0 else (t0, 0)
+            t0, steps0 = self._early_origin
+            pace = (steps - steps0) / (now - t0) if steps > steps0 and now > t0 else 0.0
+            eta = (self.early_env_steps - steps) / pace if pace > 0 else float("inf")
         mean = lambda k: float(np.mean(metrics[k]))  # noqa: E731
         text = (
             f"[{self.label}] [{100 * frac:5.1f}%] steps {steps:,}/seed | {goal}"
             f" | R/step {mean('avg_reward_per_step'):.3f} | viol {mean('cum_violations'):,.0f}"
             f" | coll {mean('cum_collisions'):,.0f} | goal {mean('cum_goals'):,.0f}"
             f" | lambda {mean('lagrange_multiplier'):.2f} | per seed {rate[0]:,.0f} steps/s {rate[1]:,.0f} upd/s"
-            f" | ETA {_duration(eta) if math.isfinite(eta) else '?'}"
+            f" | {'early phase ends in' if early else 'ETA'} {duration(eta) if math.isfinite(eta) else '?'}"
         )
         if not self.quiet:
             print(text, flush=True)

@@ -188,7 +188,8 @@ def truncate(path: Path, size: int) -> None:
         os.truncate(path, size)
 
 
-def _duration(seconds: float) -> str:
+def duration(seconds: float) -> str:
+    """``seconds`` as 1h02m03s (or 2m03s under an hour), for ETAs."""
     seconds = int(max(seconds, 0))
     h, rem = divmod(seconds, 3600)
     m, s = divmod(rem, 60)
@@ -198,24 +199,39 @@ def _duration(seconds: float) -> str:
 class Progress:
     """One line per logged iteration: where the run is, how fast, and when it will finish."""
 
-    def __init__(self, total_steps: int, start_steps: int = 0, stream: TextIO = sys.stdout) -> None:
+    def __init__(
+        self,
+        total_steps: int,
+        start_steps: int = 0,
+        stream: TextIO = sys.stdout,
+        early_env_steps: int = 0,
+    ) -> None:
         self.total_steps = total_steps
         self.stream = stream
+        # An early phase runs several times slower per env step than the rest, so while it lasts the
+        # line says when it ends, and the ETA of the whole run starts over at the switch (restart).
+        self.early_env_steps = early_env_steps
+        self.restart(start_steps)
+
+    def restart(self, steps: int) -> None:
+        """Measure the pace from here on (at the start, and when the early phase gives way)."""
         self._t0 = time.perf_counter()
-        self._steps0 = start_steps
+        self._steps0 = steps
 
     def line(self, row: dict[str, Any], env_steps_per_s: float, updates_per_s: float) -> str:
         elapsed = time.perf_counter() - self._t0
         done = row["env_steps"] - self._steps0
         rate = done / elapsed if elapsed > 0 else 0.0
-        eta = (self.total_steps - row["env_steps"]) / rate if rate > 0 else float("inf")
+        early = row["env_steps"] < self.early_env_steps
+        target = self.early_env_steps if early else self.total_steps
+        eta = (target - row["env_steps"]) / rate if rate > 0 else float("inf")
         text = (
             f"[{100 * row['env_steps'] / self.total_steps:5.1f}%] steps {row['env_steps']:,}"
             f" | ep {int(row['cum_episodes']):,} | R/step {row['avg_reward_per_step']:.3f}"
             f" | viol {int(row['cum_violations']):,} | coll {int(row['cum_collisions']):,}"
             f" | goal {int(row['cum_goals']):,} | lambda {row['lagrange_multiplier']:.3f}"
             f" | {env_steps_per_s:,.0f} steps/s {updates_per_s:,.0f} upd/s"
-            f" | ETA {_duration(eta) if math.isfinite(eta) else '?'}"
+            f" | {'early phase ends in' if early else 'ETA'} {duration(eta) if math.isfinite(eta) else '?'}"
         )
         print(text, file=self.stream, flush=True)
         return text
