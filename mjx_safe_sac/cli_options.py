@@ -59,7 +59,7 @@ HELP = {
     "gamma": "discount",
     "alpha": "entropy temperature (fixed)",
     "cost_limit": "cost limit d",
-    "lambda_init": "initial Lagrange multiplier (raw, before softplus)",
+    "lambda_init": "initial Lagrange multiplier (raw, before softplus; the paper: -10)",
     "lambda_learning_rate": "Adam learning rate of the multiplier (on the env_steps clock: per env step as in "
     "the one-env original, scaled by num_envs / updates_per_step per multiplier step)",
     "lambda_clock": f"one of {', '.join(LAMBDA_CLOCKS)}. env_steps: the multiplier moves as far per env step at any env count; update: "
@@ -68,7 +68,8 @@ HELP = {
     "lambda_update_every": "a multiplier step every this many updates",
     "lambda_signal": f"multiplier signal: one of {', '.join(LAMBDA_SIGNALS)} (sampled c - d, or Q_c - d)",
     "lambda_term_scale": "scale of the lambda term in the actor loss (the original LM code used 10)",
-    "lambda_min": "floor the multiplier is clipped to after each step, e.g. 0: lambda never rewards cost",
+    "lambda_min": "floor the multiplier is clipped to after each step; 0: lambda never rewards cost; none: no "
+    "floor (the paper)",
     "multiplier": f"how lambda moves: one of {', '.join(MULTIPLIER_RULES)} (gradient: Adam on its loss, the "
     "paper's; pid: the PID Lagrangian on the batch's cost rate; augmented: the augmented Lagrangian's "
     "multiplier step; see mjx_safe_sac/agents/penalizers.py)",
@@ -149,6 +150,19 @@ AUTO_FIELDS = ("steps_per_iteration", "updates_per_step")
 OPTIONAL_TYPES = {"steps_per_iteration": int}
 # Fields whose default is None but whose value is several numbers: how many, and their names.
 OPTIONAL_TUPLES = {"obstacle_speed_range": ("LO", "HI")}
+# Fields that may be unset (None) although their default is a number: the flag takes "none" for that.
+NONE_TEXT = "none"
+UNSETTABLE = ("lambda_min",)
+
+
+def float_or_none(text: str) -> float | str:
+    """A number, or "none" (kept as that text until config_from_args sets the field to None)."""
+    if text.strip().lower() == NONE_TEXT:
+        return NONE_TEXT
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or {NONE_TEXT}, got {text!r}") from None
 
 
 def flag(name: str) -> str:
@@ -205,6 +219,8 @@ def add_field(group: argparse._ArgumentGroup, field: dataclasses.Field, default:
         kwargs["type"] = parse_bool
         kwargs["metavar"] = "{true,false}"
         kwargs["nargs"], kwargs["const"] = "?", True  # the bare flag means true
+    elif field.name in UNSETTABLE:
+        kwargs["type"] = float_or_none
     else:
         kwargs["type"] = OPTIONAL_TYPES.get(field.name, float) if default is None else type(default)
     group.add_argument(flag(field.name), **kwargs)
@@ -229,7 +245,7 @@ def add_protocol_option(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="a named set of settings under the flags given: default, or paper (the original code's: LM "
         "x10, entropy in joint units, its goal region and time limits, no warm-up, 3 x 128 Xavier networks, "
-        "lambda on the env-step clock; see README)",
+        "lambda on the env-step clock from -10 with no floor, no early phase; see README)",
     )
 
 
@@ -245,7 +261,9 @@ def config_from_args(args: argparse.Namespace, base: Config | None = None) -> Co
         values = dataclasses.asdict(getattr(base, section)) if base is not None else {}
         for field in dataclasses.fields(cls):
             value = getattr(args, field.name, None)
-            if value is not None:
+            if value == NONE_TEXT:
+                values[field.name] = None
+            elif value is not None:
                 values[field.name] = tuple(value) if isinstance(value, list) else value
         parts[section] = cls(**values)
     return Config(**parts)

@@ -279,14 +279,16 @@ class SACConfig:
     gamma: float = 0.99  # Table 1 says 0.99999, the published code 0.99
     alpha: float = 0.05  # fixed entropy temperature
     cost_limit: float = 0.001  # d
-    lambda_init: float = -10.0
+    # lambda starts where it settles in every run measured (100-300), not at the paper's -10, and never
+    # goes below 0, where minimising lambda * Q_c rewards cost (0.5; README, "A safe start").
+    lambda_init: float = 100.0
     lambda_learning_rate: float = 0.001  # on the "env_steps" clock: as if 1 env and 1 update per env step
     lambda_clock: str = "env_steps"  # see LAMBDA_CLOCKS and Config.lambda_learning_rate_per_step
     lambda_weight_decay: float = 1e-5  # L2 added to the gradient, as torch's Adam(weight_decay=...)
     lambda_update_every: int = 2  # a lambda step every second update
     lambda_signal: str = "cost"  # "cost": sampled c - d (the code); "qc": Q_c(s, a) - d (the paper's text)
     lambda_term_scale: float = 1.0  # the original LM code multiplied the lambda term by 10
-    lambda_min: float | None = None  # a floor lambda is clipped to after each step (None: no floor)
+    lambda_min: float | None = 0.0  # a floor lambda is clipped to after each step (None: no floor)
     multiplier: str = "gradient"  # see MULTIPLIER_RULES; the pid_* fields are the "pid" rule's
     pid_kp: float = 10.0  # on the smoothed error J - d
     pid_ki: float = 1.0  # integral gain per lambda step
@@ -398,7 +400,8 @@ class SACConfig:
             _check(
                 self.lambda_init >= self.lambda_min,
                 "lambda_min",
-                f"must not exceed lambda_init ({self.lambda_min} > {self.lambda_init})",
+                f"must not exceed lambda_init ({self.lambda_min} > {self.lambda_init}; "
+                "--lambda-min none for no floor)",
             )
         _check_number(self, "softplus_beta", positive=True)
         _check_number(self, "learning_rate", positive=True)
@@ -450,7 +453,7 @@ class TrainConfig:
     # An early phase of more updates: for the first early_env_steps env steps (over all envs), one update per
     # early_env_steps_per_update env steps, then the ratio above. The learner is least trained when the arm
     # first meets the obstacle, which is when most collisions happen (RESULTS.md). 0: no early phase.
-    early_env_steps: int = 0
+    early_env_steps: int = 307_200
     early_env_steps_per_update: float = 4.0
     buffer_size: int = 300_000
     warmup_steps: int = 10_000  # env steps of uniform random actions before the policy acts
@@ -556,20 +559,23 @@ class TrainConfig:
     def early_phase(self) -> TrainConfig | None:
         """The early phase's loop (None without one): ``early_env_steps_per_update`` in place of the ratio,
         on this loop's iterations (the same vector steps, the nearest whole number of updates, at least
-        one), so iteration counts and the checkpoints mean the same env steps in both phases."""
+        one), so iteration counts and the checkpoints mean the same env steps in both phases. A phase that
+        would not have more updates per iteration than the main loop is none: it exists to add updates
+        (with one update per env step, say, the run is that ratio throughout)."""
         if self.early_env_steps == 0:
             return None
-        return dataclasses.replace(
+        early = dataclasses.replace(
             self,
             env_steps_per_update=self.early_env_steps_per_update,
             updates_per_step=None,
             steps_per_iteration=self.vector_steps_per_iteration,
             early_env_steps=0,
         )
+        return early if early.updates_per_iteration > self.updates_per_iteration else None
 
     def in_early_phase(self, env_steps: int) -> bool:
         """Whether the iteration that starts after ``env_steps`` env steps belongs to the early phase."""
-        return env_steps < self.early_env_steps
+        return env_steps < self.early_env_steps and self.early_phase() is not None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -649,10 +655,14 @@ class Config:
             # A config.json written before lambda_clock existed ran on the per-update clock: read it so,
             # and its run resumes as the run it was.
             sac = {**sac, "lambda_clock": "update"}
+        train = values.get("train", {})
+        if isinstance(train, dict) and train and "early_env_steps" not in train:
+            # Written before the early phase existed (0.4): it had none, and resumes without one.
+            train = {**train, "early_env_steps": 0}
         return cls(
             env=EnvConfig(**_tuples(EnvConfig, values.get("env", {}))),
             sac=SACConfig(**_tuples(SACConfig, sac)),
-            train=TrainConfig(**_tuples(TrainConfig, values.get("train", {}))),
+            train=TrainConfig(**_tuples(TrainConfig, train)),
         )
 
 

@@ -33,6 +33,8 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             "hidden_sizes": (128, 128, 128),
             "network_init": "xavier",
             "independent_targets": True,
+            "lambda_init": -10.0,  # the original's start, with no floor
+            "lambda_min": None,
         },
         "env": {
             # EE within 0.03 m of the nearest vertex of a radius-0.08 m sphere mesh around the target
@@ -40,7 +42,8 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             "goal_shell_radius": 0.08,
             "max_episode_steps": 5000 if lagrangian else 3000,
         },
-        "train": {"warmup_steps": 0},  # no random warm-up; learning starts at batch_size (256) transitions
+        # No random warm-up (learning starts at batch_size (256) transitions) and no early phase.
+        "train": {"warmup_steps": 0, "early_env_steps": 0},
     }
 
 
@@ -68,6 +71,11 @@ def _factor_utd(env_steps_per_update: float) -> Any:
 # does not apply to that method (LM's x10 for the scalarized method). "paper" is every factor together.
 ABLATION_FACTORS: dict[str, Any] = {
     "defaults": lambda method, base: {},
+    # The paper's start: lambda from -10 with no floor, no early phase of more updates (the 0.4 defaults).
+    "start_paper": lambda method, base: {
+        "sac": {"lambda_init": -10.0, "lambda_min": None},
+        "train": {"early_env_steps": 0},
+    },
     "lambda_clock_update": lambda method, base: {"sac": {"lambda_clock": "update"}},
     "utd_1_8": _factor_utd(8.0),
     "utd_1_1": _factor_utd(1.0),

@@ -379,7 +379,9 @@ def train_loop(
     except (checkpoint.CheckpointError, OSError) as exc:
         fail(str(exc), EXIT_WRITE_FAILED)
     last_saved = manager.latest_step()
-    progress = Progress(tc.total_steps, start_steps=int(state.env_steps), early_env_steps=tc.early_env_steps)
+    progress = Progress(
+        tc.total_steps, start_steps=int(state.env_steps), early_env_steps=tc.early_env_steps if early else 0
+    )
     first = int(state.iteration) + 1
     try:
         t_last = time.perf_counter()

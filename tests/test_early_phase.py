@@ -53,7 +53,13 @@ def test_the_phase_is_a_loop_of_its_own_on_the_same_iterations():
     # lambda's clock follows each phase's ratio, so lambda moves as far per env step in both.
     assert (early.lambda_clock_scale, Config(train=tc).lambda_clock_scale) == (4.0, 64.0)
     assert tc.in_early_phase(299_008) and not tc.in_early_phase(300_032)
-    assert Config().early_phase() is None
+    # The default (0.5): one update per 4 env steps for the first 307,200, then one per 64.
+    default = Config().early_phase()
+    assert default.train.updates_per_iteration == 256 and TrainConfig().early_env_steps == 307_200
+    assert Config(train=TrainConfig(early_env_steps=0)).early_phase() is None
+    # A phase with no more updates than the main loop is none: one update per env step throughout.
+    per_step = TrainConfig(env_steps_per_update=1.0)
+    assert Config(train=per_step).early_phase() is None and not per_step.in_early_phase(0)
     with pytest.raises(ConfigError, match="early_env_steps"):
         TrainConfig(early_env_steps=-1)
     with pytest.raises(ConfigError, match="early_env_steps_per_update"):
@@ -71,7 +77,8 @@ def test_the_early_phase_is_the_run_at_the_early_ratio(early_run, tmp_path):
     """Its first 8 iterations equal, bit for bit, a run at one update per 2 env steps throughout (so its
     lambda steps on that ratio's clock); the iterations after them do not."""
     plain = tmp_path / "plain"
-    assert train_main([*BASE, "--env-steps-per-update", "2", *RUN, "--out", str(plain)]) == 0
+    argv = [*BASE, "--env-steps-per-update", "2", "--early-env-steps", "0", *RUN, "--out", str(plain)]
+    assert train_main(argv) == 0
     early, throughout = _rows(early_run), _rows(plain)
     assert early[:EARLY_ITERATIONS] == throughout[:EARLY_ITERATIONS]
     assert early[EARLY_ITERATIONS]["updates"] < throughout[EARLY_ITERATIONS]["updates"]

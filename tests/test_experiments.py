@@ -275,6 +275,8 @@ def test_ablation_plan_sets_each_factor(tmp_path):
     assert configs["lagrangian-entropy_joint"].sac.entropy_units == "joint"
     assert configs["lagrangian-goal_shell"].env.goal_shell_radius == 0.08
     assert configs["scalarized-phase_random"].env.obstacle_phase == "random"
+    start = configs["lagrangian-start_paper"]
+    assert (start.sac.lambda_init, start.sac.lambda_min, start.train.early_env_steps) == (-10.0, None, 0)
     assert configs["lagrangian-paper"].env.max_episode_steps == 5000
     assert configs["scalarized-paper"].sac.hidden_sizes == (128, 128, 128)
 
@@ -318,9 +320,21 @@ def test_multiplier_and_per_link_plans_set_only_their_field(tmp_path):
 
 def test_multipliers_runs_and_its_table_recounts_the_episodes(tmp_path):
     """A tiny multipliers run (gradient and PID, one seed): the PID run's lambda never goes below 0 (the
-    gradient rule's starts at -10), and the table's totals are the runs' own episode rows."""
+    gradient rule's starts at the paper's -10, with no floor), and the table's totals are the runs' own
+    episode rows."""
     root = tmp_path / "multipliers"
-    argv = ["multipliers", "--rules", "gradient", "pid", "--seeds", "1"]
+    argv = [
+        "multipliers",
+        "--rules",
+        "gradient",
+        "pid",
+        "--seeds",
+        "1",
+        "--lambda-init",
+        "-10",
+        "--lambda-min",
+        "none",
+    ]
     assert main([*argv, *TINY, "--out", str(root), "--quiet"]) == 0
     lambdas = {
         rule: [row["lagrange_multiplier"] for row in read_metrics(root / f"scalarized-{rule}" / "seed0")]

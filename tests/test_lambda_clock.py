@@ -19,11 +19,14 @@ OBS, ACT = 48, 6
 
 
 def config(num_envs: int, clock: str, **train) -> Config:
-    # The defaults that decide when lambda can rise (lambda_init -10, 10,000 warm-up steps, which give the
-    # buffer its first costs), with small networks and batch so that one env's 30k updates stay quick.
+    # The paper's start, which is what the clock decides (lambda from -10 with no floor, no early phase; 0.5
+    # starts at 100), the default 10,000 warm-up steps, which give the buffer its first costs, and small
+    # networks and batch so that one env's 30k updates stay quick.
     return Config(
-        sac=SACConfig(lambda_clock=clock, hidden_sizes=(16, 16), batch_size=128),
-        train=TrainConfig(num_envs=num_envs, buffer_size=100_000, **train),
+        sac=SACConfig(
+            lambda_clock=clock, hidden_sizes=(16, 16), batch_size=128, lambda_init=-10.0, lambda_min=None
+        ),
+        train=TrainConfig(num_envs=num_envs, buffer_size=100_000, early_env_steps=0, **train),
     )
 
 
@@ -74,7 +77,31 @@ def test_lambda_min_is_a_floor() -> None:
         lam = float(agent.lagrange_multiplier)
         assert lam == 0.0 if floor == 0.0 else lam == pytest.approx(-0.3, rel=1e-3)
     with pytest.raises(ConfigError, match="lambda_min"):
-        SACConfig(lambda_min=0.0)  # above the default lambda_init of -10
+        SACConfig(lambda_init=-10.0)  # below the default floor of 0: the paper's start needs no floor
+    assert SACConfig(lambda_init=-10.0, lambda_min=None).lambda_min is None
+
+
+def test_the_floor_can_be_unset_from_the_command_line() -> None:
+    """``--lambda-min none`` is no floor (the paper's), any number a floor, and a bad value one line."""
+    from mjx_safe_sac.cli_options import OneLineParser, add_config_options, config_from_args
+
+    parser = OneLineParser()
+    add_config_options(parser)
+    parse = lambda *argv: config_from_args(parser.parse_args(list(argv))).sac  # noqa: E731
+    assert parse().lambda_min == 0.0 and parse().lambda_init == 100.0
+    paper_start = parse("--lambda-init", "-10", "--lambda-min", "none")
+    assert (paper_start.lambda_init, paper_start.lambda_min) == (-10.0, None)
+    assert parse("--lambda-min", "-5", "--lambda-init", "-1").lambda_min == -5.0
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--lambda-min", "zero"])
+
+
+def test_a_config_from_before_the_early_phase_reads_as_it_ran() -> None:
+    """0.4's config.json has no early_env_steps: its run had no early phase, and resumes without one."""
+    values = Config().to_dict()
+    del values["train"]["early_env_steps"]
+    assert Config.from_dict(values).train.early_env_steps == 0
+    assert Config.from_dict(Config().to_dict()).train.early_env_steps == TrainConfig().early_env_steps > 0
 
 
 def test_old_config_reads_as_the_update_clock() -> None:

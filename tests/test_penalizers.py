@@ -62,7 +62,7 @@ def _batch(cost: float) -> Transition:
 def test_the_gradient_rule_is_the_default() -> None:
     assert SACConfig().multiplier == "gradient"
     agent = init_agent(SACConfig(hidden_sizes=(8,)), 48, 6, jax.random.PRNGKey(0))
-    assert float(agent.lagrange_multiplier) == -10.0  # lambda_init, Adam's state beside it
+    assert float(agent.lagrange_multiplier) == 100.0  # lambda_init, Adam's state beside it
 
 
 @pytest.mark.parametrize(

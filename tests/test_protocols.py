@@ -36,6 +36,8 @@ def test_paper_protocol_per_method_and_flags_win() -> None:
         assert cfg.sac.lambda_clock == "env_steps" and cfg.sac.entropy_units == "joint"
         assert cfg.sac.hidden_sizes == (128, 128, 128) and cfg.sac.network_init == "xavier"
         assert cfg.sac.independent_targets and cfg.train.warmup_steps == 0
+        # The original's start: lambda from -10 with no floor, and no early phase of more updates.
+        assert (cfg.sac.lambda_init, cfg.sac.lambda_min, cfg.train.early_env_steps) == (-10.0, None, 0)
         assert (cfg.env.goal_tolerance, cfg.env.goal_shell_radius) == (0.03, 0.08)
     assert (scalarized.env.max_episode_steps, scalarized.sac.lambda_term_scale) == (3000, 1.0)
     assert (lagrangian.env.max_episode_steps, lagrangian.sac.lambda_term_scale) == (5000, 10.0)

@@ -18,13 +18,14 @@ from mjx_safe_sac.training.metrics import read_episodes, read_metrics
 from mjx_safe_sac.training.train import make_trainer
 
 ROOT = Path(__file__).resolve().parent.parent
-# 32 iterations of 64 env steps, 4 updates each from the 4th (the 256-step warm-up is stored by then).
+# 32 iterations of 64 env steps, 4 updates each from the 4th (the 256-step warm-up is stored by then), no
+# early phase (its updates are tests/test_early_phase.py's).
 # The obstacle's path runs through the arm's home pose, so the run has collisions and violations to count.
 TINY = [
     "--num-envs", "4", "--total-steps", "2048", "--steps-per-iteration", "16", "--updates-per-step", "0.25",
     "--buffer-size", "2048", "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16",
     "--max-episode-steps", "200", "--obstacle-start-offset", *(f"{h - g:.3f}" for h, g in zip(HOME_EE, GOAL)),
-    "--quiet",
+    "--early-env-steps", "0", "--quiet",
 ]  # fmt: skip
 STEPS_PER_ITERATION, UPDATES_PER_ITERATION, FIRST_LEARNING = 64, 4, 4
 

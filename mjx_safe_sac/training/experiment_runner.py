@@ -328,7 +328,7 @@ def run_group(
         tc.total_steps,
         quiet,
         resumed=done_iterations > 0,
-        early_env_steps=tc.early_env_steps,
+        early_env_steps=tc.early_env_steps if early else 0,
     )
     rates: list[tuple[float, float]] = []
     manager = checkpoint.open_manager(group_dir, keep=1)
