@@ -392,7 +392,7 @@ def train_loop(
             if (
                 early is not None
                 and not in_early
-                and tc.in_early_phase(steps_before - tc.env_steps_per_iteration)
+                and steps_before - tc.env_steps_per_iteration < tc.early_env_steps
             ):
                 progress.restart(steps_before)  # the first main iteration: its pace, not the early one's
             state, metrics, episodes = iteration(state)

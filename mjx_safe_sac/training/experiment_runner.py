@@ -470,11 +470,12 @@ class GroupProgress:
         self.label, self.episodes, self.total_steps, self.quiet = label, episodes, total_steps, quiet
         # The ETA's origin: (time, fraction done). A resumed run's is its first line, as this sitting has
         # trained only since then (from the start of the run, the ETA read ~0 at once).
-        self._origin: tuple[float, float] | None = None if resumed else (time.perf_counter(), 0.0)
+        start = None if resumed else time.perf_counter()
+        self._origin: tuple[float, float] | None = None if start is None else (start, 0.0)
         # An early phase is several times slower per env step than the rest: while it lasts the line says
         # when it ends (from its own pace), and the whole run's ETA starts over when it gives way.
         self.early_env_steps = early_env_steps
-        self._early_origin: tuple[float, int] | None = None
+        self._early_origin: tuple[float, int] | None = None if start is None else (start, 0)
 
     def restart(self) -> None:
         """Measure the pace from the next line on (the early phase has given way to the main one)."""
@@ -499,8 +500,8 @@ class GroupProgress:
         eta = (now - t0) * (1 - frac) / (frac - frac0) if frac > frac0 else float("inf")
         early = steps < self.early_env_steps
         if early:
-            if self._early_origin is None:
-                self._early_origin = (now, steps) if self._origin[1] > 0.0 else (t0, 0)
+            if self._early_origin is None:  # resumed: this sitting's first line
+                self._early_origin = (now, steps)
             t0, steps0 = self._early_origin
             pace = (steps - steps0) / (now - t0) if steps > steps0 and now > t0 else 0.0
             eta = (self.early_env_steps - steps) / pace if pace > 0 else float("inf")
