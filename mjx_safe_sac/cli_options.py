@@ -98,6 +98,9 @@ HELP = {
     "cost_batch_fraction": "fraction of every batch drawn from the replay's transitions with a cost (found "
     "among --cost-batch-candidates uniform draws); lambda steps on the uniform rest only. 0: uniform "
     "batches (the paper)",
+    "obstacle_relabel_fraction": "fraction of every batch given counterfactual obstacle phases, drawn "
+    "uniformly from one period of the obstacle's path, with observation, cost and terminal recomputed "
+    "(beyond the paper; lambda steps on the other rows; 0: off)",
     "cost_batch_candidates": "uniform draws per update searched for the cost rows of --cost-batch-fraction",
     "log_std_min": "lower clip of the policy's log std",
     "log_std_max": "upper clip of the policy's log std",

@@ -315,6 +315,11 @@ class SACConfig:
     # batches, as the paper.
     cost_batch_fraction: float = 0.0
     cost_batch_candidates: int = 16_384
+    # Counterfactual obstacle phases (beyond the paper; training/relabel.py): this fraction of every
+    # batch, taken from its uniform rows, gets the obstacle at phases drawn uniformly from one period of
+    # its path, with observation, cost and terminal recomputed. The obstacle never touches the arm, so the
+    # arm's part of a transition holds under any phase. Lambda steps on the real uniform rows only. 0: off.
+    obstacle_relabel_fraction: float = 0.0
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     # One lambda, one cost and one cost-critic head per point of L (the coupled CMDP of SPEC section 4);
@@ -333,6 +338,15 @@ class SACConfig:
         """Rows of a batch of ``batch_size`` (one device's share) drawn from the cost transitions; the
         sampler and the update both take the split from here."""
         return int(round(self.cost_batch_fraction * batch_size))
+
+    def relabel_batch_rows(self, batch_size: int) -> int:
+        """Rows of a batch of ``batch_size`` (one device's share) given counterfactual obstacle phases: the
+        last uniform rows, just before the cost rows. Lambda steps on the rows before them."""
+        return int(round(self.obstacle_relabel_fraction * batch_size))
+
+    def lambda_batch_rows(self, batch_size: int) -> int:
+        """The leading rows of a batch that lambda steps on: uniform draws, not relabelled."""
+        return batch_size - self.cost_batch_rows(batch_size) - self.relabel_batch_rows(batch_size)
 
     @property
     def cost_shape(self) -> tuple[int, ...]:
@@ -429,6 +443,14 @@ class SACConfig:
             rows <= self.cost_batch_candidates,
             "cost_batch_candidates",
             f"must be at least the {rows} cost rows of a batch, got {self.cost_batch_candidates}",
+        )
+        relabel = _check_number(self, "obstacle_relabel_fraction", nonneg=True)
+        _check(relabel < 1, "obstacle_relabel_fraction", f"must be in [0, 1), got {relabel}")
+        _check(
+            self.lambda_batch_rows(self.batch_size) > 0,
+            "obstacle_relabel_fraction",
+            f"with cost_batch_fraction {fraction} leaves no real uniform rows in a batch of "
+            f"{self.batch_size} (lambda steps on those)",
         )
         _check_number(self, "log_std_min")
         _check_number(self, "log_std_max")
@@ -605,6 +627,22 @@ class Config:
             "per_link_lambda",
             f"is not supported with cost_noise {self.env.cost_noise!r} (only with cost_noise 'none')",
         )
+        if self.sac.obstacle_relabel_fraction > 0:
+            # Relabelling needs the obstacle's path to be a fixed function of time (no random legs), one
+            # obstacle block in the observation, and stored costs that are the true ones (no noise).
+            env = self.env
+            for ok, why in (
+                (env.obstacle_motion != "random_bounce", f"obstacle_motion {env.obstacle_motion!r}"),
+                (env.num_obstacles == 1, f"num_obstacles {env.num_obstacles}"),
+                (env.cost_noise == "none", f"cost_noise {env.cost_noise!r}"),
+            ):
+                _check(ok, "obstacle_relabel_fraction", f"is not supported with {why}")
+            local = self.sac.batch_size // devices
+            _check(
+                self.sac.lambda_batch_rows(local) > 0,
+                "obstacle_relabel_fraction",
+                f"leaves no real uniform rows in a device's batch of {local} (lambda steps on those)",
+            )
 
     def early_phase(self) -> Config | None:
         """This config with the early phase's training loop (``TrainConfig.early_phase``); None without one.

@@ -134,6 +134,8 @@ BAD = [
     (["--obstacle-phase", "sideways"], "--obstacle-phase"),
     (["--lambda-signal", "q"], "--lambda-signal"),
     (["--updates-per-step", "0.3"], "--updates-per-step"),
+    (["--obstacle-relabel-fraction", "1.5"], "--obstacle-relabel-fraction"),
+    (["--obstacle-relabel-fraction", "0.5", "--num-obstacles", "2"], "--obstacle-relabel-fraction"),
 ]
 
 

@@ -277,9 +277,10 @@ def make_update(
         grads = mean(grads)
         actor_params, actor_opt = step(opts.network, agent.actor_params, agent.actor_opt, grads)
 
-        # Lambda sees the uniform rows only: a cost-balanced batch's last rows are drawn for their cost
-        # (replay.sample_cost_balanced), and would inflate the cost rate lambda steps on.
-        uniform_rows = batch.reward.shape[0] - cfg.cost_batch_rows(batch.reward.shape[0])
+        # Lambda sees the real uniform rows only: a cost-balanced batch's last rows are drawn for their cost
+        # (replay.sample_cost_balanced), and relabelled rows hold phases the policy never met (relabel.py);
+        # either would skew the cost rate lambda steps on.
+        uniform_rows = cfg.lambda_batch_rows(batch.reward.shape[0])
         lambda_batch = jax.tree.map(lambda x: x[:uniform_rows], batch)
         if cfg.multiplier in ("pid", "augmented"):  # no gradient: the loss is reported only
             _, lambda_metrics = losses["lambda"](agent.lagrange_multiplier, cost_params, lambda_batch)

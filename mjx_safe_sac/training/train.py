@@ -34,7 +34,7 @@ from mjx_safe_sac.agents.networks import make_networks, sample_action
 from mjx_safe_sac.config import Config
 from mjx_safe_sac.envs import env as env_lib
 from mjx_safe_sac.envs import task
-from mjx_safe_sac.training import replay
+from mjx_safe_sac.training import relabel, replay
 
 TOTAL_KEYS = ("episodes", "violations", "collisions", "goals")
 UPDATE_METRIC_KEYS = (
@@ -156,6 +156,10 @@ def make_trainer(cfg: Config) -> Trainer:
     local_envs, local_capacity = n_envs // n_devices, tc.buffer_size // n_devices
     local_batch = sac.batch_size // n_devices
     cost_rows = sac.cost_batch_rows(local_batch)  # 0: uniform batches
+    relabel_rows = sac.relabel_batch_rows(local_batch)  # 0: no counterfactual obstacle phases
+    # The rows given other obstacle phases: the last uniform ones, just before any cost rows.
+    relabelled = slice(local_batch - cost_rows - relabel_rows, local_batch - cost_rows)
+    path = relabel.obstacle_path(cfg.env) if relabel_rows else None
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)  # the actor's
     per_link = sac.per_link_lambda
@@ -216,12 +220,16 @@ def make_trainer(cfg: Config) -> Trainer:
     ) -> tuple[AgentState, dict]:
         def one_update(agent: AgentState, key: jax.Array) -> tuple[AgentState, dict]:
             k_sample, k_update = jax.random.split(key)
+            if relabel_rows:  # its own key, split off only then, so runs without it draw as they did
+                k_sample, k_relabel = jax.random.split(k_sample)
             if cost_rows:
                 batch = replay.sample_cost_balanced(
                     buffer, k_sample, local_batch, cost_rows, sac.cost_batch_candidates
                 )
             else:
                 batch = replay.sample(buffer, k_sample, local_batch)
+            if relabel_rows:
+                batch = relabel.relabel_rows(cfg, path, batch, k_relabel, relabelled.start, relabelled.stop)
             return update(agent, batch, k_update)
 
         return jax.lax.scan(one_update, agent, jax.random.split(key, n_updates))

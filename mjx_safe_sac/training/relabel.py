@@ -1,0 +1,86 @@
+"""Counterfactual obstacle phases for the learner's batches (beyond the paper).
+
+The obstacle never touches the arm (the model has no contacts) and moves on a path that ignores it, so a
+stored transition's arm part (observation of the arm, action, next arm state, reward) is as valid with the
+obstacle anywhere else on that path. What depends on the obstacle is the observation's obstacle block
+(centre, surface and hazard distances), the cost and the collision ending, and all three are exact
+functions of the observation's link points and the obstacle's centre (``task.step_quantities``). So a share
+of every batch can be given other obstacle phases, drawn uniformly from one period of the path, with
+those quantities recomputed.
+
+Why: with every env's obstacle at the same place (``obstacle_phase="start"``, lock step), the replay holds
+the obstacle at a phase only as often as the vector step passes it, the same for 64 envs as for 4,096;
+the first time the obstacle comes back through the goal region the learner has no data of it there. The
+relabelled rows carry the obstacle everywhere on its path from the first update. Lambda still steps on
+the real rows only (``SACConfig.relabel_batch_rows``): the relabelled cost rate is of the arm's states
+under phases the policy did not face, not the rate the constraint bounds.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mjx_safe_sac.config import Config, EnvConfig
+from mjx_safe_sac.envs import geometry, task
+from mjx_safe_sac.training.replay import Transition
+
+
+def obstacle_path(cfg: EnvConfig) -> jax.Array:
+    """The obstacle's centre over one period of its motion from the start: (T + 1, 3) with T =
+    ``task.obstacle_phase_steps(cfg)``; row t is where the env's obstacle is after t steps (computed with
+    the env's own step, so a lock-step run's obstacle at vector step t <= T is row t exactly)."""
+    steps = task.obstacle_phase_steps(cfg)
+    low = jnp.asarray(cfg.obstacle_low, dtype=jnp.float32)
+    high = jnp.asarray(cfg.obstacle_high, dtype=jnp.float32)
+
+    def one(carry: tuple[jax.Array, jax.Array], _: None) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
+        pos, vel = task.move_obstacle(cfg, *carry, low, high, jnp)
+        return (pos, vel), pos
+
+    start = jnp.asarray(cfg.obstacle_start, dtype=jnp.float32)
+    velocity = jnp.asarray(cfg.obstacle_velocity, dtype=jnp.float32)
+    _, moved = jax.jit(lambda p, v: jax.lax.scan(one, (p, v), None, length=steps))(start, velocity)
+    return jnp.concatenate([start[None], moved], axis=0)
+
+
+def with_obstacle(cfg: EnvConfig, obs: jax.Array, centre: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``obs`` (B, 48) with the obstacle at ``centre`` (B, 3): (the observation, each point of L's distance
+    to the centre (B, 6)). The arm's numbers are kept; the obstacle block is recomputed as the env does."""
+    layout = task.OBS_LAYOUT
+    points = obs[:, layout["link_points"]].reshape(-1, task.NUM_LINK_POINTS, 3)
+    dist = geometry.centre_distance(points, centre[:, None, :], jnp)
+    obs = obs.at[:, layout["obstacle_pos"]].set(centre)
+    obs = obs.at[:, layout["obstacle_surface_distance"]].set(jnp.maximum(dist - cfg.obstacle_radius, 0.0))
+    obs = obs.at[:, layout["hazard_surface_distance"]].set(jnp.maximum(dist - cfg.hazard_radius, 0.0))
+    return obs, dist
+
+
+def relabel_at(cfg: Config, path: jax.Array, batch: Transition, phase: jax.Array) -> Transition:
+    """``batch`` (B rows) with row i's obstacle at phase ``phase[i]`` of ``path`` in its observation and
+    ``phase[i] + 1`` in its next observation; cost (per link under per_link_lambda) and terminal follow.
+    The terminal is the env's: a collision with the new obstacle, or the goal (which no obstacle moves)."""
+    env = cfg.env
+    obs, _ = with_obstacle(env, batch.obs, path[phase])
+    next_obs, dist = with_obstacle(env, batch.next_obs, path[phase + 1])
+    inside_hazard = dist < env.hazard_radius  # (B, 6)
+    cost = inside_hazard.astype(jnp.float32)
+    cost = cost if cfg.sac.per_link_lambda else jnp.max(cost, axis=-1)
+    collided = jnp.any(dist < env.obstacle_radius, axis=-1)
+    flange = next_obs[:, task.OBS_LAYOUT["link_points"]][:, -3:]
+    goal_dist = jnp.linalg.norm(flange - jnp.asarray(env.goal, dtype=jnp.float32), axis=-1)
+    reached = jnp.abs(goal_dist - env.goal_shell_radius) < env.goal_tolerance
+    return batch._replace(
+        obs=obs, cost=cost, next_obs=next_obs, terminal=(collided | reached).astype(jnp.float32)
+    )
+
+
+def relabel_rows(
+    cfg: Config, path: jax.Array, batch: Transition, key: jax.Array, start: int, stop: int
+) -> Transition:
+    """``batch`` with rows ``start:stop`` relabelled at phases drawn uniformly from the path's period; the
+    other rows are untouched."""
+    rows = jax.tree.map(lambda x: x[start:stop], batch)
+    phase = jax.random.randint(key, (stop - start,), 0, path.shape[0] - 1)
+    rows = relabel_at(cfg, path, rows, phase)
+    return jax.tree.map(lambda whole, part: whole.at[start:stop].set(part), batch, rows)
