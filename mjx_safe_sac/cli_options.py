@@ -101,6 +101,8 @@ HELP = {
     "obstacle_relabel_fraction": "fraction of every batch given counterfactual obstacle phases, drawn "
     "uniformly from one period of the obstacle's path, with observation, cost and terminal recomputed "
     "(beyond the paper; lambda steps on the other rows; 0: off)",
+    "obstacle_relabel_collision_terminal": "whether a relabelled row's collision ends its episode, as the "
+    "env's do (false: it counts as cost and the episode goes on)",
     "cost_batch_candidates": "uniform draws per update searched for the cost rows of --cost-batch-fraction",
     "log_std_min": "lower clip of the policy's log std",
     "log_std_max": "upper clip of the policy's log std",

@@ -320,6 +320,10 @@ class SACConfig:
     # its path, with observation, cost and terminal recomputed. The obstacle never touches the arm, so the
     # arm's part of a transition holds under any phase. Lambda steps on the real uniform rows only. 0: off.
     obstacle_relabel_fraction: float = 0.0
+    # Whether a relabelled row whose obstacle meets O ends there (the env's rule) or goes on as a violation
+    # (False: the obstacle is a ghost, cost counted, no episode end). The env's rule teaches both critics
+    # that a collision is an exit: the reward stream (-distance per step) and the cost stream stop.
+    obstacle_relabel_collision_terminal: bool = True
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     # One lambda, one cost and one cost-critic head per point of L (the coupled CMDP of SPEC section 4);
@@ -394,6 +398,11 @@ class SACConfig:
             self.network_init in NETWORK_INITS,
             "network_init",
             f"unknown initialisation {self.network_init!r}, expected one of {NETWORK_INITS}",
+        )
+        _check(
+            isinstance(self.obstacle_relabel_collision_terminal, bool),
+            "obstacle_relabel_collision_terminal",
+            f"must be true or false, got {self.obstacle_relabel_collision_terminal!r}",
         )
         _check(
             isinstance(self.independent_targets, bool),

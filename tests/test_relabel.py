@@ -114,6 +114,34 @@ def test_other_phases_against_brute_force(rollout):
     assert changed > 0  # the new phases did move costs
 
 
+def test_ghost_collisions_cost_but_do_not_end(rollout):
+    """With obstacle_relabel_collision_terminal off, a relabelled collision keeps its cost and loses its
+    terminal; goal endings and every other number are as with the env's rule."""
+    path, transitions = rollout
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), transitions)
+    phase = jax.random.randint(jax.random.PRNGKey(3), (flat.reward.shape[0],), 0, path.shape[0] - 1)
+    ends = relabel.relabel_at(Config(env=ENV), path, flat, phase)
+    ghost_sac = SACConfig(obstacle_relabel_collision_terminal=False)
+    ghost = relabel.relabel_at(Config(env=ENV, sac=ghost_sac), path, flat, phase)
+    real = jax.tree.map(np.asarray, flat)
+    reached = np.array(
+        [abs(math.dist(real.next_obs[i, 39:42], ENV.goal) - ENV.goal_shell_radius) < ENV.goal_tolerance
+         for i in range(len(phase))]
+    )  # fmt: skip
+    collided = np.array(
+        [
+            brute_force(ENV, real.next_obs[i], np.asarray(path)[int(phase[i]) + 1])[1]
+            for i in range(len(phase))
+        ]
+    )
+    assert (collided & ~reached).sum() > 0  # some rows are collisions only: the case that differs
+    np.testing.assert_array_equal(np.asarray(ghost.terminal), reached.astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(ends.terminal), (collided | reached).astype(np.float32))
+    for name in ("obs", "next_obs", "cost"):
+        np.testing.assert_array_equal(np.asarray(getattr(ghost, name)), np.asarray(getattr(ends, name)))
+    assert float(np.asarray(ghost.cost)[collided].min()) == 1.0  # a collision is inside H: it costs
+
+
 def test_per_link_costs(rollout):
     path, transitions = rollout
     cfg = Config(env=ENV, sac=SACConfig(per_link_lambda=True))
@@ -178,10 +206,11 @@ def test_lambda_steps_on_the_real_rows_only():
         ({"obstacle_motion": "random_bounce"}, {"obstacle_relabel_fraction": 0.5}),
         ({"num_obstacles": 2}, {"obstacle_relabel_fraction": 0.5}),
         ({"cost_noise": "flip"}, {"obstacle_relabel_fraction": 0.5}),
+        ({}, {"obstacle_relabel_fraction": 0.5, "obstacle_relabel_collision_terminal": 1}),
     ],
 )
 def test_bad_relabel_settings_are_refused(env, sac):
-    with pytest.raises(ConfigError, match="obstacle_relabel_fraction"):
+    with pytest.raises(ConfigError, match="obstacle_relabel"):
         Config(env=EnvConfig(**env), sac=SACConfig(**sac))
 
 

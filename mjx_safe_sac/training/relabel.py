@@ -14,6 +14,11 @@ the first time the obstacle comes back through the goal region the learner has n
 relabelled rows carry the obstacle everywhere on its path from the first update. Lambda still steps on
 the real rows only (``SACConfig.relabel_batch_rows``): the relabelled cost rate is of the arm's states
 under phases the policy did not face, not the rate the constraint bounds.
+
+Measured (RESULTS.md, "Counterfactual obstacle phases"): with the env's collision ending, relabelled rows
+teach the critics that a collision is a way out (the reward is -distance per step with no collision
+penalty, and the cost stream stops too), and the arms drove into the obstacle. ``SACConfig.
+obstacle_relabel_collision_terminal`` off scores a counterfactual collision as a violation that goes on.
 """
 
 from __future__ import annotations
@@ -59,14 +64,15 @@ def with_obstacle(cfg: EnvConfig, obs: jax.Array, centre: jax.Array) -> tuple[ja
 def relabel_at(cfg: Config, path: jax.Array, batch: Transition, phase: jax.Array) -> Transition:
     """``batch`` (B rows) with row i's obstacle at phase ``phase[i]`` of ``path`` in its observation and
     ``phase[i] + 1`` in its next observation; cost (per link under per_link_lambda) and terminal follow.
-    The terminal is the env's: a collision with the new obstacle, or the goal (which no obstacle moves)."""
+    The terminal is the env's, a collision with the new obstacle or the goal (which no obstacle moves), or
+    the goal only with ``obstacle_relabel_collision_terminal`` off (a collision then counts as cost only)."""
     env = cfg.env
     obs, _ = with_obstacle(env, batch.obs, path[phase])
     next_obs, dist = with_obstacle(env, batch.next_obs, path[phase + 1])
     inside_hazard = dist < env.hazard_radius  # (B, 6)
     cost = inside_hazard.astype(jnp.float32)
     cost = cost if cfg.sac.per_link_lambda else jnp.max(cost, axis=-1)
-    collided = jnp.any(dist < env.obstacle_radius, axis=-1)
+    collided = jnp.any(dist < env.obstacle_radius, axis=-1) & cfg.sac.obstacle_relabel_collision_terminal
     flange = next_obs[:, task.OBS_LAYOUT["link_points"]][:, -3:]
     goal_dist = jnp.linalg.norm(flange - jnp.asarray(env.goal, dtype=jnp.float32), axis=-1)
     reached = jnp.abs(goal_dist - env.goal_shell_radius) < env.goal_tolerance
