@@ -15,10 +15,12 @@ relabelled rows carry the obstacle everywhere on its path from the first update.
 the real rows only (``SACConfig.relabel_batch_rows``): the relabelled cost rate is of the arm's states
 under phases the policy did not face, not the rate the constraint bounds.
 
-Measured (RESULTS.md, "Counterfactual obstacle phases"): with the env's collision ending, relabelled rows
-teach the critics that a collision is a way out (the reward is -distance per step with no collision
-penalty, and the cost stream stops too), and the arms drove into the obstacle. ``SACConfig.
-obstacle_relabel_collision_terminal`` off scores a counterfactual collision as a violation that goes on.
+Measured (RESULTS.md, "Counterfactual obstacle phases at 1,024 envs"): alone it made lock step's first pass
+worse. The relabelled rows kept the arms' early real experience free of cost, lambda (stepping on the real
+rows) fell to its floor of 0 before the obstacle came back, and at lambda = 0 the actor ignores the cost
+critic; with the env's collision ending the arms drove into the obstacle. As ghosts
+(``SACConfig.obstacle_relabel_collision_terminal`` off: a counterfactual collision is a violation that goes
+on) with lambda floored at 100, 3 seeds took both passes without a collision.
 """
 
 from __future__ import annotations
