@@ -14,7 +14,8 @@ Figures written to ``--out``:
   lambda_links.png  with per_link_lambda runs: each link's lambda_i, one panel per link
   alpha.png       mean total violations / collisions per alpha (Table 2), when the groups differ in alpha
   cost_limit.png  cumulative violations and collisions per cost limit d (Fig. 5), when they differ in d
-  scaling.png     collisions per episode against the env count, and against wall-clock (safe_scaling)
+  scaling.png     collisions per episode against the env count, and against wall-clock (safe_scaling;
+                  ``--env-steps N`` compares the env counts at N env steps per seed, not at an episode count)
 and ``summary.md`` (printed too): per-group and per-seed totals, and the alpha, ablation and scaling
 tables where the runs are those experiments' (``tables.py``).
 
@@ -262,22 +263,26 @@ def plot_cost_limit(groups: Sequence[Group], n: int, out: Path) -> Path:
 # -- the command line -----------------------------------------------------------------------------------
 
 
-def plot_scaling(groups: Sequence[Group], target: int | None, out: Path) -> Path:
+def plot_scaling(
+    groups: Sequence[Group], target: int | None, out: Path, env_steps: int | None = None
+) -> Path:
     """(a) collisions per episode against the env count, per method; (b) cumulative collisions against
-    wall-clock, one line per env count (the median seed's)."""
+    wall-clock, one line per env count (the median seed's). ``env_steps``: at that many env steps per seed
+    instead of at each method's episode cut."""
     from mjx_safe_sac import tables
 
     plt = _pyplot()
-    rows = tables.scaling_rows(groups, target)
+    rows = tables.scaling_rows(groups, target, env_steps)
     fig, (left, right) = plt.subplots(1, 2, figsize=(14, 5))
     for method in dict.fromkeys(r["method"] for r in rows):
         mine = [r for r in rows if r["method"] == method]
         envs = np.array([r["num_envs"] for r in mine])
-        per_episode = [r["collisions"] / r["episodes"] for r in mine]
-        mid = np.array([np.median(v) for v in per_episode])
-        err = np.stack([mid - [v.min() for v in per_episode], [v.max() for v in per_episode] - mid])
+        per_episode = [tables.collisions_per_episode(r) for r in mine]
+        mid = np.array([np.nanmedian(v) for v in per_episode])
+        err = np.stack([mid - [np.nanmin(v) for v in per_episode], [np.nanmax(v) for v in per_episode] - mid])
+        cut = f"{mine[0]['episodes'][0]:,} episodes" if env_steps is None else f"{env_steps:,} env steps"
         left.errorbar(envs, mid, yerr=err, marker="o", capsize=4, lw=2, color=METHOD_COLOURS.get(method),
-                      label=f"{METHOD_LABELS.get(method, method)} ({mine[0]['episodes']:,} episodes)")  # fmt: skip
+                      label=f"{METHOD_LABELS.get(method, method)} ({cut})")  # fmt: skip
     left.set_xscale("log", base=2)
     every = sorted({r["num_envs"] for r in rows})
     left.set_xticks(every, [f"{n:,}" for n in every])
@@ -293,8 +298,14 @@ def plot_scaling(groups: Sequence[Group], target: int | None, out: Path) -> Path
     styles = {"scalarized": "-", "lagrangian": "--"}
     for g in groups:
         method, envs = g.key.get("sac.method", ""), g.key["train.num_envs"]
-        n = tables.method_cuts(groups, target)[method]
-        run = sorted(g.runs, key=lambda r: Totals.of(r, n).collisions)[len(g.runs) // 2]  # the median seed
+        if env_steps is None:
+            cut = tables.method_cuts(groups, target)[method]
+            episodes = {id(r): cut for r in g.runs}
+        else:
+            episodes = {id(r): tables.episodes_by(r, env_steps) for r in g.runs}
+        by_collisions = sorted(g.runs, key=lambda r: Totals.of(r, episodes[id(r)]).collisions)
+        run = by_collisions[len(g.runs) // 2]  # the median seed
+        n = episodes[id(run)]
         ends = run.episodes["env_steps"][:n]
         wall = [tables.wall_clock_at(run, e) for e in ends]
         right.plot(wall, np.cumsum(run.episodes["collided"][:n]), styles.get(method, "-"), lw=2,
@@ -308,9 +319,14 @@ def plot_scaling(groups: Sequence[Group], target: int | None, out: Path) -> Path
 
 
 def make_figures(
-    groups: Sequence[Group], n: int, out: Path, window: int = 100, target: int | None = None
+    groups: Sequence[Group],
+    n: int,
+    out: Path,
+    window: int = 100,
+    target: int | None = None,
+    env_steps: int | None = None,
 ) -> list[Path]:
-    """Every figure the groups allow; returns the files written."""
+    """Every figure the groups allow; returns the files written (``env_steps``: the scaling figure's cut)."""
     out.mkdir(parents=True, exist_ok=True)
     window = max(1, min(window, n))
     files = [
@@ -330,7 +346,7 @@ def make_figures(
     from mjx_safe_sac import tables
 
     if tables.is_scaling(groups):
-        files.append(plot_scaling(groups, target, out))
+        files.append(plot_scaling(groups, target, out, env_steps))
     return files
 
 
@@ -354,6 +370,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=int, default=100, help="moving-average window in episodes (default: 100)")
     p.add_argument("--episodes", type=int, default=None,
                    help="cut every run to this many episodes (default: the experiment's target, else the shortest run)")  # fmt: skip
+    p.add_argument("--env-steps", type=int, default=None, metavar="N",
+                   help="safe_scaling runs: compare the env counts at N env steps per seed (the episodes finished by "
+                        "then; violation steps counted per step) instead of at an episode count; the other "
+                        "figures keep the episode cut")  # fmt: skip
     p.add_argument(
         "--strict", action="store_true", help="refuse runs of unequal length instead of cutting them"
     )
@@ -369,20 +389,26 @@ def main(argv: list[str] | None = None) -> int:
     from mjx_safe_sac import tables
 
     args = build_parser().parse_args(argv)
-    for name in ("window", "episodes"):
+    for name in ("window", "episodes", "env_steps"):
         value = getattr(args, name)
         if value is not None and value < 1:
-            fail(f"--{name}: must be >= 1, got {value}")
+            fail(f"--{name.replace('_', '-')}: must be >= 1, got {value}")
     out = args.out or (args.inputs[0] / "figures" if len(args.inputs) == 1 else Path("figures"))
     if out.exists() and not out.is_dir():
         fail(f"--out {out}: exists and is not a directory")
     try:
         groups, target = load_groups(args.inputs)
+        if args.env_steps is not None and not tables.is_scaling(groups):
+            fail("--env-steps: only for runs that differ in the env count (a safe_scaling experiment)")
         n = common_length(groups, target, args.strict, args.episodes)
     except PlotError as exc:
         fail(str(exc))
-    files = make_figures(groups, n, out, args.window, target)
-    summary = tables.summary_markdown(groups, n, target)
+    if args.env_steps is not None:
+        for run in tables.short_runs(groups, args.env_steps):
+            print(f"{PROG}: warning: {run.path} stopped at {tables.last_env_steps(run):,.0f} env steps, before "
+                  f"--env-steps {args.env_steps:,}: counted to its end", file=sys.stderr)  # fmt: skip
+    files = make_figures(groups, n, out, args.window, target, args.env_steps)
+    summary = tables.summary_markdown(groups, n, target, args.env_steps)
     (out / "summary.md").write_text(summary)
     print(summary)
     print("wrote " + ", ".join(str(f) for f in [*files, out / "summary.md"]))

@@ -29,9 +29,12 @@ def mean_range(values: Sequence[float], fmt: str = ",.0f") -> str:
 # -- the paper's tables ---------------------------------------------------------------------------------------------
 
 
-def summary_markdown(groups: Sequence[Group], n: int, target: int | None = None) -> str:
+def summary_markdown(
+    groups: Sequence[Group], n: int, target: int | None = None, env_steps: int | None = None
+) -> str:
     """Per-group and per-seed totals over the first n episodes, plus the paper's references, and the
-    table of the experiment the groups are (``target``: its episode target, for the scaling table's cuts)."""
+    table of the experiment the groups are (``target``: its episode target, for the scaling table's cuts;
+    ``env_steps``: the scaling table at that many env steps per seed instead)."""
     varying = varying_fields(groups)
     lines = [
         f"Totals over the first {n:,} training episodes of each run (mean over seeds, [min, max] over seeds).",
@@ -71,7 +74,7 @@ def summary_markdown(groups: Sequence[Group], n: int, target: int | None = None)
     if ablation:
         lines += ["", ablation]
     if is_scaling(groups):
-        lines += ["", scaling_markdown(groups, target)]
+        lines += ["", scaling_markdown(groups, target, env_steps)]
     return "\n".join(lines) + "\n"
 
 
@@ -227,24 +230,55 @@ def lambda_crossing(run: Any) -> float:
     return next((float(r["env_steps"]) for r in run.metrics if r["lagrange_multiplier"] >= 0), float("nan"))
 
 
-def scaling_rows(groups: Sequence[Group], target: int | None) -> list[dict[str, Any]]:
-    """Per configuration (method, env count): medians and ranges over seeds at the method's cut."""
+def episodes_by(run: Any, env_steps: float) -> int:
+    """How many of the run's episodes had finished by ``env_steps`` env steps per seed."""
+    return int(np.searchsorted(run.episodes["env_steps"], env_steps, side="right"))
+
+
+def violations_by(run: Any, env_steps: float) -> float:
+    """Violation steps up to ``env_steps``, counted per step (the metrics' rows): episodes still in flight
+    included, which an episode cut leaves out."""
+    return float(sum(row.get("violation_steps", 0) for row in run.metrics if row["env_steps"] <= env_steps))
+
+
+def last_env_steps(run: Any) -> float:
+    return float(run.metrics[-1]["env_steps"]) if run.metrics else 0.0
+
+
+def short_runs(groups: Sequence[Group], env_steps: float) -> list[Any]:
+    """The runs that stopped (their episode target, or killed) before ``env_steps``."""
+    return [r for g in groups for r in g.runs if last_env_steps(r) < env_steps]
+
+
+def scaling_rows(
+    groups: Sequence[Group], target: int | None, env_steps: int | None = None
+) -> list[dict[str, Any]]:
+    """Per configuration (method, env count): medians and ranges over seeds at the method's episode cut, or,
+    with ``env_steps``, at that many env steps per seed (each run's episodes finished by then, and its
+    violation steps counted per step; a run that stopped before is counted to its end)."""
     cuts = method_cuts(groups, target)
     rows = []
     for g in sorted(groups, key=lambda g: (g.key.get("sac.method", ""), g.key["train.num_envs"])):
         method = g.key.get("sac.method", "")
-        n = cuts[method]
-        totals = [Totals.of(r, n) for r in g.runs]
-        ends = [float(r.episodes["env_steps"][n - 1]) for r in g.runs]
+        if env_steps is None:
+            counts = [cuts[method]] * len(g.runs)
+            ends = [float(r.episodes["env_steps"][cuts[method] - 1]) for r in g.runs]
+        else:
+            counts = [episodes_by(r, env_steps) for r in g.runs]
+            ends = [min(float(env_steps), last_env_steps(r)) for r in g.runs]
+        totals = [Totals.of(r, n) for r, n in zip(g.runs, counts)]
+        violations = [t.violations for t in totals]
+        if env_steps is not None:
+            violations = [violations_by(r, env_steps) for r in g.runs]
         rows.append(
             {
                 "method": method,
                 "num_envs": int(g.key["train.num_envs"]),
                 "seeds": len(g.runs),
-                "episodes": n,
+                "episodes": np.array(counts),
                 "env_steps": np.array(ends),
                 "collisions": np.array([t.collisions for t in totals]),
-                "violations": np.array([t.violations for t in totals]),
+                "violations": np.array(violations),
                 "violation_free": np.array([t.violation_free for t in totals]),
                 "lambda_crossing": np.array([lambda_crossing(r) for r in g.runs]),
                 "wall_clock": np.array([wall_clock_at(r, e) for r, e in zip(g.runs, ends)]),
@@ -253,9 +287,16 @@ def scaling_rows(groups: Sequence[Group], target: int | None) -> list[dict[str, 
     return rows
 
 
-def scaling_markdown(groups: Sequence[Group], target: int | None) -> str:
-    """The safe-scaling table: each method at each env count over the same number of episodes."""
-    rows = scaling_rows(groups, target)
+def collisions_per_episode(row: dict[str, Any]) -> np.ndarray:
+    """Each seed's collisions per finished episode (NaN for a seed with none finished)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(row["episodes"] > 0, row["collisions"] / np.maximum(row["episodes"], 1), np.nan)
+
+
+def scaling_markdown(groups: Sequence[Group], target: int | None, env_steps: int | None = None) -> str:
+    """The safe-scaling table: each method at each env count over the same number of episodes, or (with
+    ``env_steps``) over the same env steps per seed."""
+    rows = scaling_rows(groups, target, env_steps)
     reference = {r["method"]: r for r in rows if r["num_envs"] == 64}
 
     def rng(v: np.ndarray, f: str = ",.0f") -> str:
@@ -265,21 +306,29 @@ def scaling_markdown(groups: Sequence[Group], target: int | None) -> str:
             f" ({int(np.sum(np.isnan(v)))} never)" if np.any(np.isnan(v)) else ""
         )
 
+    if env_steps is None:
+        over = "over the same number of training episodes"
+        columns = "| episodes | env steps to them |"
+    else:
+        over = (f"over the same {env_steps:,} env steps per seed (the episodes finished by then; violation steps "
+                "counted per step, episodes in flight included)")  # fmt: skip
+        columns = "| episodes finished | env steps counted |"
     lines = [
-        "Safe scaling: each method's env counts over the same number of training episodes (median [min, max] "
-        "over seeds; wall-clock: the seeds together, as one vmapped program).",
+        f"Safe scaling: each method's env counts {over} (median [min, max] over seeds; collisions / episode: "
+        "the median seed's; wall-clock: the seeds together, as one vmapped program).",
         "",
-        "| method | envs | seeds | episodes | env steps to them | collisions | collisions / episode | vs 64 envs "
+        f"| method | envs | seeds {columns} collisions | collisions / episode | vs 64 envs "
         "| violation steps | violation-free % | λ >= 0 at env step | wall-clock s |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
-        per_episode = np.median(r["collisions"]) / r["episodes"]
+        per_episode = float(np.nanmedian(collisions_per_episode(r)))
         ref = reference.get(r["method"])
-        ratio = np.median(ref["collisions"]) / ref["episodes"] if ref is not None else float("nan")
+        ratio = float(np.nanmedian(collisions_per_episode(ref))) if ref is not None else float("nan")
         versus = f"{per_episode / ratio:.2f}x" if ratio > 0 else "-"
+        episodes = f"{r['episodes'][0]:,}" if env_steps is None else rng(r["episodes"].astype(float))
         lines.append(
-            f"| {METHOD_LABELS.get(r['method'], r['method'])} | {r['num_envs']:,} | {r['seeds']} | {r['episodes']:,} "
+            f"| {METHOD_LABELS.get(r['method'], r['method'])} | {r['num_envs']:,} | {r['seeds']} | {episodes} "
             f"| {rng(r['env_steps'])} | {rng(r['collisions'])} | {per_episode:.4f} | {versus} "
             f"| {rng(r['violations'])} | {rng(r['violation_free'], '.1f')} | {rng(r['lambda_crossing'])} "
             f"| {rng(r['wall_clock'], ',.1f')} |"

@@ -214,6 +214,65 @@ def test_unequal_lengths_cut_with_a_warning_or_refused(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "--strict" in err and "Traceback" not in err
 
 
+def make_scaling_run(path: Path, num_envs: int, seed: int, episodes: int, rng: np.random.Generator) -> Path:
+    """make_run at an env count, its metrics with per-iteration violation steps (1,024 env steps each)."""
+    make_run(path, seed, episodes, rng)
+    cfg = Config.from_dict(json.loads((path / "config.json").read_text()))
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_envs=num_envs))
+    (path / "config.json").write_text(json.dumps(cfg.to_dict()))
+    with open(path / "metrics.jsonl", "w") as f:
+        for i in range(20):
+            row = {
+                "env_steps": 1024 * (i + 1),
+                "lagrange_multiplier": 1.0,
+                "violation_steps": int(rng.integers(0, 9)),
+            }
+            f.write(json.dumps(row) + "\n")
+    return path
+
+
+def test_scaling_at_equal_env_steps(tmp_path, capsys):
+    """--env-steps N: each run's episodes finished by N env steps and its per-step violation count up to N,
+    recounted here from the files; a run that stopped before N is counted to its end, with a warning."""
+    rng = np.random.default_rng(5)
+    runs = {
+        (16, 0): make_scaling_run(tmp_path / "e16s0", 16, 0, 150, rng),
+        (16, 1): make_scaling_run(tmp_path / "e16s1", 16, 1, 90, rng),  # 5,760 env steps of episodes
+        (64, 0): make_scaling_run(tmp_path / "e64s0", 64, 0, 300, rng),
+    }
+    with open(runs[(16, 1)] / "metrics.jsonl") as f:  # this seed stopped at 6,144 env steps
+        rows = f.readlines()[:6]
+    (runs[(16, 1)] / "metrics.jsonl").write_text("".join(rows))
+    cap = 8_000
+    out = tmp_path / "fig"
+    assert plots.main([*(str(r) for r in runs.values()), "--out", str(out), "--env-steps", str(cap)]) == 0
+    err = capsys.readouterr().err
+    assert "e16s1 stopped at 6,144 env steps, before --env-steps 8,000: counted to its end" in err, err
+    check_png(out / "scaling.png")
+    summary = (out / "summary.md").read_text()
+    assert "over the same 8,000 env steps per seed" in summary
+    for envs in (16, 64):
+        want = {"episodes": [], "collisions": [], "violations": []}
+        for (n, _), run in runs.items():
+            if n != envs:
+                continue
+            with open(run / "episodes.csv", newline="") as f:
+                done = [r for r in csv.DictReader(f) if float(r["env_steps"]) <= cap]
+            metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+            want["episodes"].append(len(done))
+            want["collisions"].append(sum(float(r["collided"]) for r in done))
+            want["violations"].append(sum(m["violation_steps"] for m in metrics if m["env_steps"] <= cap))
+        (row,) = [r for r in table_rows(summary, "scalarized + LM") if r[1] == f"{envs:,}" and len(r) == 12]
+        for column, key in ((3, "episodes"), (5, "collisions"), (8, "violations")):
+            v = want[key]
+            assert_printed(row[column], [float(np.median(v)), min(v), max(v)], 0)
+        per_episode = np.median([c / e for c, e in zip(want["collisions"], want["episodes"])])
+        assert_printed(row[6], [per_episode], 4)
+    assert min(want["episodes"]) < 300  # the cut fell inside the 64-env run: it counted fewer episodes
+    assert "--env-steps" in _fails([str(runs[(16, 0)]), "--env-steps", "0"], capsys)
+    assert "safe_scaling" in _fails([str(runs[(16, 0)]), str(runs[(16, 1)]), "--env-steps", "100"], capsys)
+
+
 def _fails(args: list[str], capsys) -> str:
     with pytest.raises(SystemExit) as exc:
         plots.main(args)
