@@ -305,6 +305,11 @@ class SACConfig:
     hidden_sizes: tuple[int, ...] = (128, 128)
     network_init: str = "default"  # see NETWORK_INITS
     independent_targets: bool = False  # targets initialised on their own (the original) instead of copied
+    # Costs are 0 or 1 per step, so Q_c lies in [0, 1 / (1 - gamma)]. True: the cost critic's TD target and
+    # the Q_c the actor minimises are clipped to that range, so a critic that extrapolates out of it
+    # (measured: Q_c means of -470 and +236 at 64 envs, RESULTS.md) neither bootstraps on it nor gives the
+    # actor a gradient towards it. False: unclipped (the paper).
+    cost_critic_bound: bool = False
     entropy_units: str = "action"  # see ENTROPY_UNITS
     batch_size: int = 256
     # Cost-balanced batches (beyond the paper): this fraction of every batch is drawn from the transitions
@@ -408,6 +413,11 @@ class SACConfig:
             isinstance(self.independent_targets, bool),
             "independent_targets",
             f"must be true or false, got {self.independent_targets!r}",
+        )
+        _check(
+            isinstance(self.cost_critic_bound, bool),
+            "cost_critic_bound",
+            f"must be true or false, got {self.cost_critic_bound!r}",
         )
         gamma = _check_number(self, "gamma")
         _check(0 <= gamma < 1, "gamma", f"must be in [0, 1), got {gamma}")

@@ -312,3 +312,50 @@ def test_update_order_matches_a_hand_ordered_update(setup):
     assert max_difference(got.actor_params, stale_actor.actor_params) > 1e-4
     stale_lambda = by_hand(agent, batch, key, True, False)
     assert abs(float(got.lagrange_multiplier) - float(stale_lambda.lagrange_multiplier)) > 1e-5
+
+
+def test_cost_critic_bound_clips_target_and_actor_qc(setup):
+    """cost_critic_bound: the cost critic's TD target and the actor's Q_c clipped to [0, 1/(1-gamma)] (10
+    here), against numpy, on networks scaled until their Q_c falls outside that range on both sides."""
+    agent, batch, nb = setup
+    big = lambda p: p * 5.0  # noqa: E731  (x125 through the three layers)
+    agent = agent.replace(
+        cost_critic_params=jax.tree.map(big, agent.cost_critic_params),
+        cost_critic_target=jax.tree.map(big, agent.cost_critic_target),
+    )
+    bound = dataclasses.replace(CFG, cost_critic_bound=True)
+    qc_max = 1.0 / (1.0 - CFG.gamma)
+    nets = make_networks(ACT, CFG.hidden_sizes)
+    key = jax.random.PRNGKey(6)
+    a2, _ = actor_np(p64(agent.actor_params), nb.next_obs, eps_for(key))
+    y = nb.cost + CFG.gamma * (1 - nb.terminal) * cost_q_np(p64(agent.cost_critic_target), nb.next_obs, a2)
+    assert y.min() < 0 and y.max() > qc_max, (y.min(), y.max())  # the clip has work on both sides
+    qc = cost_q_np(p64(agent.cost_critic_params), nb.obs, nb.action)
+    for cfg, target in ((bound, np.clip(y, 0, qc_max)), (CFG, y)):
+        loss, _ = make_losses(cfg, nets)["cost_critic"](
+            agent.cost_critic_params, agent.cost_critic_target, agent.actor_params, batch, key
+        )
+        np.testing.assert_allclose(float(loss), np.mean((qc - target) ** 2), rtol=1e-4)
+
+    key = jax.random.PRNGKey(7)
+    a, logp = actor_np(p64(agent.actor_params), nb.obs, eps_for(key))
+    q = twin_q_np(p64(agent.critic_params), nb.obs, a).min(0)
+    qc_actor = cost_q_np(p64(agent.cost_critic_params), nb.obs, a)
+    assert qc_actor.min() < 0 and qc_actor.max() > qc_max
+    lam = float(agent.lagrange_multiplier)
+    for method in ("scalarized", "lagrangian"):
+        for cfg, qc_used in ((bound, np.clip(qc_actor, 0, qc_max)), (CFG, qc_actor)):
+            cfg = dataclasses.replace(cfg, method=method)
+            reward_term, cost_term = CFG.alpha * logp - q, lam * qc_used
+            if method == "scalarized":
+                expected = np.mean((1 - nb.cost) * reward_term + nb.cost * cost_term)
+            else:
+                expected = np.mean(reward_term + cost_term)
+            np.testing.assert_allclose(actor_loss(cfg, agent, batch, key), expected, rtol=1e-4, atol=1e-4)
+    # All in hazard, every Q_c clipped: the cost term gives the actor no gradient, unclipped it does.
+    hazard = batch._replace(cost=jnp.ones((B,)))
+    low = agent.replace(cost_critic_params=jax.tree.map(lambda p: -jnp.abs(p) * 10, agent.cost_critic_params))
+    fn = make_losses(bound, nets)["actor"]
+    grads = jax.grad(lambda ap: fn(ap, low.critic_params, low.cost_critic_params, low.lagrange_multiplier,
+                                   hazard, key)[0])(low.actor_params)  # fmt: skip
+    assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(grads)) == 0.0

@@ -129,6 +129,7 @@ def make_losses(
     """The four losses as pure functions of (params being optimised, fixed inputs, batch, key).
     ``log_prob_offset`` is added to every log pi the losses use (``Config.log_prob_offset``: 0 in action
     units); the reported entropy stays in action units."""
+    qc_max = 1.0 / (1.0 - cfg.gamma)  # the value of a cost of 1 at every step (cost_critic_bound)
 
     def critic_loss(
         critic_params: Params, critic_target: Params, actor_params: Params, batch: Transition, key: jax.Array
@@ -150,6 +151,8 @@ def make_losses(
         if cfg.per_link_lambda:
             not_done = not_done[:, None]
         target = batch.cost + cfg.gamma * not_done * next_qc
+        if cfg.cost_critic_bound:
+            target = jnp.clip(target, 0.0, qc_max)
         qc = nets.cost_critic.apply(cost_params, batch.obs, batch.action)
         # Per link: the mean over heads of each head's mean squared error (under Adam a sum would step the
         # same; the mean keeps the loss comparable with the scalar critic's).
@@ -167,6 +170,8 @@ def make_losses(
         action, log_prob = sample_action(nets.actor, actor_params, batch.obs, key)
         q = jnp.min(nets.critic.apply(critic_params, batch.obs, action), axis=0)
         qc = nets.cost_critic.apply(cost_params, batch.obs, action)
+        if cfg.cost_critic_bound:  # no gradient towards values a 0/1 cost cannot have
+            qc = jnp.clip(qc, 0.0, qc_max)
         reward_term = cfg.alpha * (log_prob + log_prob_offset) - q
         cost_term = cfg.lambda_term_scale * multiplier * qc  # (B,), or (B, 6) per link
         if cfg.per_link_lambda:  # the module docstring's per-link forms
