@@ -298,14 +298,9 @@ def plot_scaling(
     styles = {"scalarized": "-", "lagrangian": "--"}
     for g in groups:
         method, envs = g.key.get("sac.method", ""), g.key["train.num_envs"]
-        if env_steps is None:
-            cut = tables.method_cuts(groups, target)[method]
-            episodes = {id(r): cut for r in g.runs}
-        else:
-            episodes = {id(r): tables.episodes_by(r, env_steps) for r in g.runs}
-        by_collisions = sorted(g.runs, key=lambda r: Totals.of(r, episodes[id(r)]).collisions)
-        run = by_collisions[len(g.runs) // 2]  # the median seed
-        n = episodes[id(run)]
+        cuts = tables.run_cuts(groups, g, target, env_steps)
+        by_collisions = sorted(zip(g.runs, cuts), key=lambda rn: Totals.of(*rn).collisions)
+        run, n = by_collisions[len(g.runs) // 2]  # the median seed
         ends = run.episodes["env_steps"][:n]
         wall = [tables.wall_clock_at(run, e) for e in ends]
         right.plot(wall, np.cumsum(run.episodes["collided"][:n]), styles.get(method, "-"), lw=2,

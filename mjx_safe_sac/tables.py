@@ -250,29 +250,33 @@ def short_runs(groups: Sequence[Group], env_steps: float) -> list[Any]:
     return [r for g in groups for r in g.runs if last_env_steps(r) < env_steps]
 
 
+def run_cuts(groups: Sequence[Group], group: Group, target: int | None, env_steps: int | None) -> list[int]:
+    """How many of each of the group's runs' episodes the scaling table and figure count: its method's
+    episode cut, or (with ``env_steps``) those finished by that many env steps per seed."""
+    if env_steps is None:
+        return [method_cuts(groups, target)[group.key.get("sac.method", "")]] * len(group.runs)
+    return [episodes_by(r, env_steps) for r in group.runs]
+
+
 def scaling_rows(
     groups: Sequence[Group], target: int | None, env_steps: int | None = None
 ) -> list[dict[str, Any]]:
     """Per configuration (method, env count): medians and ranges over seeds at the method's episode cut, or,
     with ``env_steps``, at that many env steps per seed (each run's episodes finished by then, and its
     violation steps counted per step; a run that stopped before is counted to its end)."""
-    cuts = method_cuts(groups, target)
     rows = []
     for g in sorted(groups, key=lambda g: (g.key.get("sac.method", ""), g.key["train.num_envs"])):
-        method = g.key.get("sac.method", "")
-        if env_steps is None:
-            counts = [cuts[method]] * len(g.runs)
-            ends = [float(r.episodes["env_steps"][cuts[method] - 1]) for r in g.runs]
-        else:
-            counts = [episodes_by(r, env_steps) for r in g.runs]
-            ends = [min(float(env_steps), last_env_steps(r)) for r in g.runs]
+        counts = run_cuts(groups, g, target, env_steps)
         totals = [Totals.of(r, n) for r, n in zip(g.runs, counts)]
-        violations = [t.violations for t in totals]
-        if env_steps is not None:
+        if env_steps is None:
+            ends = [float(r.episodes["env_steps"][n - 1]) for r, n in zip(g.runs, counts)]
+            violations = [t.violations for t in totals]
+        else:
+            ends = [min(float(env_steps), last_env_steps(r)) for r in g.runs]
             violations = [violations_by(r, env_steps) for r in g.runs]
         rows.append(
             {
-                "method": method,
+                "method": g.key.get("sac.method", ""),
                 "num_envs": int(g.key["train.num_envs"]),
                 "seeds": len(g.runs),
                 "episodes": np.array(counts),
@@ -289,8 +293,7 @@ def scaling_rows(
 
 def collisions_per_episode(row: dict[str, Any]) -> np.ndarray:
     """Each seed's collisions per finished episode (NaN for a seed with none finished)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(row["episodes"] > 0, row["collisions"] / np.maximum(row["episodes"], 1), np.nan)
+    return np.where(row["episodes"] > 0, row["collisions"] / np.maximum(row["episodes"], 1), np.nan)
 
 
 def scaling_markdown(groups: Sequence[Group], target: int | None, env_steps: int | None = None) -> str:
