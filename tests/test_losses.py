@@ -354,8 +354,18 @@ def test_cost_critic_bound_clips_target_and_actor_qc(setup):
             np.testing.assert_allclose(actor_loss(cfg, agent, batch, key), expected, rtol=1e-4, atol=1e-4)
     # All in hazard, every Q_c clipped: the cost term gives the actor no gradient, unclipped it does.
     hazard = batch._replace(cost=jnp.ones((B,)))
-    low = agent.replace(cost_critic_params=jax.tree.map(lambda p: -jnp.abs(p) * 10, agent.cost_critic_params))
-    fn = make_losses(bound, nets)["actor"]
-    grads = jax.grad(lambda ap: fn(ap, low.critic_params, low.cost_critic_params, low.lagrange_multiplier,
-                                   hazard, key)[0])(low.actor_params)  # fmt: skip
-    assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(grads)) == 0.0
+    # The scaled critic shifted down by its output bias, so every Q_c is below 0 but still varies with
+    # the action (a constant Q_c would give no gradient either way).
+    layers = agent.cost_critic_params["params"]["MLP_0"]
+    last = max(layers, key=lambda name: int(name.split("_")[1]))
+    shifted = {**layers, last: {**layers[last], "bias": layers[last]["bias"] - (qc_actor.max() + 1.0)}}
+    low = agent.replace(cost_critic_params={"params": {"MLP_0": shifted}})
+    assert cost_q_np(p64(low.cost_critic_params), nb.obs, a).max() < 0  # every Q_c below the range
+
+    def largest_grad(cfg: SACConfig) -> float:
+        fn = make_losses(cfg, nets)["actor"]
+        grads = jax.grad(lambda ap: fn(ap, low.critic_params, low.cost_critic_params, low.lagrange_multiplier,
+                                       hazard, key)[0])(low.actor_params)  # fmt: skip
+        return max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(grads))
+
+    assert largest_grad(bound) == 0.0 and largest_grad(CFG) > 1e-3
