@@ -90,8 +90,8 @@ HELP = {
     "the original code; biases start at zero either way)",
     "independent_targets": "true: target networks initialised on their own, then blended at tau (the "
     "original); false: copies of the networks",
-    "cost_critic_bound": "true: the cost critic's TD target and the Q_c the actor minimises are clipped "
-    "to [0, 1/(1-gamma)], the range of a 0/1 cost's value; false: unclipped (the paper)",
+    "cost_critic_bound": "true (the default since 0.6): the cost critic's TD target and the Q_c the actor "
+    "minimises are clipped to [0, 1/(1-gamma)], the range of a 0/1 cost's value; false: unclipped (the paper)",
     "per_link_lambda": "true: one cost, cost-critic head and lambda per point of L (5 link centres of mass "
     "and the flange; the coupled CMDP), false: one for any point inside H (the paper)",
     "entropy_units": f"units of log pi, one of {', '.join(ENTROPY_UNITS)} (joint: of the joint increment in "

@@ -305,11 +305,11 @@ class SACConfig:
     hidden_sizes: tuple[int, ...] = (128, 128)
     network_init: str = "default"  # see NETWORK_INITS
     independent_targets: bool = False  # targets initialised on their own (the original) instead of copied
-    # Costs are 0 or 1 per step, so Q_c lies in [0, 1 / (1 - gamma)]. True: the cost critic's TD target and
-    # the Q_c the actor minimises are clipped to that range, so a critic that extrapolates out of it
-    # (measured: Q_c means of -470 and +236 at 64 envs, RESULTS.md) neither bootstraps on it nor gives the
-    # actor a gradient towards it. False: unclipped (the paper).
-    cost_critic_bound: bool = False
+    # Costs are 0 or 1 per step, so Q_c lies in [0, 1 / (1 - gamma)]. True (the default since 0.6): the cost
+    # critic's TD target and the Q_c the actor minimises are clipped to that range, so a critic that
+    # extrapolates out of it (measured: Q_c means of -470 and +236 at 64 envs, RESULTS.md) neither
+    # bootstraps on it nor gives the actor a gradient towards it. False: unclipped (the paper).
+    cost_critic_bound: bool = True
     entropy_units: str = "action"  # see ENTROPY_UNITS
     batch_size: int = 256
     # Cost-balanced batches (beyond the paper): this fraction of every batch is drawn from the transitions
@@ -712,6 +712,9 @@ class Config:
             # A config.json written before lambda_clock existed ran on the per-update clock: read it so,
             # and its run resumes as the run it was.
             sac = {**sac, "lambda_clock": "update"}
+        if isinstance(sac, dict) and sac and "cost_critic_bound" not in sac:
+            # Written before the bound existed (0.5): its cost critic was unclipped.
+            sac = {**sac, "cost_critic_bound": False}
         train = values.get("train", {})
         if isinstance(train, dict) and train and "early_env_steps" not in train:
             # Written before the early phase existed (0.4): it had none, and resumes without one.

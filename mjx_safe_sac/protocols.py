@@ -35,6 +35,7 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             "independent_targets": True,
             "lambda_init": -10.0,  # the original's start, with no floor
             "lambda_min": None,
+            "cost_critic_bound": False,  # the original's cost critic was unclipped
         },
         "env": {
             # EE within 0.03 m of the nearest vertex of a radius-0.08 m sphere mesh around the target
@@ -77,6 +78,7 @@ ABLATION_FACTORS: dict[str, Any] = {
         "train": {"early_env_steps": 0},
     },
     "lambda_clock_update": lambda method, base: {"sac": {"lambda_clock": "update"}},
+    "critic_unbounded": lambda method, base: {"sac": {"cost_critic_bound": False}},
     "utd_1_8": _factor_utd(8.0),
     "utd_1_1": _factor_utd(1.0),
     "entropy_joint": lambda method, base: {"sac": {"entropy_units": "joint"}},

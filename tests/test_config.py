@@ -87,6 +87,19 @@ def test_a_config_json_written_before_the_automatic_ratio_reads_as_it_ran() -> N
     assert again == Config()
 
 
+def test_a_config_json_written_before_the_cost_critic_bound_reads_unbounded() -> None:
+    """0.6 bounds the cost critic by default; a run whose config.json predates the field had no bound, and
+    must resume (and be re-evaluated) as the run it was, while a written value is kept either way."""
+    assert Config().sac.cost_critic_bound is True
+    old = json.loads(json.dumps(Config().to_dict()))
+    del old["sac"]["cost_critic_bound"]
+    assert Config.from_dict(old).sac.cost_critic_bound is False
+    for value in (True, False):
+        written = json.loads(json.dumps(Config().to_dict()))
+        written["sac"]["cost_critic_bound"] = value
+        assert Config.from_dict(written).sac.cost_critic_bound is value
+
+
 def test_replacing_num_envs_rescales_the_automatic_values() -> None:
     tc = dataclasses.replace(TrainConfig(), num_envs=4096, buffer_size=300_000)
     assert (tc.vector_steps_per_iteration, tc.updates_per_iteration) == (1, 64)

@@ -270,6 +270,7 @@ def test_ablation_plan_sets_each_factor(tmp_path):
     assert "scalarized-lm_x10" not in configs  # x10 scales LM's lambda term only
     assert configs["lagrangian-lm_x10"].sac.lambda_term_scale == 10.0
     assert configs["scalarized-lambda_clock_update"].sac.lambda_clock == "update"
+    assert base.sac.cost_critic_bound and not configs["lagrangian-critic_unbounded"].sac.cost_critic_bound
     assert configs["scalarized-utd_1_8"].train.updates_per_vector_step == 8.0  # 64 envs: 1 per 8 env steps
     assert configs["scalarized-utd_1_1"].train.updates_per_vector_step == 64.0
     assert configs["lagrangian-entropy_joint"].sac.entropy_units == "joint"

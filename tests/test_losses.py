@@ -22,7 +22,10 @@ from mjx_safe_sac.config import SACConfig
 from mjx_safe_sac.training.replay import Transition
 
 OBS, ACT, B = 48, 6, 32
-CFG = SACConfig(hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, lambda_init=0.7)
+# Unbounded, so the hand computations are the paper's losses; the bound (the default) is checked on its own.
+CFG = SACConfig(
+    hidden_sizes=(16, 16), alpha=0.2, gamma=0.9, cost_limit=0.1, lambda_init=0.7, cost_critic_bound=False
+)
 
 
 def mlp_np(params: dict, x: np.ndarray) -> np.ndarray:
