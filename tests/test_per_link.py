@@ -217,11 +217,13 @@ def test_equal_links_give_the_scalar_actor_loss(setup, method: str) -> None:
 
 
 @pytest.mark.parametrize("method", ["scalarized", "lagrangian"])
-def test_the_per_link_actor_loss_by_hand(setup, method: str) -> None:
-    """Different c_i and lambda_i: the module docstring's forms, composed here from the networks."""
+@pytest.mark.parametrize("bound", [True, False])
+def test_the_per_link_actor_loss_by_hand(setup, method: str, bound: bool) -> None:
+    """Different c_i and lambda_i: the module docstring's forms, composed here from the networks, with each
+    head's Q_c clipped to [0, 1/(1-gamma)] under the cost-critic bound (the default) and unclipped without."""
     agent, batch, link_cost = setup
     key = jax.random.PRNGKey(9)
-    cfg = dataclasses.replace(PER_LINK, method=method)
+    cfg = dataclasses.replace(PER_LINK, method=method, cost_critic_bound=bound)
     per = init_agent(cfg, OBS, ACT, jax.random.PRNGKey(3))
     lam = jnp.linspace(-2.0, 3.0, K)
     b = batch._replace(cost=link_cost)
@@ -232,6 +234,9 @@ def test_the_per_link_actor_loss_by_hand(setup, method: str) -> None:
     action, log_prob = sample_action(nets.actor, agent.actor_params, batch.obs, key)
     q = np.min(np.asarray(nets.critic.apply(agent.critic_params, batch.obs, action)), axis=0)
     qc = np.asarray(nets.cost_critic.apply(per.cost_critic_params, batch.obs, action))  # (B, 6)
+    assert qc.min() < 0  # the freshly initialised heads go below 0, so the clip has work
+    if bound:
+        qc = np.clip(qc, 0.0, 1.0 / (1.0 - cfg.gamma))
     reward_term = cfg.alpha * np.asarray(log_prob) - q
     c, lam = np.asarray(link_cost), np.asarray(lam)
     if method == "scalarized":
