@@ -707,23 +707,28 @@ class Config:
         unknown = set(values) - {"env", "sac", "train"}
         if unknown:
             raise ConfigError(f"{sorted(unknown)[0]}: unknown config section")
-        sac = values.get("sac", {})
-        if isinstance(sac, dict) and sac and "lambda_clock" not in sac:
-            # A config.json written before lambda_clock existed ran on the per-update clock: read it so,
-            # and its run resumes as the run it was.
-            sac = {**sac, "lambda_clock": "update"}
-        if isinstance(sac, dict) and sac and "cost_critic_bound" not in sac:
-            # Written before the bound existed (0.5): its cost critic was unclipped.
-            sac = {**sac, "cost_critic_bound": False}
-        train = values.get("train", {})
-        if isinstance(train, dict) and train and "early_env_steps" not in train:
-            # Written before the early phase existed (0.4): it had none, and resumes without one.
-            train = {**train, "early_env_steps": 0}
+        sections = {name: values.get(name, {}) for name in ("env", "sac", "train")}
+        for name, legacy in LEGACY_VALUES.items():
+            part = sections[name]
+            if isinstance(part, dict) and part:  # a written section, not one left to the defaults
+                sections[name] = {**legacy, **part}
+        env, sac, train = sections["env"], sections["sac"], sections["train"]
         return cls(
-            env=EnvConfig(**_tuples(EnvConfig, values.get("env", {}))),
+            env=EnvConfig(**_tuples(EnvConfig, env)),
             sac=SACConfig(**_tuples(SACConfig, sac)),
             train=TrainConfig(**_tuples(TrainConfig, train)),
         )
+
+
+# What a config.json written before a field existed ran with, where that differs from today's default: a
+# section missing the field is read with this value, so its run resumes (and is re-evaluated) as it ran.
+LEGACY_VALUES: dict[str, dict[str, Any]] = {
+    "sac": {
+        "lambda_clock": "update",  # before the env-step clock (0.1)
+        "cost_critic_bound": False,  # before the bound (added during 0.5, off then)
+    },
+    "train": {"early_env_steps": 0},  # before the early phase (0.4)
+}
 
 
 # Fields a resumed run may change: they decide how long it runs and how often it logs and checkpoints, never

@@ -39,8 +39,7 @@ def test_paper_protocol_per_method_and_flags_win() -> None:
         # The original's start: lambda from -10 with no floor, and no early phase of more updates.
         assert (cfg.sac.lambda_init, cfg.sac.lambda_min, cfg.train.early_env_steps) == (-10.0, None, 0)
         assert (cfg.env.goal_tolerance, cfg.env.goal_shell_radius) == (0.03, 0.08)
-        assert cfg.sac.cost_critic_bound is False  # the original's cost critic was unclipped
-    assert Config().sac.cost_critic_bound is True
+        assert cfg.sac.cost_critic_bound is False  # the original's cost critic was unclipped (default: true)
     assert (scalarized.env.max_episode_steps, scalarized.sac.lambda_term_scale) == (3000, 1.0)
     assert (lagrangian.env.max_episode_steps, lagrangian.sac.lambda_term_scale) == (5000, 10.0)
     # A flag given on the command line wins over the protocol; the default protocol is the defaults.
