@@ -39,7 +39,9 @@ def make_run(path: Path, seed: int, episodes: int, rng: np.random.Generator, **s
     return path
 
 
-def make_experiment(root: Path, name: str, groups: dict[str, dict], seeds: int, episodes: int, target=None):
+def make_experiment(
+    root: Path, name: str, groups: dict[str, dict], seeds: int, episodes: int, target=None, field=None
+):
     rng = np.random.default_rng(0)
     configurations = []
     for group, sac in groups.items():
@@ -48,6 +50,8 @@ def make_experiment(root: Path, name: str, groups: dict[str, dict], seeds: int, 
             make_run(root / rel, s, episodes + s, rng, **sac)
         configurations.append({"name": group, "runs": runs})
     record = {"experiment": name, "stop": {"episodes": target}, "configurations": configurations}
+    if field is not None:  # experiments.py writes the config field the experiment varies
+        record["field"] = field
     (root / "experiment.json").write_text(json.dumps(record))
     return root
 
@@ -158,6 +162,21 @@ def test_alpha_table(tmp_path, capsys):
         for cell, alpha in zip(row[1:], (0.05, 0.1, 0.2, 0.3, 0.4), strict=True):
             runs = [root / f"alpha{alpha:g}" / f"seed{s}" for s in range(2)]
             assert_printed(cell, [np.mean([recount(r, 100)[column] for r in runs])], 1)
+
+
+def test_one_value_sweep_is_labelled_by_its_field(tmp_path):
+    """An alpha sweep of one value (run on its own) reads "α = 0.3", from the field its experiment.json
+    names; a record without one (and plain run folders) falls back to the method."""
+    root = make_experiment(
+        tmp_path / "a", "alpha_sweep", {"alpha0.3": {"alpha": 0.3}}, 2, 60, None, "sac.alpha"
+    )
+    (group,) = plots.load_groups([root])[0]
+    assert group.label == "α = 0.3" and len(group.runs) == 2
+    assert plots.main([str(root)]) == 0
+    assert "| α = 0.3 | 2 |" in (root / "figures" / "summary.md").read_text()
+    old = make_experiment(tmp_path / "b", "alpha_sweep", {"alpha0.3": {"alpha": 0.3}}, 2, 60)
+    assert [g.label for g in plots.load_groups([old])[0]] == ["scalarized + LM"]
+    assert [g.label for g in plots.load_groups([root / "alpha0.3" / "seed0"])[0]] == ["scalarized + LM"]
 
 
 def test_cost_limit_curves(tmp_path):

@@ -128,9 +128,9 @@ def _read_metrics(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def find_runs(path: Path) -> tuple[list[Path], int | None, dict[Path, str]]:
-    """The run directories an input names, the experiment's episode target if it is a root, and the
-    configuration name of each run such a root lists."""
+def find_runs(path: Path) -> tuple[list[Path], int | None, dict[Path, str], str | None]:
+    """The run directories an input names, the experiment's episode target if it is a root, the
+    configuration name of each run such a root lists, and the config field the experiment varies."""
     if not path.exists():
         raise PlotError(f"{path}: no such file or directory")
     if not path.is_dir():
@@ -140,15 +140,16 @@ def find_runs(path: Path) -> tuple[list[Path], int | None, dict[Path, str]]:
             record = json.loads((path / EXPERIMENT_FILE).read_text())
             names = {path / r: str(c["name"]) for c in record["configurations"] for r in c["runs"]}
             target = record.get("stop", {}).get("episodes")
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            field = record.get("field") or None
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
             raise PlotError(f"{path / EXPERIMENT_FILE}: unreadable ({type(exc).__name__}: {exc})") from None
-        return list(names), target, names
+        return list(names), target, names, field
     if (path / CONFIG_FILE).is_file():
-        return [path], None, {}
+        return [path], None, {}, None
     runs = sorted(p.parent for p in path.rglob(CONFIG_FILE))
     if not runs:
         raise PlotError(f"{path}: no run directories ({CONFIG_FILE}) found")
-    return runs, None, {}
+    return runs, None, {}, None
 
 
 def load_groups(inputs: Sequence[Path]) -> tuple[list[Group], int | None]:
@@ -156,11 +157,14 @@ def load_groups(inputs: Sequence[Path]) -> tuple[list[Group], int | None]:
     paths: list[Path] = []
     targets = set()
     names: dict[Path, str] = {}
+    fields: list[str] = []  # what the experiment roots among the inputs vary
     for p in inputs:
-        found, target, found_names = find_runs(Path(p))
+        found, target, found_names, field = find_runs(Path(p))
         paths += [r for r in found if r not in paths]
         targets.add(target)
         names.update(found_names)
+        if field is not None and field not in fields:
+            fields.append(field)
     runs = [read_run(p) for p in paths]
     groups: list[Group] = []
     for run in runs:
@@ -175,7 +179,7 @@ def load_groups(inputs: Sequence[Path]) -> tuple[list[Group], int | None]:
         seeds = [r.seed for r in g.runs]
         if len(set(seeds)) != len(seeds):
             raise PlotError(f"{g.runs[0].path}: seed {seeds[0]} appears twice among runs with this config")
-    _label(groups)
+    _label(groups, fields)
     for g in groups:
         # Named variants (the ablation's factors, the multiplier rules) differ in many fields at once:
         # their configuration's name reads better than the list of every field that differs.
@@ -191,8 +195,10 @@ def varying_fields(groups: Sequence[Group]) -> list[str]:
     return [k for k in keys if len({repr(g.key.get(k)) for g in groups}) > 1]
 
 
-def _label(groups: list[Group]) -> None:
-    varying = varying_fields(groups)
+def _label(groups: list[Group], experiment_fields: Sequence[str] = ()) -> None:
+    # Where nothing differs (one configuration, e.g. an alpha sweep of one value), the field its
+    # experiment varies still says what the runs are: "α = 0.3", not the method alone.
+    varying = varying_fields(groups) or [f for f in experiment_fields if all(f in g.key for g in groups)]
     for g in groups:
         parts = []
         for k in varying:
