@@ -724,10 +724,10 @@ class Config:
 # section missing the field is read with this value, so its run resumes (and is re-evaluated) as it ran.
 LEGACY_VALUES: dict[str, dict[str, Any]] = {
     "sac": {
-        "lambda_clock": "update",  # before the env-step clock (0.1)
-        "cost_critic_bound": False,  # before the bound (added during 0.5, off then)
+        "lambda_clock": "update",  # files from before the env-step clock existed (0.1)
+        "cost_critic_bound": False,  # files from before the bound existed (added during 0.5, off then)
     },
-    "train": {"early_env_steps": 0},  # before the early phase (0.4)
+    "train": {"early_env_steps": 0},  # files from before the early phase existed (0.4 and earlier)
 }
 
 
