@@ -393,6 +393,8 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"--out {out}: exists and is not a directory")
     try:
         groups, target = load_groups(args.inputs)
+        # --episodes is the cut everywhere: the curves' common length and the scaling table's method cuts.
+        target = args.episodes or target
         if args.env_steps is not None and not tables.is_scaling(groups):
             fail("--env-steps: only for runs that differ in the env count (a safe_scaling experiment)")
         n = common_length(groups, target, args.strict, args.episodes)

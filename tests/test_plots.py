@@ -292,6 +292,27 @@ def test_scaling_at_equal_env_steps(tmp_path, capsys):
     assert "safe_scaling" in _fails([str(runs[(16, 0)]), str(runs[(16, 1)]), "--env-steps", "100"], capsys)
 
 
+def test_scaling_table_cut_at_the_requested_episodes(tmp_path, capsys):
+    """--episodes N cuts the scaling table too: each env count's runs counted over their first N episodes
+    (not the shortest run's count), recounted here from the files."""
+    rng = np.random.default_rng(7)
+    runs = {
+        16: make_scaling_run(tmp_path / "e16", 16, 0, 150, rng),
+        64: make_scaling_run(tmp_path / "e64", 64, 0, 300, rng),
+    }
+    cut = 120  # below both runs' lengths
+    out = tmp_path / "fig"
+    assert plots.main([*(str(r) for r in runs.values()), "--out", str(out), "--episodes", str(cut)]) == 0
+    summary = (out / "summary.md").read_text()
+    for envs, run in runs.items():
+        with open(run / "episodes.csv", newline="") as f:
+            first = list(csv.DictReader(f))[:cut]
+        (row,) = [r for r in table_rows(summary, "scalarized + LM") if r[1] == f"{envs:,}" and len(r) == 12]
+        assert row[3] == f"{cut:,}"
+        collisions = sum(float(r["collided"]) for r in first)
+        assert numbers(row[5]) and set(numbers(row[5])) == {collisions}, row[5]
+
+
 def _fails(args: list[str], capsys) -> str:
     with pytest.raises(SystemExit) as exc:
         plots.main(args)
