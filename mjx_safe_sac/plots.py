@@ -17,7 +17,8 @@ Figures written to ``--out``:
   scaling.png     collisions per episode against the env count, and against wall-clock (safe_scaling;
                   ``--env-steps N`` compares the env counts at N env steps per seed, not at an episode count)
 and ``summary.md`` (printed too): per-group and per-seed totals, and the alpha, ablation and scaling
-tables where the runs are those experiments' (``tables.py``).
+tables where the runs are those experiments' (``tables.py``; ``--env-steps N`` counts the ablation table
+over each run's first N env steps too, the way update ratios compare).
 
 Unequal lengths: every run is cut to the same number of episodes, so all totals are comparable: the
 experiment's ``--episodes`` target when every run reached it (no message), else the shortest run's count,
@@ -366,9 +367,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=None,
                    help="cut every run to this many episodes (default: the experiment's target, else the shortest run)")  # fmt: skip
     p.add_argument("--env-steps", type=int, default=None, metavar="N",
-                   help="safe_scaling runs: compare the env counts at N env steps per seed (the episodes finished by "
-                        "then; violation steps counted per step) instead of at an episode count; the other "
-                        "figures keep the episode cut")  # fmt: skip
+                   help="safe_scaling or ablation runs: compare the env counts (the factors) at N env steps per seed "
+                        "(the episodes finished by then; violation steps counted per step) instead of at an episode "
+                        "count; the other figures and tables keep the episode cut")  # fmt: skip
     p.add_argument(
         "--strict", action="store_true", help="refuse runs of unequal length instead of cutting them"
     )
@@ -395,8 +396,10 @@ def main(argv: list[str] | None = None) -> int:
         groups, target = load_groups(args.inputs)
         # --episodes is the cut everywhere: the curves' common length and the scaling table's method cuts.
         target = args.episodes or target
-        if args.env_steps is not None and not tables.is_scaling(groups):
-            fail("--env-steps: only for runs that differ in the env count (a safe_scaling experiment)")
+        if args.env_steps is not None and not (tables.is_scaling(groups) or tables.is_ablation(groups)):
+            fail(
+                "--env-steps: only for a safe_scaling experiment (runs that differ in the env count) or an ablation"
+            )
         n = common_length(groups, target, args.strict, args.episodes)
     except PlotError as exc:
         fail(str(exc))

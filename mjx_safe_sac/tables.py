@@ -3,6 +3,7 @@ the safe-scaling table. ``plots.main`` writes them to summary.md; they read the 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,7 +35,7 @@ def summary_markdown(
 ) -> str:
     """Per-group and per-seed totals over the first n episodes, plus the paper's references, and the
     table of the experiment the groups are (``target``: its episode target, for the scaling table's cuts;
-    ``env_steps``: the scaling table at that many env steps per seed instead)."""
+    ``env_steps``: the scaling or ablation table at that many env steps per seed instead)."""
     varying = varying_fields(groups)
     lines = [
         f"Totals over the first {n:,} training episodes of each run (mean over seeds, [min, max] over seeds).",
@@ -70,7 +71,7 @@ def summary_markdown(
         lines += ["", alpha_markdown(groups, n)]
     if varying in (["sac.multiplier"], ["sac.per_link_lambda"]):
         lines += ["", multiplier_markdown(groups, n)]
-    ablation = ablation_markdown(groups, n)
+    ablation = ablation_markdown(groups, n, env_steps)
     if ablation:
         lines += ["", ablation]
     if is_scaling(groups):
@@ -131,17 +132,31 @@ def ablation_factor(group: Group) -> tuple[str, str] | None:
     return None
 
 
-def ablation_markdown(groups: Sequence[Group], n: int) -> str:
+def is_ablation(groups: Sequence[Group]) -> bool:
+    """Whether every group is an ablation factor's (``ROOT/METHOD-FACTOR/seedS``)."""
+    return bool(groups) and all(ablation_factor(g) is not None for g in groups)
+
+
+def ablation_markdown(groups: Sequence[Group], n: int, env_steps: int | None = None) -> str:
     """The ablation table: per factor, each method's cumulative collisions and violation steps over the
-    first n episodes (mean [min, max] over seeds) and LM / scalarized of the means. Empty if the groups are
-    not an ablation's."""
+    first n episodes (mean [min, max] over seeds) and LM / scalarized of the means. With ``env_steps``, over
+    each run's first that many env steps per seed instead (the episodes finished by then; violation steps
+    counted per step), which is how update ratios compare. Empty if the groups are not an ablation's."""
     cells: dict[str, dict[str, list[Totals]]] = {}
+    finished: dict[str, dict[str, list[int]]] = {}
     for g in groups:
         found = ablation_factor(g)
         if found is None:
             return ""
         method, factor = found
-        cells.setdefault(factor, {})[method] = [Totals.of(r, n) for r in g.runs]
+        counts = [n if env_steps is None else episodes_by(r, env_steps) for r in g.runs]
+        totals = [Totals.of(r, c) for r, c in zip(g.runs, counts)]
+        if env_steps is not None:
+            totals = [
+                dataclasses.replace(t, violations=violations_by(r, env_steps)) for t, r in zip(totals, g.runs)
+            ]
+        cells.setdefault(factor, {})[method] = totals
+        finished.setdefault(factor, {})[method] = counts
 
     def stat(t: list[Totals] | None, field: str) -> tuple[str, float]:
         if not t:
@@ -149,25 +164,34 @@ def ablation_markdown(groups: Sequence[Group], n: int) -> str:
         v = [getattr(x, field) for x in t]
         return mean_range(v), float(np.mean(v))
 
+    if env_steps is None:
+        over, episodes_column = f"first {n:,} episodes", ""
+    else:
+        over = f"first {env_steps:,} env steps per seed (violation steps counted per step)"
+        episodes_column = " episodes finished (scalarized / LM) |"
     rows = [
-        f"Ablation, first {n:,} episodes: cumulative collisions and violation steps, mean [min, max] over seeds.",
+        f"Ablation, {over}: cumulative collisions and violation steps, mean [min, max] over seeds.",
         "",
         "| factor | scalarized collisions | scalarized violations | LM collisions | LM violations "
-        "| LM / scalarized collisions | LM / scalarized violations |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| LM / scalarized collisions | LM / scalarized violations |" + episodes_column,
+        "| --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if episodes_column else ""),
     ]
     ratio = lambda a, b: f"{a / b:.2f}" if b > 0 and np.isfinite(a) else "-"  # noqa: E731
     for factor in ABLATION_FACTORS:
         if factor not in cells:
             continue
         sc, lm = cells[factor].get("scalarized"), cells[factor].get("lagrangian")
+        sc_n, lm_n = finished[factor].get("scalarized"), finished[factor].get("lagrangian")
         if sc is None and factor == "lm_x10":
             sc = cells.get("defaults", {}).get("scalarized")  # x10 does not apply to scalarized
+            sc_n = finished.get("defaults", {}).get("scalarized")
         (sc_c, sc_cm), (sc_v, sc_vm) = stat(sc, "collisions"), stat(sc, "violations")
         (lm_c, lm_cm), (lm_v, lm_vm) = stat(lm, "collisions"), stat(lm, "violations")
-        rows.append(
-            f"| {factor} | {sc_c} | {sc_v} | {lm_c} | {lm_v} | {ratio(lm_cm, sc_cm)} | {ratio(lm_vm, sc_vm)} |"
-        )
+        row = f"| {factor} | {sc_c} | {sc_v} | {lm_c} | {lm_v} | {ratio(lm_cm, sc_cm)} | {ratio(lm_vm, sc_vm)} |"
+        if episodes_column:
+            counts = [mean_range(c) if c else "-" for c in (sc_n, lm_n)]
+            row += f" {counts[0]} / {counts[1]} |"
+        rows.append(row)
     return "\n".join(rows)
 
 

@@ -313,6 +313,54 @@ def test_scaling_table_cut_at_the_requested_episodes(tmp_path, capsys):
         assert numbers(row[5]) and set(numbers(row[5])) == {collisions}, row[5]
 
 
+def test_ablation_at_equal_env_steps(tmp_path, capsys):
+    """--env-steps N on an ablation (update ratios compare at equal env steps): each factor's collisions over
+    the episodes finished by N and its violation steps counted per step up to N, recounted from the files."""
+    rng = np.random.default_rng(11)
+    root = tmp_path / "ablation"
+    runs = {}
+    for method in ("scalarized", "lagrangian"):
+        for factor, per_update in (("defaults", 64.0), ("utd_1_8", 8.0)):
+            for seed in range(2):
+                path = make_scaling_run(
+                    root / f"{method}-{factor}" / f"seed{seed}", 64, seed, 250 + 40 * seed, rng
+                )
+                cfg = Config.from_dict(json.loads((path / "config.json").read_text()))
+                cfg = dataclasses.replace(
+                    cfg,
+                    sac=dataclasses.replace(cfg.sac, method=method),
+                    train=dataclasses.replace(cfg.train, env_steps_per_update=per_update),
+                )
+                (path / "config.json").write_text(json.dumps(cfg.to_dict()))
+                runs.setdefault((method, factor), []).append(path)
+    cap = 9_000
+    out = tmp_path / "fig"
+    assert plots.main([str(root), "--out", str(out), "--env-steps", str(cap)]) == 0
+    summary = (out / "summary.md").read_text()
+    assert f"Ablation, first {cap:,} env steps per seed" in summary, summary
+    for factor in ("defaults", "utd_1_8"):
+        (row,) = table_rows(summary, factor)
+        means = {}
+        for column, method in ((1, "scalarized"), (3, "lagrangian")):
+            collisions, violations, finished = [], [], []
+            for run in runs[(method, factor)]:
+                with open(run / "episodes.csv", newline="") as f:
+                    done = [r for r in csv.DictReader(f) if float(r["env_steps"]) <= cap]
+                metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+                collisions.append(sum(float(r["collided"]) for r in done))
+                violations.append(sum(m["violation_steps"] for m in metrics if m["env_steps"] <= cap))
+                finished.append(len(done))
+            assert_printed(row[column], [np.mean(collisions), min(collisions), max(collisions)], 0)
+            assert_printed(row[column + 1], [np.mean(violations), min(violations), max(violations)], 0)
+            means[method] = np.mean(collisions)
+            assert max(finished) < 250  # the cut fell inside every run: fewer episodes than it has
+        assert_printed(row[5], [means["lagrangian"] / means["scalarized"]], 2)
+    plain = make_run(tmp_path / "plain", 0, 50, rng)
+    with pytest.raises(SystemExit):  # not an ablation, nor a scaling experiment
+        plots.main([str(plain), "--out", str(out), "--env-steps", "100"])
+    assert "or an ablation" in capsys.readouterr().err
+
+
 def _fails(args: list[str], capsys) -> str:
     with pytest.raises(SystemExit) as exc:
         plots.main(args)
