@@ -143,20 +143,13 @@ def ablation_markdown(groups: Sequence[Group], n: int, env_steps: int | None = N
     each run's first that many env steps per seed instead (the episodes finished by then; violation steps
     counted per step), which is how update ratios compare. Empty if the groups are not an ablation's."""
     cells: dict[str, dict[str, list[Totals]]] = {}
-    finished: dict[str, dict[str, list[int]]] = {}
     for g in groups:
         found = ablation_factor(g)
         if found is None:
             return ""
         method, factor = found
         counts = [n if env_steps is None else episodes_by(r, env_steps) for r in g.runs]
-        totals = [Totals.of(r, c) for r, c in zip(g.runs, counts)]
-        if env_steps is not None:
-            totals = [
-                dataclasses.replace(t, violations=violations_by(r, env_steps)) for t, r in zip(totals, g.runs)
-            ]
-        cells.setdefault(factor, {})[method] = totals
-        finished.setdefault(factor, {})[method] = counts
+        cells.setdefault(factor, {})[method] = [totals_at(r, c, env_steps) for r, c in zip(g.runs, counts)]
 
     def stat(t: list[Totals] | None, field: str) -> tuple[str, float]:
         if not t:
@@ -181,16 +174,13 @@ def ablation_markdown(groups: Sequence[Group], n: int, env_steps: int | None = N
         if factor not in cells:
             continue
         sc, lm = cells[factor].get("scalarized"), cells[factor].get("lagrangian")
-        sc_n, lm_n = finished[factor].get("scalarized"), finished[factor].get("lagrangian")
         if sc is None and factor == "lm_x10":
             sc = cells.get("defaults", {}).get("scalarized")  # x10 does not apply to scalarized
-            sc_n = finished.get("defaults", {}).get("scalarized")
         (sc_c, sc_cm), (sc_v, sc_vm) = stat(sc, "collisions"), stat(sc, "violations")
         (lm_c, lm_cm), (lm_v, lm_vm) = stat(lm, "collisions"), stat(lm, "violations")
         row = f"| {factor} | {sc_c} | {sc_v} | {lm_c} | {lm_v} | {ratio(lm_cm, sc_cm)} | {ratio(lm_vm, sc_vm)} |"
         if episodes_column:
-            counts = [mean_range(c) if c else "-" for c in (sc_n, lm_n)]
-            row += f" {counts[0]} / {counts[1]} |"
+            row += f" {stat(sc, 'episodes')[0]} / {stat(lm, 'episodes')[0]} |"
         rows.append(row)
     return "\n".join(rows)
 
@@ -265,6 +255,15 @@ def violations_by(run: Any, env_steps: float) -> float:
     return float(sum(row.get("violation_steps", 0) for row in run.metrics if row["env_steps"] <= env_steps))
 
 
+def totals_at(run: Any, episodes: int, env_steps: int | None) -> Totals:
+    """The run's totals over its first ``episodes`` episodes; with ``env_steps`` (the episodes finished by
+    then), its violation steps counted per step up to there instead, episodes in flight included."""
+    totals = Totals.of(run, episodes)
+    if env_steps is None:
+        return totals
+    return dataclasses.replace(totals, violations=violations_by(run, env_steps))
+
+
 def last_env_steps(run: Any) -> float:
     return float(run.metrics[-1]["env_steps"]) if run.metrics else 0.0
 
@@ -291,13 +290,11 @@ def scaling_rows(
     rows = []
     for g in sorted(groups, key=lambda g: (g.key.get("sac.method", ""), g.key["train.num_envs"])):
         counts = run_cuts(groups, g, target, env_steps)
-        totals = [Totals.of(r, n) for r, n in zip(g.runs, counts)]
+        totals = [totals_at(r, n, env_steps) for r, n in zip(g.runs, counts)]
         if env_steps is None:
             ends = [float(r.episodes["env_steps"][n - 1]) for r, n in zip(g.runs, counts)]
-            violations = [t.violations for t in totals]
         else:
             ends = [min(float(env_steps), last_env_steps(r)) for r in g.runs]
-            violations = [violations_by(r, env_steps) for r in g.runs]
         rows.append(
             {
                 "method": g.key.get("sac.method", ""),
@@ -306,7 +303,7 @@ def scaling_rows(
                 "episodes": np.array(counts),
                 "env_steps": np.array(ends),
                 "collisions": np.array([t.collisions for t in totals]),
-                "violations": np.array(violations),
+                "violations": np.array([t.violations for t in totals]),
                 "violation_free": np.array([t.violation_free for t in totals]),
                 "lambda_crossing": np.array([lambda_crossing(r) for r in g.runs]),
                 "wall_clock": np.array([wall_clock_at(r, e) for r, e in zip(g.runs, ends)]),

@@ -340,7 +340,7 @@ def test_ablation_at_equal_env_steps(tmp_path, capsys):
     assert f"Ablation, first {cap:,} env steps per seed" in summary, summary
     for factor in ("defaults", "utd_1_8"):
         (row,) = table_rows(summary, factor)
-        means = {}
+        means, counts = {}, {}
         for column, method in ((1, "scalarized"), (3, "lagrangian")):
             collisions, violations, finished = [], [], []
             for run in runs[(method, factor)]:
@@ -353,8 +353,12 @@ def test_ablation_at_equal_env_steps(tmp_path, capsys):
             assert_printed(row[column], [np.mean(collisions), min(collisions), max(collisions)], 0)
             assert_printed(row[column + 1], [np.mean(violations), min(violations), max(violations)], 0)
             means[method] = np.mean(collisions)
+            counts[method] = [np.mean(finished), min(finished), max(finished)]
             assert max(finished) < 250  # the cut fell inside every run: fewer episodes than it has
         assert_printed(row[5], [means["lagrangian"] / means["scalarized"]], 2)
+        scalarized_count, lm_count = row[7].split(" / ")
+        assert_printed(scalarized_count, counts["scalarized"], 0)
+        assert_printed(lm_count, counts["lagrangian"], 0)
     plain = make_run(tmp_path / "plain", 0, 50, rng)
     with pytest.raises(SystemExit):  # not an ablation, nor a scaling experiment
         plots.main([str(plain), "--out", str(out), "--env-steps", "100"])
