@@ -7,33 +7,24 @@
   OSMesa). Without one, the tests that draw frames skip with the package to install, so the README's test
   command passes on a bare machine. CI installs libosmesa6 and sets ``MJX_SAFE_SAC_REQUIRE_GL=1``, which
   turns those skips into failures: there a missing backend is a broken video path, not a bare machine.
-- A persistent XLA compilation cache for the whole session (a fresh temporary directory, removed at exit,
-  inherited by the subprocesses the tests start): many tests build the same tiny training programs, and a
-  program loaded from the cache is the same executable, so the same numbers. Compiling is most of the
-  suite's time. ``JAX_COMPILATION_CACHE_DIR`` set by the caller is kept. Under pytest-xdist (the README's
-  test command) the controlling process sets it before it starts the workers, so they share one cache.
+- What XLA sees (tests/xla_env.py, imported before JAX starts): backend optimisation off (the same
+  programs, compiled faster) and one compilation cache for the session; ``xla_env.with_devices(n)`` is the
+  environment of a subprocess with n XLA host devices.
 """
 
 from __future__ import annotations
 
-import atexit
 import ctypes.util
 import functools
 import os
 import shutil
 import subprocess
-import tempfile
-
-# Before jax is imported (below, through the package), so that jax and every subprocess read it.
-if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-    _cache = tempfile.mkdtemp(prefix="mjx-safe-sac-test-xla-cache-")
-    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import xla_env  # noqa: F401  (before JAX starts: XLA_FLAGS and the compilation cache)
 
 from mjx_safe_sac import config
 from mjx_safe_sac.evaluation import render

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import xla_env
 
 from mjx_safe_sac import train_cli
 from mjx_safe_sac.config import HOME_EE, Config, ConfigError, EnvConfig, SACConfig, TrainConfig
@@ -36,9 +37,12 @@ SIGMA = 0.01
 
 @functools.cache
 def rollout(cfg: EnvConfig) -> dict[str, np.ndarray]:
-    """Leaves (STEPS, N_ENVS, ...) of the same reset keys and actions under ``cfg`` (compiled once per cfg)."""
+    """Leaves (STEPS, N_ENVS, ...) of the same reset keys and actions under ``cfg`` (compiled once per cfg, at
+    XLA's default optimisation: the tests compare two programs' bits)."""
     env = SafeReachEnv(cfg)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), N_ENVS))
+    state = jax.jit(jax.vmap(env.reset), compiler_options=xla_env.OPTIMISED)(
+        jax.random.split(jax.random.PRNGKey(0), N_ENVS)
+    )
     actions = np.random.default_rng(0).uniform(-1, 1, (STEPS, N_ENVS, 6)).astype(np.float32)
 
     def body(s, a):
@@ -47,7 +51,8 @@ def rollout(cfg: EnvConfig) -> dict[str, np.ndarray]:
         out["observed"] = s.info.get("observed_cost", s.cost)
         return s, out
 
-    last, out = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(state, jnp.asarray(actions))
+    scan = jax.jit(lambda s, a: jax.lax.scan(body, s, a), compiler_options=xla_env.OPTIMISED)
+    last, out = scan(state, jnp.asarray(actions))
     out = {k: np.asarray(v) for k, v in out.items()}
     out["last_metrics"] = {k: np.asarray(v) for k, v in last.metrics.items()}
     return out

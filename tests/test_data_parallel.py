@@ -5,18 +5,18 @@ process (tests/data_parallel_worker.py and train.py subprocesses); this process 
 from __future__ import annotations
 
 import json
-import os
 import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import xla_env
 
 from mjx_safe_sac import train_cli
 
 ROOT = Path(__file__).resolve().parent.parent
-TWO_DEVICES = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+TWO_DEVICES = xla_env.with_devices(2)
 TINY = [
     "--num-envs", "8", "--steps-per-iteration", "8", "--updates-per-step", "1", "--buffer-size", "4096",
     "--warmup-steps", "128", "--batch-size", "64", "--hidden-sizes", "32", "32", "--max-episode-steps", "40",
@@ -110,7 +110,7 @@ def _free_port() -> int:
 
 def _two_processes(*args: str) -> list[str]:
     """``train.py ARGS`` as processes 0 and 1 of one run, one host device each; their stdouts."""
-    one_device = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    one_device = xla_env.with_devices(1)
     join = ["--coordinator", f"127.0.0.1:{_free_port()}", "--num-processes", "2"]
     procs = [
         subprocess.Popen(

@@ -10,6 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+import xla_env
 
 import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac import plots, protocols, tables
@@ -123,7 +124,7 @@ def test_seeds_sharded_over_two_devices_match_one_device(tiny_compare, tmp_path)
     """Three seeds (an uneven count: padded to four) sharded over two XLA host devices, in a fresh process
     that has them: the same runs as the single-device vmap, to float32 rounding."""
     root = tmp_path / "sharded"
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env = xla_env.with_devices(2)
     cmd = [sys.executable, "-m", "mjx_safe_sac.experiments", "compare", "--methods", "scalarized"]
     proc = subprocess.run(
         [*cmd, "--seeds", "3", *TINY, "--out", str(root), "--quiet"],
