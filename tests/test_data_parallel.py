@@ -5,6 +5,7 @@ process (tests/data_parallel_worker.py and train.py subprocesses); this process 
 from __future__ import annotations
 
 import json
+import shutil
 import socket
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import pytest
 import xla_env
 
 from mjx_safe_sac import train_cli
+from mjx_safe_sac.training import checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 TWO_DEVICES = xla_env.with_devices(2)
@@ -91,11 +93,19 @@ def whole_run(tmp_path_factory) -> Path:
     return out
 
 
-def test_a_split_run_resumes_exactly(whole_run, tmp_path) -> None:
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory) -> Path:
+    """The same run stopped at its checkpoint at 1,024 env steps (one process, 2 devices); each test that
+    resumes it copies it first."""
+    out = tmp_path_factory.mktemp("data_parallel") / "part"
+    _train(*TINY, "--total-steps", "1024", "--out", str(out))
+    return out
+
+
+def test_a_split_run_resumes_exactly(whole_run, stopped_run, tmp_path) -> None:
     """Stopped at its checkpoint and resumed, a 2-device run gives the uninterrupted run's rows, episodes
     and parameters (the sharded buffer, envs and keys restored onto their devices)."""
-    part = tmp_path / "part"
-    _train(*TINY, "--total-steps", "1024", "--out", str(part))
+    part = shutil.copytree(stopped_run, tmp_path / "part")
     _train("--resume", str(part), "--total-steps", "1536", "--quiet", "--no-tensorboard")
     _same_run(part, whole_run)
     config = json.loads((whole_run / "config.json").read_text())
@@ -128,16 +138,18 @@ def _two_processes(*args: str) -> list[str]:
     return [out for out, _ in outputs]
 
 
-def test_two_processes_reproduce_the_two_device_run_and_resume(whole_run, tmp_path) -> None:
-    """Two processes of one device each (jax.distributed, gloo collectives) run the one-process 2-device
-    program: stopped at a checkpoint and resumed as two processes, their run equals it bit for bit.
-    Process 0 alone writes the run directory."""
-    part = tmp_path / "part"
-    _two_processes(*TINY, "--total-steps", "1024", "--out", str(part))
+def test_two_processes_resume_the_two_device_run_to_the_same_result(whole_run, stopped_run, tmp_path) -> None:
+    """Two processes of one device each (jax.distributed, gloo collectives) resume the one-process 2-device
+    run from its checkpoint (each process reading its own devices' part) and run its program on, writing
+    checkpoints of their own on the way (TINY checkpoints every 4 iterations: the shards gathered onto
+    process 0): the run equals the uninterrupted one bit for bit. Process 0 alone writes the run directory.
+    (One two-process sitting, not a two-process start as well: each costs ~100 s on the 2-core CI machine.)"""
+    part = shutil.copytree(stopped_run, tmp_path / "part")
     resumed = _two_processes("--resume", str(part), "--total-steps", "1536", "--no-tensorboard")
     assert "in 2 processes" in resumed[0] and "done" in resumed[0]
     assert "resuming" not in resumed[1] and "steps" not in resumed[1]  # process 1 reports nothing
     _same_run(part, whole_run)
+    assert checkpoint.checkpoint_steps(part)[-1] > checkpoint.checkpoint_steps(stopped_run)[-1]  # theirs
 
 
 def test_multi_process_flags_go_together_and_need_an_out(tmp_path, capsys) -> None:
