@@ -2,8 +2,8 @@
 JAX starts, so that JAX and every subprocess read it.
 
 - XLA's backend (LLVM) optimisation off, ``--xla_backend_optimization_level=0``: the same HLO programs, so
-  the same computation, compiled in about 60% of the time (tests/test_train.py: 77 s against 46 s on a
-  2-core machine), and compiling is most of the suite's time. What ``train.py`` runs and what the
+  the same computation, compiled faster; compiling is most of the suite's time, and the whole suite took
+  25 min 39 s with the flag against 54 min 28 s without (2026-12-21, this project's 2-core machine). What ``train.py`` runs and what the
   benchmarks time is XLA's default, optimised build; a caller who sets ``xla_backend_optimization_level``
   in ``XLA_FLAGS`` (to 3, say, to test the optimised build) is followed.
 - A persistent XLA compilation cache for the whole session (a fresh temporary directory, removed at exit,
