@@ -5,7 +5,6 @@ process (tests/data_parallel_worker.py and train.py subprocesses); this process 
 from __future__ import annotations
 
 import json
-import shutil
 import socket
 import subprocess
 import sys
@@ -93,19 +92,11 @@ def whole_run(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def stopped_run(tmp_path_factory) -> Path:
-    """The same run stopped at its checkpoint at 1,024 env steps (one process, 2 devices); each test that
-    resumes it copies it first."""
-    out = tmp_path_factory.mktemp("data_parallel") / "part"
-    _train(*TINY, "--total-steps", "1024", "--out", str(out))
-    return out
-
-
-def test_a_split_run_resumes_exactly(whole_run, stopped_run, tmp_path) -> None:
+def test_a_split_run_resumes_exactly(whole_run, tmp_path) -> None:
     """Stopped at its checkpoint and resumed, a 2-device run gives the uninterrupted run's rows, episodes
     and parameters (the sharded buffer, envs and keys restored onto their devices)."""
-    part = shutil.copytree(stopped_run, tmp_path / "part")
+    part = tmp_path / "part"
+    _train(*TINY, "--total-steps", "1024", "--out", str(part))
     _train("--resume", str(part), "--total-steps", "1536", "--quiet", "--no-tensorboard")
     _same_run(part, whole_run)
     config = json.loads((whole_run / "config.json").read_text())
@@ -138,18 +129,19 @@ def _two_processes(*args: str) -> list[str]:
     return [out for out, _ in outputs]
 
 
-def test_two_processes_resume_the_two_device_run_to_the_same_result(whole_run, stopped_run, tmp_path) -> None:
-    """Two processes of one device each (jax.distributed, gloo collectives) resume the one-process 2-device
-    run from its checkpoint (each process reading its own devices' part) and run its program on, writing
-    checkpoints of their own on the way (TINY checkpoints every 4 iterations: the shards gathered onto
-    process 0): the run equals the uninterrupted one bit for bit. Process 0 alone writes the run directory.
-    (One two-process sitting, not a two-process start as well: each costs ~100 s on the 2-core CI machine.)"""
-    part = shutil.copytree(stopped_run, tmp_path / "part")
-    resumed = _two_processes("--resume", str(part), "--total-steps", "1536", "--no-tensorboard")
-    assert "in 2 processes" in resumed[0] and "done" in resumed[0]
-    assert "resuming" not in resumed[1] and "steps" not in resumed[1]  # process 1 reports nothing
-    _same_run(part, whole_run)
-    assert checkpoint.checkpoint_steps(part)[-1] > checkpoint.checkpoint_steps(stopped_run)[-1]  # theirs
+def test_two_processes_reproduce_the_two_device_run(whole_run, tmp_path) -> None:
+    """Two processes of one device each (jax.distributed, gloo collectives) run the one-process 2-device
+    program from its start, checkpointing on the way (TINY: every 4 iterations, the shards gathered onto
+    process 0): their run equals it bit for bit, and process 0 alone writes the run directory. One
+    two-process sitting: a resume as two processes as well cost a second (~95 s on the 2-core CI machine of
+    2026-12-21, half of the 191 s the two sittings took), and is not tested; a split run's resume is, above."""
+    out = tmp_path / "run"
+    talking = [a for a in TINY if a != "--quiet"]  # so that process 0 reports, and process 1 could
+    stdout = _two_processes(*talking, "--total-steps", "1536", "--out", str(out))
+    assert "in 2 processes" in stdout[0] and "done" in stdout[0]
+    assert "steps" not in stdout[1]  # process 1 reports nothing
+    _same_run(out, whole_run)
+    assert checkpoint.checkpoint_steps(out)  # written by process 0 from the gathered shards
 
 
 def test_multi_process_flags_go_together_and_need_an_out(tmp_path, capsys) -> None:

@@ -2,10 +2,10 @@
 JAX starts, so that JAX and every subprocess read it.
 
 - XLA's backend (LLVM) optimisation off, ``--xla_backend_optimization_level=0``: the same HLO programs, so
-  the same computation, compiled faster; compiling is most of the suite's time, and the whole suite took
-  25 min 39 s with the flag against 54 min 28 s without (2026-12-21, this project's 2-core machine). What ``train.py`` runs and what the
-  benchmarks time is XLA's default, optimised build; a caller who sets ``xla_backend_optimization_level``
-  in ``XLA_FLAGS`` (to 3, say, to test the optimised build) is followed.
+  the same computation, compiled faster. Compiling is most of the suite's time: the whole suite took
+  25 min 39 s with the flag against 54 min 28 s without (2026-12-21, this project's 2-core machine). What
+  ``train.py`` runs and what the benchmarks time is XLA's default, optimised build; a caller who sets
+  ``xla_backend_optimization_level`` in ``XLA_FLAGS`` (to 3, say, to test the optimised build) is followed.
 - A persistent XLA compilation cache for the whole session (a fresh temporary directory, removed at exit,
   inherited by the subprocesses the tests start): many tests build the same tiny training programs, and a
   program loaded from the cache is the same executable, so the same numbers. ``JAX_COMPILATION_CACHE_DIR``
@@ -30,8 +30,6 @@ DEVICES_FLAG = "--xla_force_host_platform_device_count"
 
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_FLAG}".strip()
-# XLA_FLAGS as the tests set them, before the package adds its own.
-BASE = os.environ["XLA_FLAGS"]
 
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     _cache = tempfile.mkdtemp(prefix="mjx-safe-sac-test-xla-cache-")
@@ -40,6 +38,6 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
 
 
 def with_devices(devices: int) -> dict[str, str]:
-    """os.environ for a subprocess with ``devices`` XLA host devices and the tests' other flags."""
-    kept = " ".join(f for f in BASE.split() if not f.startswith(DEVICES_FLAG))
+    """os.environ for a subprocess with ``devices`` XLA host devices and this process's other XLA flags."""
+    kept = " ".join(f for f in os.environ["XLA_FLAGS"].split() if not f.startswith(DEVICES_FLAG))
     return {**os.environ, "XLA_FLAGS": f"{kept} {DEVICES_FLAG}={devices}".strip()}
