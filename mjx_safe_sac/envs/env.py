@@ -1,9 +1,11 @@
 """The UR5 safe-reaching task in MJX: one environment, pure ``reset``/``step``, batched with ``jax.vmap``.
 
-Control is kinematic by default, as in the paper: ``qpos <- wrap(qpos + action_scale * action)``, then MJX
-forward kinematics. ``control="position"`` moves position servos' target by the same increment and steps
-the physics ``substeps`` times instead (``actuation.py``). The obstacle moves every step and
-never resets; when an episode ends (collision, goal, or time limit) ``step`` puts the arm back home in the same call and leaves the obstacle where it is.
+Control is kinematic by default, as in the paper: ``qpos <- wrap(qpos + action_scale * action)``, then the
+chain's forward kinematics (``kinematics.py``: the bodies' centres of mass and the end-effector site).
+``control="position"`` moves position servos' target by the same increment and steps the physics
+``substeps`` times with ``mjx.step`` instead (``actuation.py``). The obstacle moves every step and never
+resets; when an episode ends (collision, goal, or time limit) ``step`` puts the arm back home in the same
+call and leaves the obstacle where it is.
 
 Episode bookkeeping works like this: ``metrics`` hold running totals of the current episode including this
 step, so on a step with ``done`` they are the finished episode's totals; the next step starts them from 0.
@@ -27,12 +29,14 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
 from mjx_safe_sac.config import EnvConfig
-from mjx_safe_sac.envs import actuation, geometry, task
+from mjx_safe_sac.envs import actuation, geometry, kinematics, task
 
 
 @struct.dataclass
 class State:
-    data: mjx.Data  # physics data after this step (home pose on a step that ended an episode)
+    # physics data after this step (home pose on a step that ended an episode); under kinematic control only
+    # qpos, qvel, xipos and site_xpos follow the arm (what the task reads), the other frames stay at home
+    data: mjx.Data
     obs: jax.Array  # (observation_size,) observation the policy acts on next: 48 with one obstacle
     reward: jax.Array  # ()
     cost: jax.Array  # () the true indicator, 1.0 if a point of L is inside H (see learner_cost for noise)
@@ -71,9 +75,10 @@ class SafeReachEnv:
         # multi-process run, and a constant on it cannot be compiled into the others' programs.
         device = jax.local_devices()[0]
         self.model = mjx.put_model(self.mj_model, device=device)
+        self._chain = kinematics.chain_from_model(self.mj_model)
 
         # The home pose never changes: compute its kinematics once with MuJoCo C, so an auto-reset is a
-        # select instead of a second MJX kinematics pass per step.
+        # select instead of a second kinematics pass per step.
         home = mujoco.MjData(self.mj_model)
         home.qpos[:] = self.cfg.home_qpos
         if self.mj_model.nu:  # position control: the servos hold home
@@ -201,10 +206,11 @@ class SafeReachEnv:
         if self.cfg.control == "position":
             data = self._servo(state.data, delta)
         else:
+            qpos = geometry.wrap_angle(state.data.qpos + delta)
+            xipos, site_xpos = kinematics.forward(self._chain, qpos, state.data.xipos, state.data.site_xpos)
             data = state.data.replace(
-                qpos=geometry.wrap_angle(state.data.qpos + delta), qvel=delta / self.cfg.control_dt
+                qpos=qpos, qvel=delta / self.cfg.control_dt, xipos=xipos, site_xpos=site_xpos
             )
-            data = mjx.kinematics(self.model, data)
         key, draws = None, None
         if task.needs_key(self.cfg):  # this step's draws, from the env's own key
             key, draws = task.next_draws(self.cfg, state.info["key"])
