@@ -53,7 +53,7 @@ def check_against_mujoco(model: mujoco.MjModel, qpos: np.ndarray, atol: float) -
 def test_the_ur5_chain_equals_mujoco_c():
     model = actuation.load_model(EnvConfig())
     qpos = np.random.default_rng(0).uniform(-np.pi, np.pi, (256, model.nq))
-    # float32 against MuJoCo's float64, on a ~1 m arm (measured: 1.1e-7 m at most).
+    # float32 against MuJoCo's float64, on a ~1 m arm (measured: 1.5e-7 m at most; mjx.kinematics 2.4e-7).
     check_against_mujoco(model, qpos, atol=1e-6)
 
 
