@@ -9,6 +9,10 @@
 # interrupted one resumes from its checkpoints (`experiments.py --resume`). Each experiment's wall-clock,
 # per configuration, is in ROOT/NAME/experiment.json. The step caps are set so that every seed can reach
 # its episode count (LM's, large alpha's and d = 0.1's episodes run long); RESULTS.md estimates the cost.
+#
+# alpha = 0.05 and d = 0.001 are the defaults' values and the paper protocol's, so the sweeps' rows for them
+# are the comparison's scalarized runs (ROOT/compare/scalarized, cut to each sweep's episode count in its
+# figures) rather than the same configuration trained twice more.
 set -euo pipefail
 
 ROOT=${1:-runs/evidence}
@@ -17,6 +21,14 @@ if [[ ${1:-} == "--" ]]; then shift; fi
 EXTRA=("$@")
 PY=${PYTHON:-python}
 DRY_RUN=0  # --dry-run among the flags: list the plans, train nothing
+for f in "${EXTRA[@]}"; do
+    case $f in
+        --alpha | --alpha=* | --cost-limit | --cost-limit=*)
+            echo "evidence: error: $f: alpha and the cost limit are what the sweeps vary; give neither" >&2
+            exit 2
+            ;;
+    esac
+done
 if [[ " ${EXTRA[*]} " == *" --dry-run "* ]]; then DRY_RUN=1; fi
 
 status() {  # prints missing, running or done for experiment root $1
@@ -40,10 +52,13 @@ experiment() {  # NAME ARGS...: start, resume or skip the experiment rooted at R
 
 SECONDS=0
 experiment compare compare --seeds 5 --episodes 10000 --total-steps 40000000
-experiment alpha_sweep alpha_sweep --seeds 5 --episodes 6000 --total-steps 20000000
-experiment cost_limit_sweep cost_limit_sweep --seeds 5 --episodes 10000 --total-steps 8000000
+experiment alpha_sweep alpha_sweep --alphas 0.1 0.2 0.3 0.4 --seeds 5 --episodes 6000 --total-steps 20000000
+experiment cost_limit_sweep cost_limit_sweep --cost-limits 0.1 0.01 0.0001 --seeds 5 --episodes 10000 \
+    --total-steps 8000000
 if ((DRY_RUN)); then exit 0; fi
-for name in compare alpha_sweep cost_limit_sweep; do
-    "$PY" -m mjx_safe_sac.plots "$ROOT/$name" --out "$ROOT/$name/figures"
-done
+"$PY" -m mjx_safe_sac.plots "$ROOT/compare" --out "$ROOT/compare/figures"
+"$PY" -m mjx_safe_sac.plots "$ROOT/compare/scalarized" "$ROOT/alpha_sweep" --episodes 6000 \
+    --out "$ROOT/alpha_sweep/figures"
+"$PY" -m mjx_safe_sac.plots "$ROOT/compare/scalarized" "$ROOT/cost_limit_sweep" --episodes 10000 \
+    --out "$ROOT/cost_limit_sweep/figures"
 echo "evidence: done in $((SECONDS / 60)) min this session; figures and summary.md under $ROOT/*/figures"

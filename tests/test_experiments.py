@@ -617,7 +617,8 @@ def test_generalisation_evaluate_only_refuses_another_experiment(tmp_path, capsy
 
 def test_evidence_script_skips_done_experiments_and_lists_the_rest(tiny_compare, tmp_path):
     """scripts/evidence.sh --dry-run: a finished experiment (the tiny compare, really run) is skipped, the
-    two sweeps are expanded at full length with their caps, and nothing is trained or written."""
+    two sweeps are expanded at full length with their caps, less the compare's own configuration (alpha
+    0.05, d 0.001), and nothing is trained or written."""
     root = tmp_path / "evidence"
     root.mkdir()
     (root / "compare").symlink_to(tiny_compare, target_is_directory=True)
@@ -629,11 +630,20 @@ def test_evidence_script_skips_done_experiments_and_lists_the_rest(tiny_compare,
     assert result.returncode == 0, result.stderr
     out = result.stdout
     assert f"evidence: {root / 'compare'} is done, skipped" in out
-    assert "experiment alpha_sweep: 5 configurations x 5 seeds = 25 runs" in out
+    assert "experiment alpha_sweep: 4 configurations x 5 seeds = 20 runs" in out
     assert "6,000 episodes per seed, at most 20,000,000 env steps per seed" in out
-    assert "experiment cost_limit_sweep: 4 configurations x 5 seeds = 20 runs" in out
+    assert "experiment cost_limit_sweep: 3 configurations x 5 seeds = 15 runs" in out
     assert "10,000 episodes per seed, at most 8,000,000 env steps per seed" in out
+    assert "scalarized-alpha0.05" not in out and "scalarized-d0.001" not in out
+    assert "scalarized-alpha0.1" in out and "scalarized-d0.0001" in out
     assert sorted(p.name for p in root.iterdir()) == ["compare"]
+    # The sweeps vary alpha and d themselves: either among the flags is refused before anything runs.
+    for bad in ("--alpha", "--cost-limit=0.01"):
+        refused = subprocess.run(
+            ["bash", str(ROOT / "scripts" / "evidence.sh"), str(root), "--", bad, "0.1"],
+            capture_output=True, text=True, env=env, timeout=60,
+        )  # fmt: skip
+        assert refused.returncode == 2 and bad in refused.stderr and len(refused.stderr.splitlines()) == 1
 
 
 def test_progress_eta_counts_only_this_sitting(monkeypatch):
