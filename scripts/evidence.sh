@@ -56,9 +56,13 @@ experiment alpha_sweep alpha_sweep --alphas 0.1 0.2 0.3 0.4 --seeds 5 --episodes
 experiment cost_limit_sweep cost_limit_sweep --cost-limits 0.1 0.01 0.0001 --seeds 5 --episodes 10000 \
     --total-steps 8000000
 if ((DRY_RUN)); then exit 0; fi
+sweep_figures() {  # NAME EPISODES VALUE_DIR: a sweep's figures, the compare's scalarized runs as its
+    # VALUE_DIR row unless the sweep trained that value itself (a root started before the sweeps skipped it)
+    local inputs=("$ROOT/$1")
+    [[ -d $ROOT/$1/$3 ]] || inputs=("$ROOT/compare/scalarized" "${inputs[@]}")
+    "$PY" -m mjx_safe_sac.plots "${inputs[@]}" --episodes "$2" --out "$ROOT/$1/figures"
+}
 "$PY" -m mjx_safe_sac.plots "$ROOT/compare" --out "$ROOT/compare/figures"
-"$PY" -m mjx_safe_sac.plots "$ROOT/compare/scalarized" "$ROOT/alpha_sweep" --episodes 6000 \
-    --out "$ROOT/alpha_sweep/figures"
-"$PY" -m mjx_safe_sac.plots "$ROOT/compare/scalarized" "$ROOT/cost_limit_sweep" --episodes 10000 \
-    --out "$ROOT/cost_limit_sweep/figures"
+sweep_figures alpha_sweep 6000 scalarized-alpha0.05
+sweep_figures cost_limit_sweep 10000 scalarized-d0.001
 echo "evidence: done in $((SECONDS / 60)) min this session; figures and summary.md under $ROOT/*/figures"

@@ -217,6 +217,24 @@ def test_plain_run_dirs_are_grouped_by_config(tmp_path):
     assert len(plots.load_groups([tmp_path])[0]) == 2
 
 
+def test_runs_differing_only_in_how_they_were_run_form_one_group(tmp_path):
+    """Two experiments' runs of one configuration, with other step caps, logging and checkpoint cadence
+    (the evidence script's compare and a sweep), are one group; a learning setting still splits them."""
+    rng = np.random.default_rng(2)
+    runs = [make_run(tmp_path / f"r{i}", i, 50, rng) for i in range(3)]
+    for i, run in enumerate(runs[1:], start=1):
+        cfg = json.loads((run / "config.json").read_text())
+        cfg["train"] |= {"total_steps": 10**6 * i, "log_every": 7 * i, "checkpoint_every": 100 * i,
+                         "keep_checkpoints": 1 + i}  # fmt: skip
+        (run / "config.json").write_text(json.dumps(cfg))
+    groups, _ = plots.load_groups(runs)
+    assert [len(g.runs) for g in groups] == [3]
+    cfg = json.loads((runs[2] / "config.json").read_text())
+    cfg["sac"]["batch_size"] = 128
+    (runs[2] / "config.json").write_text(json.dumps(cfg))
+    assert sorted(len(g.runs) for g in plots.load_groups(runs)[0]) == [1, 2]
+
+
 def test_unequal_lengths_cut_with_a_warning_or_refused(tmp_path, capsys):
     rng = np.random.default_rng(2)
     make_run(tmp_path / "a", 0, 120, rng)

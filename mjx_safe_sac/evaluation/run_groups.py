@@ -78,7 +78,14 @@ def _flatten(config: dict[str, Any]) -> dict[str, Any]:
 
 
 # Fields that say how long or how a run was run, not what it learned with: equal-config grouping ignores them.
-NON_CONFIG_FIELDS = {"train.seed", "train.total_steps", "train.log_every"}
+# Checkpoints do not change what a run learns (a resumed run repeats the uninterrupted one).
+NON_CONFIG_FIELDS = {
+    "train.seed",
+    "train.total_steps",
+    "train.log_every",
+    "train.checkpoint_every",
+    "train.keep_checkpoints",
+}
 
 
 def read_run(path: Path) -> Run:
