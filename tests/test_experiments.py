@@ -18,7 +18,7 @@ from mjx_safe_sac.config import Config, EnvConfig, SACConfig
 from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.experiments import build_parser, main, plan_from_args
 from mjx_safe_sac.training import checkpoint
-from mjx_safe_sac.training.experiment_plan import PlanError, episodes_step_bound, parse_seeds
+from mjx_safe_sac.training.experiment_plan import EXPERIMENTS, PlanError, episodes_step_bound, parse_seeds
 from mjx_safe_sac.training.metrics import EXPERIMENT_FILE, read_episodes, read_metrics
 from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
@@ -634,8 +634,14 @@ def test_evidence_script_skips_done_experiments_and_lists_the_rest(tiny_compare,
     assert "6,000 episodes per seed, at most 20,000,000 env steps per seed" in out
     assert "experiment cost_limit_sweep: 3 configurations x 5 seeds = 15 runs" in out
     assert "10,000 episodes per seed, at most 8,000,000 env steps per seed" in out
-    assert "scalarized-alpha0.05" not in out and "scalarized-d0.001" not in out
-    assert "scalarized-alpha0.1" in out and "scalarized-d0.0001" in out
+    # The value each sweep leaves out is the compare's own (the config default), whatever the defaults are.
+    for name in ("alpha_sweep", "cost_limit_sweep"):
+        exp = EXPERIMENTS[name]
+        own = getattr(SACConfig(), exp.field)
+        assert own in exp.values
+        for value in exp.values:
+            listed = f"  {exp.group_name('scalarized', value)}:" in out
+            assert listed == (value != own), (name, value, own)
     assert sorted(p.name for p in root.iterdir()) == ["compare"]
     # The sweeps vary alpha and d themselves: either among the flags is refused before anything runs.
     for bad in ("--alpha", "--cost-limit=0.01"):

@@ -218,8 +218,8 @@ def test_plain_run_dirs_are_grouped_by_config(tmp_path):
 
 
 def test_runs_differing_only_in_how_they_were_run_form_one_group(tmp_path):
-    """Two experiments' runs of one configuration, with other step caps, logging and checkpoint cadence
-    (the evidence script's compare and a sweep), are one group; a learning setting still splits them."""
+    """Runs of one configuration from two experiments, with other step caps, logging and checkpoint
+    cadence (a sweep's row drawn from the compare's runs), are one group; a learning setting splits them."""
     rng = np.random.default_rng(2)
     runs = [make_run(tmp_path / f"r{i}", i, 50, rng) for i in range(3)]
     for i, run in enumerate(runs[1:], start=1):

@@ -1,5 +1,5 @@
 """Runs read back for analysis: run directories (``train.py``'s or an experiment's) read into ``Run``s,
-grouped by config (seed aside) into ``Group``s, cut to a common length, and counted (``Totals``), with the
+grouped by config (seed and ``NON_CONFIG_FIELDS`` aside) into ``Group``s, cut to a common length, and counted (``Totals``), with the
 paper's reference numbers. ``plots`` draws them and ``tables`` tabulates them."""
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from mjx_safe_sac.config import RESUMABLE_FIELDS
 from mjx_safe_sac.training.metrics import (
     CONFIG_FILE,
     EPISODE_COLUMNS,
@@ -77,15 +78,9 @@ def _flatten(config: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-# Fields that say how long or how a run was run, not what it learned with: equal-config grouping ignores them.
-# Checkpoints do not change what a run learns (a resumed run repeats the uninterrupted one).
-NON_CONFIG_FIELDS = {
-    "train.seed",
-    "train.total_steps",
-    "train.log_every",
-    "train.checkpoint_every",
-    "train.keep_checkpoints",
-}
+# Fields that say how long or how a run was run, not what it learned with: equal-config grouping ignores them
+# (the seed aside, those a resume may change: they never change what an iteration computes).
+NON_CONFIG_FIELDS = {"train.seed", *(f"train.{name}" for name in RESUMABLE_FIELDS)}
 
 
 def read_run(path: Path) -> Run:
