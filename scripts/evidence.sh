@@ -7,7 +7,9 @@
 #
 # Run it again after a stop (a closed session, Ctrl-C): finished experiments are skipped and the
 # interrupted one resumes from its checkpoints (`experiments.py --resume`). Each experiment's wall-clock,
-# per configuration, is in ROOT/NAME/experiment.json. The step caps are set so that every seed can reach
+# per configuration, is in ROOT/NAME/experiment.json; the end of a run and `-- --dry-run` print each part's
+# finished configurations and their wall-clock summed over sittings (time trained after a configuration's
+# last checkpoint in a sitting that was stopped is trained again, and counted once). The step caps are set so that every seed can reach
 # its episode count (LM's, large alpha's and d = 0.1's episodes run long); RESULTS.md estimates the cost.
 #
 # alpha = 0.05 and d = 0.001 are the defaults' values and the paper protocol's, so the sweeps' rows for them
@@ -50,12 +52,33 @@ experiment() {  # NAME ARGS...: start, resume or skip the experiment rooted at R
     esac
 }
 
+wall_clock() {  # each part's finished configurations and their wall-clock, summed over sittings
+    "$PY" - "$ROOT" compare alpha_sweep cost_limit_sweep <<'END'
+import json, sys
+from pathlib import Path
+
+root, total = Path(sys.argv[1]), 0.0
+for name in sys.argv[2:]:
+    path = root / name / "experiment.json"
+    if not path.is_file():
+        print(f"evidence: {name}: not started")
+        continue
+    configs = json.loads(path.read_text())["configurations"]
+    done = [c for c in configs if c.get("status") == "done"]
+    seconds = sum(float(c["wall_clock_s"]) for c in done)
+    total += seconds
+    print(f"evidence: {name}: {len(done)}/{len(configs)} configurations done, {seconds:,.0f} s")
+print(f"evidence: {total:,.0f} s ({total / 3600:.1f} h) of wall-clock in the finished configurations, summed"
+      " over sittings (a running one's is not counted)")
+END
+}
+
 SECONDS=0
 experiment compare compare --seeds 5 --episodes 10000 --total-steps 40000000
 experiment alpha_sweep alpha_sweep --alphas 0.1 0.2 0.3 0.4 --seeds 5 --episodes 6000 --total-steps 20000000
 experiment cost_limit_sweep cost_limit_sweep --cost-limits 0.1 0.01 0.0001 --seeds 5 --episodes 10000 \
     --total-steps 8000000
-if ((DRY_RUN)); then exit 0; fi
+if ((DRY_RUN)); then wall_clock; exit 0; fi
 sweep_figures() {  # NAME EPISODES VALUE_DIR: a sweep's figures, the compare's scalarized runs as its
     # VALUE_DIR row unless the sweep trained that value itself (a root started before the sweeps skipped it)
     local inputs=("$ROOT/$1")
@@ -66,3 +89,4 @@ sweep_figures() {  # NAME EPISODES VALUE_DIR: a sweep's figures, the compare's s
 sweep_figures alpha_sweep 6000 scalarized-alpha0.05
 sweep_figures cost_limit_sweep 10000 scalarized-d0.001
 echo "evidence: done in $((SECONDS / 60)) min this session; figures and summary.md under $ROOT/*/figures"
+wall_clock

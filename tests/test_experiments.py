@@ -643,6 +643,12 @@ def test_evidence_script_skips_done_experiments_and_lists_the_rest(tiny_compare,
             listed = f"  {exp.group_name('scalarized', value)}:" in out
             assert listed == (value != own), (name, value, own)
     assert sorted(p.name for p in root.iterdir()) == ["compare"]
+    # What has run so far: the compare's configurations (each one's wall-clock, as its experiment.json has it).
+    configs = json.loads((tiny_compare / "experiment.json").read_text())["configurations"]
+    seconds = sum(c["wall_clock_s"] for c in configs)
+    assert f"evidence: compare: {len(configs)}/{len(configs)} configurations done, {seconds:,.0f} s" in out
+    assert "evidence: alpha_sweep: not started" in out and "evidence: cost_limit_sweep: not started" in out
+    assert f"evidence: {seconds:,.0f} s ({seconds / 3600:.1f} h) of wall-clock" in out
     # The sweeps vary alpha and d themselves: either among the flags is refused before anything runs.
     for bad in ("--alpha", "--cost-limit=0.01"):
         refused = subprocess.run(
