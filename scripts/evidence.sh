@@ -8,9 +8,10 @@
 # Run it again after a stop (a closed session, Ctrl-C): finished experiments are skipped and the
 # interrupted one resumes from its checkpoints (`experiments.py --resume`). Each experiment's wall-clock,
 # per configuration, is in ROOT/NAME/experiment.json; the end of a run and `-- --dry-run` print each part's
-# finished configurations and their wall-clock summed over sittings (time trained after a configuration's
-# last checkpoint in a sitting that was stopped is trained again, and counted once). The step caps are set so that every seed can reach
-# its episode count (LM's, large alpha's and d = 0.1's episodes run long); RESULTS.md estimates the cost.
+# finished configurations and their wall-clock summed over sittings (what a stopped sitting trained after a
+# configuration's last checkpoint is trained again, and counted once). The step caps are set so that every
+# seed can reach its episode count (LM's, large alpha's and d = 0.1's episodes run long); RESULTS.md
+# estimates the cost.
 #
 # alpha = 0.05 and d = 0.001 are the defaults' values and the paper protocol's, so the sweeps' rows for them
 # are the comparison's scalarized runs (ROOT/compare/scalarized, cut to each sweep's episode count in its
