@@ -1,6 +1,7 @@
 """Runs read back for analysis: run directories (``train.py``'s or an experiment's) read into ``Run``s,
-grouped by config (seed and ``NON_CONFIG_FIELDS`` aside) into ``Group``s, cut to a common length, and counted (``Totals``), with the
-paper's reference numbers. ``plots`` draws them and ``tables`` tabulates them."""
+grouped by config (seed and ``NON_CONFIG_FIELDS`` aside) into ``Group``s, cut to a common length, and
+counted (``Totals``), with the paper's reference numbers. ``plots`` draws them and ``tables`` tabulates
+them."""
 
 from __future__ import annotations
 
