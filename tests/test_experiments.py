@@ -19,6 +19,7 @@ from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.experiments import build_parser, main, plan_from_args
 from mjx_safe_sac.training import checkpoint
 from mjx_safe_sac.training.experiment_plan import EXPERIMENTS, PlanError, episodes_step_bound, parse_seeds
+from mjx_safe_sac.training.experiment_runner import cpu_info
 from mjx_safe_sac.training.metrics import EXPERIMENT_FILE, read_episodes, read_metrics
 from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
@@ -46,6 +47,7 @@ def test_compare_writes_experiment_and_runs(tiny_compare):
     assert record["stop"] == {"episodes": 12, "total_steps": 2048}
     assert [c["name"] for c in record["configurations"]] == ["scalarized", "lagrangian"]
     assert record["machine"]["cpu_count"] >= 1 and record["wall_clock_s"] > 0
+    assert record["machine"]["cpu_model"] and isinstance(record["machine"]["cpu_simd"], list)
     for conf in record["configurations"]:
         assert conf["status"] == "done" and conf["reached_episodes"]
         assert conf["wall_clock_s"] >= conf["train_s"] + conf["compile_s"] > 0
@@ -686,3 +688,16 @@ def test_a_non_finite_seed_stops_the_experiment_and_is_named(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "seeds [0, 1] went non-finite at iteration" in err and "runs so far are kept" in err, err
     assert read_metrics(root / "scalarized" / "seed0")  # the rows up to the bad iteration
+
+
+def test_cpu_info_reads_model_and_simd_flags():
+    # Two processors listed: the first one's fields count; flags outside SIMD_FLAGS are dropped, in its order.
+    text = (
+        "processor\t: 0\nmodel name\t: Some CPU 9000\nflags\t\t: fpu avx2 sse4_2 avx fma avx512f\n\n"
+        "processor\t: 1\nmodel name\t: Other\nflags\t\t: fpu\n"
+    )
+    assert cpu_info(text) == {
+        "cpu_model": "Some CPU 9000",
+        "cpu_simd": ["sse4_2", "avx", "avx2", "fma", "avx512f"],
+    }
+    assert cpu_info("")["cpu_simd"] == []

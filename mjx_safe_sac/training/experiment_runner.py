@@ -32,6 +32,30 @@ class ResumeError(RuntimeError):
 # -- running --------------------------------------------------------------------------------------------
 
 
+# The vector instruction sets XLA:CPU compiles for: two machines that differ in them can round a run's
+# floats differently, so the same configuration and seeds are then another sample, not the same bits.
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile")
+
+
+def cpu_info(cpuinfo: str | None = None) -> dict[str, Any]:
+    """The CPU's model name and its SIMD flags from ``/proc/cpuinfo`` (Linux); empty elsewhere."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return {"cpu_model": platform.processor() or platform.machine(), "cpu_simd": []}
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() not in fields:
+            fields[key.strip()] = value.strip()
+    flags = set(fields.get("flags", "").split())
+    return {
+        "cpu_model": fields.get("model name", platform.processor() or platform.machine()),
+        "cpu_simd": [f for f in SIMD_FLAGS if f in flags],
+    }
+
+
 def machine_info() -> dict[str, Any]:
     import jax
 
@@ -39,6 +63,7 @@ def machine_info() -> dict[str, Any]:
         "host": platform.node(),
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        **cpu_info(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "jax": jax.__version__,
