@@ -47,7 +47,7 @@ def test_compare_writes_experiment_and_runs(tiny_compare):
     assert record["stop"] == {"episodes": 12, "total_steps": 2048}
     assert [c["name"] for c in record["configurations"]] == ["scalarized", "lagrangian"]
     assert record["machine"]["cpu_count"] >= 1 and record["wall_clock_s"] > 0
-    assert record["machine"]["cpu_model"] and isinstance(record["machine"]["cpu_simd"], list)
+    assert {k: record["machine"][k] for k in ("cpu_model", "cpu_simd")} == cpu_info()  # this machine's CPU
     for conf in record["configurations"]:
         assert conf["status"] == "done" and conf["reached_episodes"]
         assert conf["wall_clock_s"] >= conf["train_s"] + conf["compile_s"] > 0
@@ -700,4 +700,6 @@ def test_cpu_info_reads_model_and_simd_flags():
         "cpu_model": "Some CPU 9000",
         "cpu_simd": ["sse4_2", "avx", "avx2", "fma", "avx512f"],
     }
-    assert cpu_info("")["cpu_simd"] == []
+    # No cpuinfo (macOS, Windows): the platform's name for the processor, no flags.
+    no_file = cpu_info("")
+    assert no_file["cpu_model"] and no_file["cpu_simd"] == []

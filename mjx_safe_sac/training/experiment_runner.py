@@ -32,26 +32,27 @@ class ResumeError(RuntimeError):
 # -- running --------------------------------------------------------------------------------------------
 
 
-# The vector instruction sets XLA:CPU compiles for: two machines that differ in them can round a run's
-# floats differently, so the same configuration and seeds are then another sample, not the same bits.
+# Vector instruction sets XLA:CPU may compile for. The same configuration and seeds gave other bits on two
+# machines of this project (RESULTS.md); these tell two runs' machines apart.
 SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile")
 
 
 def cpu_info(cpuinfo: str | None = None) -> dict[str, Any]:
-    """The CPU's model name and its SIMD flags from ``/proc/cpuinfo`` (Linux); empty elsewhere."""
+    """The first CPU's model name and SIMD flags in ``/proc/cpuinfo`` (or in ``cpuinfo``). Where there is
+    no such file (macOS, Windows) or no model line, the model is ``platform``'s and the flags are empty."""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()
         except OSError:
-            return {"cpu_model": platform.processor() or platform.machine(), "cpu_simd": []}
+            cpuinfo = ""
     fields: dict[str, str] = {}
     for line in cpuinfo.splitlines():
         key, sep, value = line.partition(":")
-        if sep and key.strip() not in fields:
-            fields[key.strip()] = value.strip()
+        if sep:
+            fields.setdefault(key.strip(), value.strip())
     flags = set(fields.get("flags", "").split())
     return {
-        "cpu_model": fields.get("model name", platform.processor() or platform.machine()),
+        "cpu_model": fields.get("model name") or platform.processor() or platform.machine(),
         "cpu_simd": [f for f in SIMD_FLAGS if f in flags],
     }
 
