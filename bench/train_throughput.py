@@ -1,12 +1,16 @@
 """Throughput of the compiled training iteration, the FLOPs of one update, and the ring buffer's insert cost.
 
-    python bench/train_throughput.py [--num-envs 64] [--iterations 20] [--json PATH]
+    python bench/train_throughput.py [--num-envs 64] [--iterations 20] [--protocol paper --method lagrangian]
+        [--json PATH]
 
-Prints, for the default config at the given env count: env-steps/s and gradient updates/s of the whole
-iteration (collect + insert + updates), the same with updates off (collect only) and with collection
-amortized away (updates only); the FLOPs of one update (XLA's own cost analysis of the compiled update,
-beside an analytic count of the dense layers) and the GFLOP/s that implies, next to this machine's
-measured float32 matmul rate; and the time of one buffer insert at 10% and 100% full.
+Prints, for the config at the given env count (the defaults, or a protocol's values for a method):
+env-steps/s and gradient updates/s of the whole iteration (collect + insert + updates), the same with
+updates off (collect only) and with collection amortized away (updates only); the FLOPs of one update
+(XLA's own cost analysis of the compiled update, beside an analytic count of the dense layers) and the
+GFLOP/s that implies, next to two measured float32 matmul rates of this machine: a 1024x1024 matmul, and a
+chain of the update's own shape (batch x width @ width x width, the first hidden width); and the time of
+one buffer insert at 10% and 100% full. Pin it to one core (``taskset -c 0``, and
+``XLA_FLAGS=--xla_force_host_platform_device_count=1``) for one core's figures.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
+from mjx_safe_sac import protocols
 from mjx_safe_sac.agents.losses import init_agent, make_update
-from mjx_safe_sac.config import Config, TrainConfig
+from mjx_safe_sac.config import METHODS, Config, ConfigError
 from mjx_safe_sac.training import replay
 from mjx_safe_sac.training.train import make_trainer
 
@@ -86,7 +91,8 @@ def dense_flops(cfg: Config) -> float:
 def update_flops(cfg: Config) -> float:
     agent = init_agent(cfg.sac, OBS, ACT, jax.random.PRNGKey(0))
     batch = replay.sample(replay.init_buffer(1024, OBS, ACT), jax.random.PRNGKey(1), cfg.sac.batch_size)
-    compiled = jax.jit(make_update(cfg.sac, ACT)).lower(agent, batch, jax.random.PRNGKey(2)).compile()
+    update = make_update(cfg.sac, ACT, cfg.log_prob_offset, None, cfg.lambda_clock_scale)
+    compiled = jax.jit(update).lower(agent, batch, jax.random.PRNGKey(2)).compile()
     analysis = compiled.cost_analysis()
     analysis = analysis[0] if isinstance(analysis, list) else analysis
     return float(analysis.get("flops", float("nan")))
@@ -96,6 +102,15 @@ def matmul_gflops(n: int = 1024) -> float:
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
     f = jax.jit(lambda x: x @ x)
     return 2 * n**3 / timed(f, a, repeats=10) / 1e9
+
+
+def chain_gflops(batch: int, width: int, length: int = 2000) -> float:
+    """A scan of ``length`` (batch, width) @ (width, width) matmuls, each through a tanh: the shape of one
+    hidden layer of the update, so its rate is what the update's matmuls could reach here."""
+    w = jax.random.normal(jax.random.PRNGKey(0), (width, width), jnp.float32) * 0.05
+    x = jax.random.normal(jax.random.PRNGKey(1), (batch, width), jnp.float32)
+    f = jax.jit(lambda h: jax.lax.scan(lambda h, _: (jnp.tanh(h @ w), None), h, None, length=length)[0])
+    return length * 2 * batch * width * width / timed(f, x) / 1e9
 
 
 def insert_times(capacity: int, insert_size: int) -> dict[str, float]:
@@ -135,10 +150,24 @@ def main() -> None:
     )
     parser.add_argument("--num-envs", type=int, default=64)
     parser.add_argument("--iterations", type=int, default=20, help="timed iterations per configuration")
+    parser.add_argument("--protocol", choices=protocols.PROTOCOLS, default="default")
+    parser.add_argument(
+        "--method", choices=METHODS, default="scalarized", help="the protocol's values for it"
+    )
     parser.add_argument("--json", type=str, default=None, help="also write the numbers here")
     args = parser.parse_args()
+    if args.num_envs < 1 or args.iterations < 1:
+        parser.error("--num-envs and --iterations must be at least 1")
 
-    base = Config(train=TrainConfig(num_envs=args.num_envs, warmup_steps=0))
+    try:
+        base = Config()
+        base = dataclasses.replace(base, sac=dataclasses.replace(base.sac, method=args.method))
+        base = protocols.apply(base, args.protocol)
+        base = dataclasses.replace(
+            base, train=dataclasses.replace(base.train, num_envs=args.num_envs, warmup_steps=0)
+        )
+    except ConfigError as exc:
+        parser.error(str(exc))
     tc = base.train
     variants = {
         "full iteration": base,
@@ -151,6 +180,8 @@ def main() -> None:
     }
     results: dict = {
         "num_envs": args.num_envs,
+        "protocol": args.protocol,
+        "method": args.method,
         "config": {
             "steps_per_iteration": tc.vector_steps_per_iteration,
             "updates_per_step": tc.updates_per_vector_step,
@@ -158,7 +189,8 @@ def main() -> None:
         },
     }
     print(
-        f"{args.num_envs} envs, batch {base.sac.batch_size}, hidden {base.sac.hidden_sizes}, buffer {tc.buffer_size:,}"
+        f"{args.num_envs} envs, protocol {args.protocol} ({args.method}), batch {base.sac.batch_size}, "
+        f"hidden {base.sac.hidden_sizes}, buffer {tc.buffer_size:,}"
     )
     print(f"{'configuration':36s} {'env-steps/s':>12s} {'updates/s':>10s}")
     for name, cfg in variants.items():
@@ -169,11 +201,13 @@ def main() -> None:
     xla = update_flops(base)
     analytic = dense_flops(base)
     peak = matmul_gflops()
+    chain = chain_gflops(base.sac.batch_size, base.sac.hidden_sizes[0])
     ups = results["updates-dominated (1 update per env step)"]["updates_per_s"]
     results.update(
         update_flops_xla=xla,
         update_flops_analytic=analytic,
         matmul_gflops=peak,
+        chain_gflops=chain,
         update_gflops=xla * ups / 1e9,
     )
     print(
@@ -182,7 +216,14 @@ def main() -> None:
     print(
         f"updates-only rate {ups:.1f}/s -> {xla * ups / 1e9:.1f} GFLOP/s; 1024x1024 f32 matmul here: {peak:.1f} GFLOP/s"
     )
-    print(f"ceiling at the matmul rate: {peak * 1e9 / xla:.0f} updates/s")
+    width = base.sac.hidden_sizes[0]
+    print(
+        f"a {base.sac.batch_size}x{width} @ {width}x{width} chain here: {chain:.1f} GFLOP/s; the update reaches "
+        f"{xla * ups / 1e9 / chain:.0%} of it"
+    )
+    print(
+        f"ceiling at the 1024x1024 rate: {peak * 1e9 / xla:.0f} updates/s; at the chain's: {chain * 1e9 / xla:.0f}"
+    )
 
     inserts = insert_times(tc.buffer_size, tc.env_steps_per_iteration)
     results["insert_seconds"] = inserts
