@@ -703,3 +703,24 @@ def test_cpu_info_reads_model_and_simd_flags():
     # No cpuinfo (macOS, Windows): the platform's name for the processor, no flags.
     no_file = cpu_info("")
     assert no_file["cpu_model"] and no_file["cpu_simd"] == []
+
+
+def test_progress_eta_follows_the_last_ten_minutes_pace(monkeypatch):
+    """Episodes that grow longer slow an episode target's pace: 25% in the first 10 min, then 12.5% per
+    10 min, leaves 40 min for the last 50%, where the sitting's mean pace (50% in 30 min) said 30 min."""
+    from mjx_safe_sac.training import experiment_runner
+
+    clock = iter([0.0, 600.0, 1200.0, 1800.0])
+    monkeypatch.setattr(experiment_runner.time, "perf_counter", lambda: next(clock))
+
+    def metrics(episodes: int) -> dict:
+        keys = ("avg_reward_per_step", "cum_violations", "cum_collisions", "cum_goals", "lagrange_multiplier")
+        return {"env_steps": np.array([0]), "cum_episodes": np.array([episodes])} | {
+            k: np.zeros(1) for k in keys
+        }
+
+    assert experiment_runner.PACE_WINDOW_S == 600.0
+    progress = experiment_runner.GroupProgress("slowing", 1024, 10**9, quiet=True)  # origin (0 s, 0%)
+    assert progress.line(metrics(256), (1.0, 1.0)).endswith("ETA 30m00s")  # 75% left at 25% per 10 min
+    assert progress.line(metrics(384), (1.0, 1.0)).endswith("ETA 50m00s")  # 62.5% at 12.5% per 10 min
+    assert progress.line(metrics(512), (1.0, 1.0)).endswith("ETA 40m00s")

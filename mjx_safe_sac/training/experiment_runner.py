@@ -11,6 +11,7 @@ import os
 import platform
 import shutil
 import time
+from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -481,6 +482,9 @@ def run_group(
     }
 
 
+PACE_WINDOW_S = 600.0  # an experiment's ETA is from the pace of its last 10 min
+
+
 class GroupProgress:
     """The progress line of a vmapped configuration: means over seeds, the slowest seed's episodes."""
 
@@ -494,10 +498,12 @@ class GroupProgress:
         early_env_steps: int = 0,
     ) -> None:
         self.label, self.episodes, self.total_steps, self.quiet = label, episodes, total_steps, quiet
-        # The ETA's origin: (time, fraction done). A resumed run's is its first line, as this sitting has
-        # trained only since then (from the start of the run, the ETA read ~0 at once).
+        # The ETA's pace points: (time, fraction done), from this sitting only (a resumed run's first is its
+        # first line: from the start of the run, the ETA read ~0 at once), and of those only the last
+        # PACE_WINDOW_S, as an episode target's pace changes as the episodes' length does (at one update
+        # per env step they grow from ~400 to ~2,400 steps, and the sitting's mean pace read 3 h for 9).
         start = None if resumed else time.perf_counter()
-        self._origin: tuple[float, float] | None = None if start is None else (start, 0.0)
+        self._pace: deque[tuple[float, float]] = deque([] if start is None else [(start, 0.0)])
         # An early phase is several times slower per env step than the rest: while it lasts the line says
         # when it ends (from its own pace), and the whole run's ETA starts over when it gives way.
         self.early_env_steps = early_env_steps
@@ -505,7 +511,7 @@ class GroupProgress:
 
     def restart(self) -> None:
         """Measure the pace from the next line on (the early phase has given way to the main one)."""
-        self._origin = None
+        self._pace.clear()
 
     def line(self, metrics: dict, rate: tuple[float, float]) -> str:
         import numpy as np
@@ -513,16 +519,18 @@ class GroupProgress:
         now = time.perf_counter()
         steps = int(metrics["env_steps"][0])
         episodes = int(np.min(metrics["cum_episodes"]))
-        # Episodes get shorter as the policy learns, so an episode-based ETA is only a rough guide.
+        # Episodes change length as the policy learns, so an episode-based ETA stays a rough guide.
         if self.episodes:
             frac = min(max(episodes / self.episodes, steps / self.total_steps), 1.0)
             goal = f"ep {episodes:,}/{self.episodes:,} (slowest seed)"
         else:
             frac = steps / self.total_steps
             goal = f"ep {episodes:,} (slowest seed)"
-        if self._origin is None:
-            self._origin = (now, frac)
-        t0, frac0 = self._origin
+        self._pace.append((now, frac))
+        # Keep the newest point at least PACE_WINDOW_S old, so the pace spans the window once it can.
+        while len(self._pace) > 2 and self._pace[1][0] <= now - PACE_WINDOW_S:
+            self._pace.popleft()
+        t0, frac0 = self._pace[0]
         eta = (now - t0) * (1 - frac) / (frac - frac0) if frac > frac0 else float("inf")
         early = steps < self.early_env_steps
         if early:
