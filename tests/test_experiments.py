@@ -668,15 +668,17 @@ def test_progress_eta_counts_only_this_sitting(monkeypatch):
     clock = iter([1000.0, 1060.0])
     monkeypatch.setattr(experiment_runner.time, "perf_counter", lambda: next(clock))
 
-    def metrics(episodes: int) -> dict:
-        keys = ("avg_reward_per_step", "cum_violations", "cum_collisions", "cum_goals", "lagrange_multiplier")
-        return {"env_steps": np.array([0]), "cum_episodes": np.array([episodes, episodes + 5])} | {
-            k: np.zeros(2) for k in keys
-        }
-
     progress = experiment_runner.GroupProgress("resumed", 1000, 10**9, quiet=True, resumed=True)
-    assert progress.line(metrics(400), (1.0, 1.0)).endswith("ETA ?")
-    assert progress.line(metrics(500), (1.0, 1.0)).endswith("ETA 5m00s")
+    assert progress.line(_progress_metrics([400, 405]), (1.0, 1.0)).endswith("ETA ?")
+    assert progress.line(_progress_metrics([500, 505]), (1.0, 1.0)).endswith("ETA 5m00s")
+
+
+def _progress_metrics(episodes: list[int]) -> dict:
+    """What GroupProgress.line reads of one iteration's metrics: these episode counts per seed, the rest 0."""
+    keys = ("avg_reward_per_step", "cum_violations", "cum_collisions", "cum_goals", "lagrange_multiplier")
+    return {"env_steps": np.array([0]), "cum_episodes": np.array(episodes)} | {
+        k: np.zeros(len(episodes)) for k in keys
+    }
 
 
 def test_a_non_finite_seed_stops_the_experiment_and_is_named(tmp_path, capsys):
@@ -709,18 +711,14 @@ def test_progress_eta_follows_the_last_ten_minutes_pace(monkeypatch):
     """Episodes that grow longer slow an episode target's pace: 25% in the first 10 min, then 12.5% per
     10 min, leaves 40 min for the last 50%, where the sitting's mean pace (50% in 30 min) said 30 min."""
     from mjx_safe_sac.training import experiment_runner
+    from mjx_safe_sac.training import metrics as metrics_lib
 
     clock = iter([0.0, 600.0, 1200.0, 1800.0])
     monkeypatch.setattr(experiment_runner.time, "perf_counter", lambda: next(clock))
 
-    def metrics(episodes: int) -> dict:
-        keys = ("avg_reward_per_step", "cum_violations", "cum_collisions", "cum_goals", "lagrange_multiplier")
-        return {"env_steps": np.array([0]), "cum_episodes": np.array([episodes])} | {
-            k: np.zeros(1) for k in keys
-        }
-
-    assert experiment_runner.PACE_WINDOW_S == 600.0
+    assert metrics_lib.PACE_WINDOW_S == 600.0
     progress = experiment_runner.GroupProgress("slowing", 1024, 10**9, quiet=True)  # origin (0 s, 0%)
-    assert progress.line(metrics(256), (1.0, 1.0)).endswith("ETA 30m00s")  # 75% left at 25% per 10 min
-    assert progress.line(metrics(384), (1.0, 1.0)).endswith("ETA 50m00s")  # 62.5% at 12.5% per 10 min
-    assert progress.line(metrics(512), (1.0, 1.0)).endswith("ETA 40m00s")
+    # 75% left at 25% per 10 min, then 62.5% left at 12.5% per 10 min (the first point fell out of the window)
+    assert progress.line(_progress_metrics([256]), (1.0, 1.0)).endswith("ETA 30m00s")
+    assert progress.line(_progress_metrics([384]), (1.0, 1.0)).endswith("ETA 50m00s")
+    assert progress.line(_progress_metrics([512]), (1.0, 1.0)).endswith("ETA 40m00s")

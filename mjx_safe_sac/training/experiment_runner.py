@@ -11,11 +11,10 @@ import os
 import platform
 import shutil
 import time
-from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE, duration
+from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE, Pace, duration
 
 if TYPE_CHECKING:
     from mjx_safe_sac.config import Config
@@ -482,9 +481,6 @@ def run_group(
     }
 
 
-PACE_WINDOW_S = 600.0  # an experiment's ETA is from the pace of its last 10 min
-
-
 class GroupProgress:
     """The progress line of a vmapped configuration: means over seeds, the slowest seed's episodes."""
 
@@ -498,20 +494,21 @@ class GroupProgress:
         early_env_steps: int = 0,
     ) -> None:
         self.label, self.episodes, self.total_steps, self.quiet = label, episodes, total_steps, quiet
-        # The ETA's pace points: (time, fraction done), from this sitting only (a resumed run's first is its
-        # first line: from the start of the run, the ETA read ~0 at once), and of those only the last
-        # PACE_WINDOW_S, as an episode target's pace changes as the episodes' length does (at one update
-        # per env step they grow from ~400 to ~2,400 steps, and the sitting's mean pace read 3 h for 9).
-        start = None if resumed else time.perf_counter()
-        self._pace: deque[tuple[float, float]] = deque([] if start is None else [(start, 0.0)])
+        # The pace of the fraction done, from this sitting only: a resumed run's origin is its first line
+        # (from the start of the run, the ETA read ~0 at once).
+        self._pace = Pace()
         # An early phase is several times slower per env step than the rest: while it lasts the line says
-        # when it ends (from its own pace), and the whole run's ETA starts over when it gives way.
+        # when it ends (from its own pace, in env steps), and the whole run's ETA starts over when it gives way.
         self.early_env_steps = early_env_steps
-        self._early_origin: tuple[float, int] | None = None if start is None else (start, 0)
+        self._early_pace = Pace()
+        if not resumed:
+            start = time.perf_counter()
+            self._pace.add(start, 0.0)
+            self._early_pace.add(start, 0)
 
     def restart(self) -> None:
         """Measure the pace from the next line on (the early phase has given way to the main one)."""
-        self._pace.clear()
+        self._pace.reset()
 
     def line(self, metrics: dict, rate: tuple[float, float]) -> str:
         import numpy as np
@@ -526,19 +523,10 @@ class GroupProgress:
         else:
             frac = steps / self.total_steps
             goal = f"ep {episodes:,} (slowest seed)"
-        self._pace.append((now, frac))
-        # Keep the newest point at least PACE_WINDOW_S old, so the pace spans the window once it can.
-        while len(self._pace) > 2 and self._pace[1][0] <= now - PACE_WINDOW_S:
-            self._pace.popleft()
-        t0, frac0 = self._pace[0]
-        eta = (now - t0) * (1 - frac) / (frac - frac0) if frac > frac0 else float("inf")
+        eta = self._pace.eta(now, frac, 1.0)
         early = steps < self.early_env_steps
         if early:
-            if self._early_origin is None:  # resumed: this sitting's first line
-                self._early_origin = (now, steps)
-            t0, steps0 = self._early_origin
-            pace = (steps - steps0) / (now - t0) if steps > steps0 and now > t0 else 0.0
-            eta = (self.early_env_steps - steps) / pace if pace > 0 else float("inf")
+            eta = self._early_pace.eta(now, steps, self.early_env_steps)
         mean = lambda k: float(np.mean(metrics[k]))  # noqa: E731
         text = (
             f"[{self.label}] [{100 * frac:5.1f}%] steps {steps:,}/seed | {goal}"

@@ -9,6 +9,7 @@ import math
 import os
 import sys
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -196,6 +197,36 @@ def duration(seconds: float) -> str:
     return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
 
 
+PACE_WINDOW_S = 600.0  # an ETA is from the pace of the last 10 min
+
+
+class Pace:
+    """Time left to a target, from the pace over the last ``PACE_WINDOW_S`` of (time, progress) points.
+
+    A window, not the mean since the start, because the pace changes: an episode target's with the
+    episodes' length (at one update per env step they grow from ~400 to ~2,400 steps, and the mean pace
+    read 3 h for ~10), any target's with what else shares the cores."""
+
+    def __init__(self) -> None:
+        self._points: deque[tuple[float, float]] = deque()
+
+    def reset(self) -> None:
+        """Forget the points: the next one is the new origin."""
+        self._points.clear()
+
+    def add(self, now: float, done: float) -> None:
+        self._points.append((now, done))
+        # Keep the newest point at least PACE_WINDOW_S old, so the pace spans the window once it can.
+        while len(self._points) > 2 and self._points[1][0] <= now - PACE_WINDOW_S:
+            self._points.popleft()
+
+    def eta(self, now: float, done: float, target: float) -> float:
+        """Seconds until ``done`` reaches ``target`` (after adding this point); inf before any progress."""
+        self.add(now, done)
+        t0, done0 = self._points[0]
+        return (now - t0) * (target - done) / (done - done0) if done > done0 else float("inf")
+
+
 class Progress:
     """One line per logged iteration: where the run is, how fast, and when it will finish."""
 
@@ -211,20 +242,18 @@ class Progress:
         # An early phase runs several times slower per env step than the rest, so while it lasts the
         # line says when it ends, and the ETA of the whole run starts over at the switch (restart).
         self.early_env_steps = early_env_steps
+        self._pace = Pace()
         self.restart(start_steps)
 
     def restart(self, steps: int) -> None:
         """Measure the pace from here on (at the start, and when the early phase gives way)."""
-        self._t0 = time.perf_counter()
-        self._steps0 = steps
+        self._pace.reset()
+        self._pace.add(time.perf_counter(), steps)
 
     def line(self, row: dict[str, Any], env_steps_per_s: float, updates_per_s: float) -> str:
-        elapsed = time.perf_counter() - self._t0
-        done = row["env_steps"] - self._steps0
-        rate = done / elapsed if elapsed > 0 else 0.0
         early = row["env_steps"] < self.early_env_steps
         target = self.early_env_steps if early else self.total_steps
-        eta = (target - row["env_steps"]) / rate if rate > 0 else float("inf")
+        eta = self._pace.eta(time.perf_counter(), row["env_steps"], target)
         text = (
             f"[{100 * row['env_steps'] / self.total_steps:5.1f}%] steps {row['env_steps']:,}"
             f" | ep {int(row['cum_episodes']):,} | R/step {row['avg_reward_per_step']:.3f}"
