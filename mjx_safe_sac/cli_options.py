@@ -54,10 +54,17 @@ HELP = {
     "log_every": "iterations between progress lines",
     "checkpoint_every": "iterations between whole-state checkpoints (one more is written at the end)",
     "keep_checkpoints": "how many of the newest checkpoints to keep",
+    "eval_every": "env steps between evaluations of the deterministic policy during training (and one at the "
+    "end), logged as eval/*; 0: off",
+    "eval_envs": "envs of each evaluation during training, one episode each at a random obstacle phase",
     # sac
     "method": f"actor objective: one of {', '.join(METHODS)}",
     "gamma": "discount",
-    "alpha": "entropy temperature (fixed)",
+    "alpha": "entropy temperature (fixed; under --alpha-auto its starting value)",
+    "alpha_auto": "learn the temperature to hold the policy's entropy at --target-entropy (SAC's automatic "
+    "temperature)",
+    "target_entropy": "--alpha-auto's entropy target, nats of the [-1, 1] action (auto: minus the action "
+    "size, -6)",
     "cost_limit": "cost limit d",
     "lambda_init": "initial Lagrange multiplier (raw, before softplus; the paper: -10)",
     "lambda_learning_rate": "Adam learning rate of the multiplier (on the env_steps clock: per env step as in "
@@ -94,8 +101,10 @@ HELP = {
     "minimises are clipped to [0, 1/(1-gamma)], the range of a 0/1 cost's value; false: unclipped (the paper)",
     "per_link_lambda": "true: one cost, cost-critic head and lambda per point of L (5 link centres of mass "
     "and the flange; the coupled CMDP), false: one for any point inside H (the paper)",
-    "entropy_units": f"units of log pi, one of {', '.join(ENTROPY_UNITS)} (joint: of the joint increment in "
-    "radians, the original code's, 6 log(1/action_scale) nats higher)",
+    "entropy_units": f"what the losses take as log pi, one of {', '.join(ENTROPY_UNITS)} (uniform: relative to "
+    "the uniform policy, so the entropy bonus is -alpha KL(pi || uniform), never positive; action: of the "
+    "[-1, 1] action, a bonus of up to +alpha 6 log 2 per step, which makes hovering pay; joint: of the joint "
+    "increment in radians, the original code's, 6 log(1/action_scale) nats higher; docs/entropy.md)",
     "batch_size": "minibatch size",
     "cost_batch_fraction": "fraction of every batch drawn from the replay's transitions with a cost (found "
     "among --cost-batch-candidates uniform draws); lambda steps on the uniform rest only. 0: uniform "
@@ -152,7 +161,7 @@ HELP = {
 
 SECTIONS = (("train", TrainConfig), ("sac", SACConfig), ("env", EnvConfig))
 # Fields whose None default is chosen from the others (see TrainConfig).
-AUTO_FIELDS = ("steps_per_iteration", "updates_per_step")
+AUTO_FIELDS = ("steps_per_iteration", "updates_per_step", "target_entropy")
 # The flag type of fields whose default is None (automatic or unset); the others are floats.
 OPTIONAL_TYPES = {"steps_per_iteration": int}
 # Fields whose default is None but whose value is several numbers: how many, and their names.

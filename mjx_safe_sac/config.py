@@ -258,9 +258,13 @@ LAMBDA_SIGNALS = ("cost", "qc")
 # "env_steps": lambda's learning rate is per env step of the one-env original (see
 # Config.lambda_learning_rate_per_step); "update": per lambda step, whatever the env count (before 0.2).
 LAMBDA_CLOCKS = ("env_steps", "update")
-# "action": log pi of the [-1, 1] action; "joint": of the joint increment it is scaled to (the original
-# code's units: log pi - action_size * log(action_scale), ~15.97 nats more at the default scale).
-ENTROPY_UNITS = ("action", "joint")
+# What the losses take as log pi (docs/entropy.md): "uniform", log pi of the [-1, 1] action minus the
+# uniform policy's log-density (log pi + action_size * log 2), so the entropy bonus -alpha E[log pi - log u]
+# is minus alpha times the KL divergence from uniform and never positive; "action", log pi of the [-1, 1]
+# action (a per-step bonus of up to +alpha * 6 log 2, which makes hovering near the goal worth more than
+# arriving); "joint", of the joint increment it is scaled to (the original code's units: log pi -
+# action_size * log(action_scale), ~15.97 nats more at the default scale, a per-step penalty).
+ENTROPY_UNITS = ("uniform", "action", "joint")
 # How lambda moves (mjx_safe_sac/agents/penalizers.py): "gradient", Adam on its loss (the paper); "pid", the PID
 # Lagrangian on the batch's cost rate; "augmented", the augmented Lagrangian's multiplier step.
 MULTIPLIER_RULES = ("gradient", "pid", "augmented")
@@ -277,7 +281,11 @@ class SACConfig:
 
     method: str = "scalarized"  # "scalarized" (paper, Eq. 10) or "lagrangian" (the LM baseline)
     gamma: float = 0.99  # Table 1 says 0.99999, the published code 0.99
-    alpha: float = 0.05  # fixed entropy temperature
+    alpha: float = 0.05  # entropy temperature (fixed), or its starting value under alpha_auto
+    # Learn alpha to hold the policy's entropy (of the [-1, 1] action, nats) at target_entropy, SAC's
+    # automatic temperature (as Brax and SB3 default to); None: -action_size (-6).
+    alpha_auto: bool = False
+    target_entropy: float | None = None
     cost_limit: float = 0.001  # d
     # lambda starts where it settles in every run measured (100-300), not at the paper's -10, and never
     # goes below 0, where minimising lambda * Q_c rewards cost (0.5; README, "A safe start").
@@ -310,7 +318,7 @@ class SACConfig:
     # extrapolates out of it (measured: Q_c means of -470 and +236 at 64 envs, RESULTS.md) neither
     # bootstraps on it nor gives the actor a gradient towards it. False: unclipped (the paper).
     cost_critic_bound: bool = True
-    entropy_units: str = "action"  # see ENTROPY_UNITS
+    entropy_units: str = "uniform"  # see ENTROPY_UNITS; "uniform" is the default since 0.7
     batch_size: int = 256
     # Cost-balanced batches (beyond the paper): this fraction of every batch is drawn from the transitions
     # with a cost among cost_batch_candidates uniform draws from the replay (uniform ones fill in where
@@ -422,6 +430,15 @@ class SACConfig:
         gamma = _check_number(self, "gamma")
         _check(0 <= gamma < 1, "gamma", f"must be in [0, 1), got {gamma}")
         _check_number(self, "alpha", nonneg=True)
+        _check(
+            isinstance(self.alpha_auto, bool), "alpha_auto", f"must be true or false, got {self.alpha_auto!r}"
+        )
+        if self.alpha_auto:
+            _check(
+                self.alpha > 0, "alpha", f"must be > 0 under alpha_auto (its log is learnt), got {self.alpha}"
+            )
+        if self.target_entropy is not None:
+            _check_number(self, "target_entropy")
         _check_number(self, "cost_limit", nonneg=True)
         _check_number(self, "lambda_init")
         _check_number(self, "lambda_learning_rate", positive=True)
@@ -507,6 +524,11 @@ class TrainConfig:
     # ~2 s against ~0.11 s per iteration, so every 1000 costs < 2% (bench/checkpoint_cost.py).
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3  # the newest this many checkpoints are kept
+    # Every eval_every env steps (and at the end), the deterministic policy on eval_envs envs of its own,
+    # each at a random obstacle phase, for one episode each: eval/* in metrics.jsonl, TensorBoard and the
+    # progress line. Its keys are its own, so training computes the same with it on or off. 0: off.
+    eval_every: int = 100_000
+    eval_envs: int = 32
 
     def __post_init__(self) -> None:
         self.validate()
@@ -555,6 +577,8 @@ class TrainConfig:
         _check_int(self, "log_every", 1)
         _check_int(self, "checkpoint_every", 1)
         _check_int(self, "keep_checkpoints", 1)
+        _check_int(self, "eval_every", 0)
+        _check_int(self, "eval_envs", 1)
 
     def _updates_per_vector_step(self) -> Fraction:
         # Exact arithmetic (floats are binary fractions), so "a whole number of updates" is decided exactly.
@@ -692,12 +716,23 @@ class Config:
 
     @property
     def log_prob_offset(self) -> float:
-        """What the losses add to log pi (the action's log-density): 0 in action units; in joint units the
+        """What the losses add to log pi (the action's log-density): 0 in action units; in uniform units
+        minus the uniform policy's log-density on [-1, 1]^6, ``action_size * log 2``; in joint units the
         density of the joint increment ``action_scale * a``, which is ``-action_size * log(action_scale)``
         higher (6 joints)."""
+        action_size = len(self.env.home_qpos)
         if self.sac.entropy_units == "action":
             return 0.0
-        return -len(self.env.home_qpos) * math.log(self.env.action_scale)
+        if self.sac.entropy_units == "uniform":
+            return action_size * math.log(2.0)
+        return -action_size * math.log(self.env.action_scale)
+
+    @property
+    def target_entropy(self) -> float:
+        """The entropy (nats, of the [-1, 1] action) alpha_auto holds the policy at."""
+        if self.sac.target_entropy is not None:
+            return float(self.sac.target_entropy)
+        return -float(len(self.env.home_qpos))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -726,6 +761,7 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
     "sac": {
         "lambda_clock": "update",  # files from before the env-step clock existed (0.1)
         "cost_critic_bound": False,  # files from before the bound existed (added during 0.5, off then)
+        "entropy_units": "action",  # the default before 0.7
     },
     "train": {"early_env_steps": 0},  # files from before the early phase existed (0.4 and earlier)
 }
@@ -733,7 +769,14 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
 
 # Fields a resumed run may change: they decide how long it runs and how often it logs and checkpoints, never
 # what an iteration computes, so the continued run stays the run its checkpoint came from.
-RESUMABLE_FIELDS = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints")
+RESUMABLE_FIELDS = (
+    "total_steps",
+    "log_every",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "eval_every",
+    "eval_envs",
+)
 # Fields that set the shapes of the saved training state (the rest change what training computes).
 # (control too: position control adds the servos, so mjx.Data carries their ctrl and forces.)
 SHAPE_FIELDS = (

@@ -352,11 +352,12 @@ def train_loop(
     checkpoint every ``checkpoint_every`` and at the end, then write params.msgpack."""
     import jax
 
-    from mjx_safe_sac.training import checkpoint, distributed
+    from mjx_safe_sac.training import checkpoint, distributed, periodic_eval
     from mjx_safe_sac.training.metrics import Progress, RunLogger, episode_columns
     from mjx_safe_sac.training.train import completed_episodes, nonfinite_quantities
 
     tc = cfg.train
+    evaluate = jax.jit(periodic_eval.make_evaluate(cfg)) if tc.eval_every else None
     # Donating the state lets XLA update the replay buffer in place instead of copying it each iteration.
     # With an early phase its program runs first; the main one compiles when the phase ends.
     main_program = jax.jit(trainer.iteration, donate_argnums=0)
@@ -411,13 +412,20 @@ def train_loop(
             row["env_steps_per_s"] = tc.env_steps_per_iteration / dt
             row["updates_per_s"] = (phase.train.updates_per_iteration / dt) if row["learning"] else 0.0
             row["wall_time"] = dt
+            steps_after = int(metrics["env_steps"])
+            if evaluate is not None and periodic_eval.due(
+                cfg, steps_before, steps_after, i == tc.num_iterations
+            ):
+                key = periodic_eval.eval_key(tc.seed, steps_after)
+                row.update(jax.device_get(evaluate(state.agent.actor_params, key)))
+                t_last, row["eval/wall_time"] = time.perf_counter(), time.perf_counter() - now
             row = logger.log(row, completed_episodes(episodes, steps_before, tc.num_envs))
             if i % tc.checkpoint_every == 0 or i == tc.num_iterations:
                 logger.sync()  # the rows a checkpoint vouches for are on disk before it is
                 host_state = distributed.host_copy(state)  # on every process: it gathers the shards
                 if main_process:
                     last_saved = checkpoint.save_checkpoint(manager, host_state, saved_config)
-            if not quiet and (i % tc.log_every == 0 or i == tc.num_iterations):
+            if not quiet and (i % tc.log_every == 0 or i == tc.num_iterations or "eval/goal_rate" in row):
                 progress.line(row, row["env_steps_per_s"], row["updates_per_s"])
         if main_process:
             checkpoint.save_params(out / checkpoint.PARAMS_FILE, state.agent)

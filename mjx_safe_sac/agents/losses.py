@@ -1,22 +1,27 @@
-"""Safe SAC as pure functions: critic, cost-critic, actor and Lagrange-multiplier losses, and one update.
+"""Safe SAC as pure functions: critic, cost-critic, actor, temperature and Lagrange-multiplier losses, and
+one update.
 
-Targets (SPEC section 2), with a' ~ pi(s'):
-    y_r = r + gamma (1 - done) (min_i Qbar_r,i(s', a') - alpha log pi(a'|s'))
+Targets (SPEC section 2), with a' ~ pi(s') and l = log pi + o the log-density the losses take
+(o = ``log_prob_offset``: action_size log 2 in the default "uniform" units, so E[l] = KL(pi || uniform) >= 0):
+    y_r = r + gamma (1 - done) (min_i Qbar_r,i(s', a') - alpha l(a'|s'))
     y_c = c + gamma (1 - done) Qbar_c(s', a')
 Actor objective:
-    lagrangian:  E[alpha log pi(a|s) - min_i Q_r,i(s, a) + lambda Q_c(s, a)]
-    scalarized:  E[(1 - c)(alpha log pi(a|s) - min_i Q_r,i(s, a)) + c lambda Q_c(s, a)]   (paper Eq. 10)
+    lagrangian:  E[alpha l(a|s) - min_i Q_r,i(s, a) + lambda Q_c(s, a)]
+    scalarized:  E[(1 - c)(alpha l(a|s) - min_i Q_r,i(s, a)) + c lambda Q_c(s, a)]   (paper Eq. 10)
     where c is the cost stored with the sampled transition.
+Temperature (``alpha_auto`` only): minimise E[alpha (-log pi - H_target)] over log alpha, with log pi in
+action units, so alpha falls while the policy's entropy is above H_target and rises below it.
 Lambda objective (Eq. 11 with the code's signal): minimise -softplus_beta(lambda) * sum_batch(c - d)
 (or Q_c(s, a) - d with lambda_signal="qc"), so lambda rises while the batch's cost exceeds d.
-Lambda enters the actor loss raw (it starts at -10, which the paper says encourages early exploration).
+Lambda enters the actor loss raw, from ``lambda_init`` (the paper starts it at -10; the default 100, floored
+at ``lambda_min`` 0).
 
 Per link (``per_link_lambda``, SPEC section 4's coupled CMDP): c_i is point i of L inside H, Q_c has a head
 per link trained on its own c_i with the same target (y_c,i = c_i + gamma (1 - done) Qbar_c,i(s', a'); the
 loss is the mean over heads of each head's squared error), lambda is a vector and each lambda_i moves on its
 own c_i - d (or Q_c,i - d). The actor's cost term is sum_i lambda_i Q_c,i:
-    lagrangian:  E[alpha log pi - min_i Q_r,i + sum_i lambda_i Q_c,i]
-    scalarized:  E[(1 - max_i c_i)(alpha log pi - min_i Q_r,i) + sum_i c_i lambda_i Q_c,i]
+    lagrangian:  E[alpha l - min_i Q_r,i + sum_i lambda_i Q_c,i]
+    scalarized:  E[(1 - max_i c_i)(alpha l - min_i Q_r,i) + sum_i c_i lambda_i Q_c,i]
 so the reward term is dropped exactly when the scalar c = max_i c_i is 1, as in Eq. 10, and each link in H
 adds its own penalty. With all c_i equal, equal heads and lambda_i = lambda / 6 both are the scalar forms.
 """
@@ -24,6 +29,7 @@ adds its own penalty. With all c_i equal, equal heads and lambda_i = lambda / 6 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -53,6 +59,8 @@ class AgentState:
     cost_critic_opt: optax.OptState
     lagrange_multiplier: jax.Array  # () raw lambda, or (6,) per link; softplus_beta(lambda) is non-negative
     lambda_opt: optax.OptState
+    log_alpha: jax.Array  # () the entropy temperature's log; learnt only under alpha_auto
+    alpha_opt: optax.OptState
     update_count: jax.Array  # () int32, updates done so far
 
 
@@ -108,6 +116,8 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
         )
     elif cfg.multiplier == "augmented":
         multiplier, lambda_opt = jnp.zeros(shape, jnp.float32), penalizers.augmented_init(cfg, shape)
+    # alpha = 0 (no entropy term) is allowed when fixed; its log is then a placeholder, never read.
+    log_alpha = jnp.asarray(math.log(cfg.alpha) if cfg.alpha > 0 else 0.0, jnp.float32)
     return AgentState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -119,25 +129,39 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
         cost_critic_opt=opts.network.init(cost_critic_params),
         lagrange_multiplier=multiplier,
         lambda_opt=lambda_opt,
+        log_alpha=log_alpha,
+        alpha_opt=opts.network.init(log_alpha),
         update_count=jnp.zeros((), jnp.int32),
     )
 
 
+def temperature(cfg: SACConfig, agent: AgentState) -> jax.Array:
+    """The entropy temperature the losses use: learnt under ``alpha_auto``, else ``cfg.alpha``."""
+    return jnp.exp(agent.log_alpha) if cfg.alpha_auto else jnp.asarray(cfg.alpha, jnp.float32)
+
+
 def make_losses(
-    cfg: SACConfig, nets: Networks, log_prob_offset: float = 0.0
+    cfg: SACConfig, nets: Networks, log_prob_offset: float = 0.0, target_entropy: float = -6.0
 ) -> dict[str, Callable[..., tuple[jax.Array, dict]]]:
-    """The four losses as pure functions of (params being optimised, fixed inputs, batch, key).
-    ``log_prob_offset`` is added to every log pi the losses use (``Config.log_prob_offset``: 0 in action
-    units); the reported entropy stays in action units."""
+    """The five losses as pure functions of (params being optimised, fixed inputs, batch, key).
+    ``log_prob_offset`` is added to every log pi the critic and actor losses use (``Config.log_prob_offset``:
+    0 in action units); the reported entropy, and the temperature loss's, stay in action units.
+    ``target_entropy``: the entropy the temperature loss holds the policy at (``Config.target_entropy``)."""
     qc_max = 1.0 / (1.0 - cfg.gamma)  # the value of a cost of 1 at every step (cost_critic_bound)
 
     def critic_loss(
-        critic_params: Params, critic_target: Params, actor_params: Params, batch: Transition, key: jax.Array
+        critic_params: Params,
+        critic_target: Params,
+        actor_params: Params,
+        batch: Transition,
+        key: jax.Array,
+        alpha: jax.Array | None = None,
     ) -> tuple[jax.Array, dict]:
+        alpha = cfg.alpha if alpha is None else alpha  # the update passes the temperature() it uses
         next_action, next_log_prob = sample_action(nets.actor, actor_params, batch.next_obs, key)
         next_q = jnp.min(nets.critic.apply(critic_target, batch.next_obs, next_action), axis=0)
         next_log_prob = next_log_prob + log_prob_offset
-        target = batch.reward + cfg.gamma * (1.0 - batch.terminal) * (next_q - cfg.alpha * next_log_prob)
+        target = batch.reward + cfg.gamma * (1.0 - batch.terminal) * (next_q - alpha * next_log_prob)
         q = nets.critic.apply(critic_params, batch.obs, batch.action)  # (2, B)
         loss = jnp.sum(jnp.mean((q - jax.lax.stop_gradient(target)) ** 2, axis=-1))
         return loss, {"critic_loss": loss, "q_mean": jnp.mean(q)}
@@ -166,13 +190,15 @@ def make_losses(
         multiplier: jax.Array,
         batch: Transition,
         key: jax.Array,
+        alpha: jax.Array | None = None,
     ) -> tuple[jax.Array, dict]:
+        alpha = cfg.alpha if alpha is None else alpha
         action, log_prob = sample_action(nets.actor, actor_params, batch.obs, key)
         q = jnp.min(nets.critic.apply(critic_params, batch.obs, action), axis=0)
         qc = nets.cost_critic.apply(cost_params, batch.obs, action)
         if cfg.cost_critic_bound:  # no gradient towards values a 0/1 cost cannot have
             qc = jnp.clip(qc, 0.0, qc_max)
-        reward_term = cfg.alpha * (log_prob + log_prob_offset) - q
+        reward_term = alpha * (log_prob + log_prob_offset) - q
         cost_term = cfg.lambda_term_scale * multiplier * qc  # (B,), or (B, 6) per link
         if cfg.per_link_lambda:  # the module docstring's per-link forms
             if cfg.method == "scalarized":
@@ -185,7 +211,13 @@ def make_losses(
         else:
             per_sample = reward_term + cost_term
         loss = jnp.mean(per_sample)
-        return loss, {"actor_loss": loss, "entropy": -jnp.mean(log_prob)}
+        # log_prob goes out for the temperature loss (no gradient flows back through it there).
+        return loss, {"actor_loss": loss, "entropy": -jnp.mean(log_prob), "log_prob": log_prob}
+
+    def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array) -> tuple[jax.Array, dict]:
+        gap = jax.lax.stop_gradient(-log_prob - target_entropy)  # entropy above its target: alpha falls
+        loss = jnp.mean(jnp.exp(log_alpha) * gap)
+        return loss, {"alpha_loss": loss}
 
     def lambda_loss(multiplier: jax.Array, cost_params: Params, batch: Transition) -> tuple[jax.Array, dict]:
         if cfg.lambda_signal == "cost":
@@ -202,6 +234,7 @@ def make_losses(
         "critic": critic_loss,
         "cost_critic": cost_critic_loss,
         "actor": actor_loss,
+        "alpha": alpha_loss,
         "lambda": lambda_loss,
     }
 
@@ -233,10 +266,12 @@ def make_update(
     log_prob_offset: float = 0.0,
     axis_name: str | None = None,
     lambda_clock_scale: float = 1.0,
+    target_entropy: float = -6.0,
 ) -> Callable[[AgentState, Transition, jax.Array], tuple]:
-    """One update: critic step, cost-critic step, soft target update, actor step, and a lambda step on
-    every ``lambda_update_every``-th update. Returns ``update(agent, batch, key) -> (agent, metrics)``.
-    ``log_prob_offset`` see make_losses.
+    """One update: critic step, cost-critic step, soft target update, actor step, a temperature step
+    (``alpha_auto`` only), and a lambda step on every ``lambda_update_every``-th update. Returns
+    ``update(agent, batch, key) -> (agent, metrics)``. ``log_prob_offset``, ``target_entropy``: see
+    make_losses.
 
     ``lambda_clock_scale``: the env steps one lambda step stands for (``Config.lambda_clock_scale``; the
     trainer passes it, 1 is the update clock). Every rule scales what it accumulates by it: the gradient
@@ -249,7 +284,7 @@ def make_update(
     metrics are averaged; every device then takes the same step, so the parameters stay identical."""
     nets = networks(cfg, action_size)
     opts = make_optimizers(cfg, cfg.lambda_learning_rate * lambda_clock_scale)
-    losses = make_losses(cfg, nets, log_prob_offset)
+    losses = make_losses(cfg, nets, log_prob_offset, target_entropy)
 
     mean = functools.partial(device_mean, axis_name=axis_name)
     total = functools.partial(device_sum, axis_name=axis_name)
@@ -260,9 +295,10 @@ def make_update(
 
     def update(agent: AgentState, batch: Transition, key: jax.Array) -> tuple[AgentState, dict]:
         k_critic, k_cost, k_actor = jax.random.split(key, 3)
+        alpha = temperature(cfg, agent)
 
         grads, critic_metrics = jax.grad(losses["critic"], has_aux=True)(
-            agent.critic_params, agent.critic_target, agent.actor_params, batch, k_critic
+            agent.critic_params, agent.critic_target, agent.actor_params, batch, k_critic, alpha
         )
         grads = mean(grads)
         critic_params, critic_opt = step(opts.network, agent.critic_params, agent.critic_opt, grads)
@@ -277,10 +313,18 @@ def make_update(
         cost_target = optax.incremental_update(cost_params, agent.cost_critic_target, cfg.tau)
 
         grads, actor_metrics = jax.grad(losses["actor"], has_aux=True)(
-            agent.actor_params, critic_params, cost_params, agent.lagrange_multiplier, batch, k_actor
+            agent.actor_params, critic_params, cost_params, agent.lagrange_multiplier, batch, k_actor, alpha
         )
         grads = mean(grads)
         actor_params, actor_opt = step(opts.network, agent.actor_params, agent.actor_opt, grads)
+
+        # The temperature, on the actor step's own samples (their log pi, without gradient to the actor).
+        log_prob = actor_metrics.pop("log_prob")
+        log_alpha, alpha_opt = agent.log_alpha, agent.alpha_opt
+        if cfg.alpha_auto:
+            grad, _ = jax.grad(losses["alpha"], has_aux=True)(agent.log_alpha, log_prob)
+            log_alpha, alpha_opt = step(opts.network, agent.log_alpha, agent.alpha_opt, mean(grad))
+        actor_metrics["alpha"] = alpha
 
         # Lambda sees the real uniform rows only: a cost-balanced batch's last rows are drawn for their cost
         # (replay.sample_cost_balanced), and relabelled rows hold phases the policy never met (relabel.py);
@@ -332,6 +376,8 @@ def make_update(
             cost_critic_opt=cost_opt,
             lagrange_multiplier=multiplier,
             lambda_opt=lambda_opt,
+            log_alpha=log_alpha,
+            alpha_opt=alpha_opt,
             update_count=count,
         )
         # lambda's loss is a batch sum like its gradient; the other losses are means.

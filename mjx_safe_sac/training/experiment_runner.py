@@ -238,7 +238,7 @@ def run_group(
     import jax.numpy as jnp
     import numpy as np
 
-    from mjx_safe_sac.training import checkpoint
+    from mjx_safe_sac.training import checkpoint, periodic_eval
     from mjx_safe_sac.training import metrics as metrics_lib
     from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
@@ -253,6 +253,8 @@ def run_group(
         _start_afresh(group, dirs)
 
     trainer = make_trainer(group.config)
+    # The seeds' evaluations during training, as train.py's (its own keys per seed), as one vmapped program.
+    evaluate = jax.jit(jax.vmap(periodic_eval.make_evaluate(group.config))) if tc.eval_every else None
     # Positions (in group.seeds) of the seeds still training, and what each finished seed ran.
     active = list(range(len(group.seeds)))
     finished: dict[int, dict[str, int]] = {}
@@ -384,10 +386,27 @@ def run_group(
             # Positions of the seeds still training: a finished one is computed until the next checkpoint
             # drops it from the program, and nothing of it is written, checked or counted.
             training = [j for j, i in enumerate(active) if i not in finished]
+            evaluated: dict[str, Any] = {}
+            if evaluate is not None and periodic_eval.due(
+                group.config,
+                steps,
+                steps + tc.env_steps_per_iteration,
+                done_iterations + 1 == tc.num_iterations,
+            ):
+                keys = jnp.stack(
+                    [
+                        periodic_eval.eval_key(group.seeds[i], steps + tc.env_steps_per_iteration)
+                        for i in active
+                    ]
+                )
+                evaluated = jax.device_get(evaluate(real(state.agent.actor_params), keys))
+                evaluated["eval/wall_time"] = np.full(len(active), time.perf_counter() - now)
+                t_last = time.perf_counter()
             for j in training:
                 i = active[j]
                 row = {k: v[j] for k, v in metrics.items()}
                 row.update(env_steps_per_s=rate[0], updates_per_s=rate[1], wall_time=dt)
+                row.update({k: v[j] for k, v in evaluated.items()})
                 loggers[i].log(row, completed_episodes(_seed_slice(episodes, j), steps, tc.num_envs))
             steps += tc.env_steps_per_iteration
             done_iterations += 1
@@ -397,8 +416,9 @@ def run_group(
                     raise NonFiniteError(
                         f"{label}: seeds {bad} went non-finite at iteration {done_iterations}"
                     )
-            if done_iterations % tc.log_every == 0:
-                progress.line({k: v[training] for k, v in metrics.items()}, rate)
+            if done_iterations % tc.log_every == 0 or evaluated:
+                seen = {**metrics, **evaluated}
+                progress.line({k: v[training] for k, v in seen.items()}, rate)
             episodes_now = [int(e) for e in metrics["cum_episodes"]]
             if plan.episodes is not None:
                 done = [j for j in training if episodes_now[j] >= plan.episodes]
@@ -535,6 +555,12 @@ class GroupProgress:
             f" | lambda {mean('lagrange_multiplier'):.2f} | per seed {rate[0]:,.0f} steps/s {rate[1]:,.0f} upd/s"
             f" | {'early phase ends in' if early else 'ETA'} {duration(eta) if math.isfinite(eta) else '?'}"
         )
+        if "eval/goal_rate" in metrics:  # an evaluation during training: the worst seed's figures
+            low = lambda k: float(np.min(metrics[k]))  # noqa: E731
+            text += (
+                f" | eval (worst seed): goal {low('eval/goal_rate'):.2f} coll-free {low('eval/collision_free'):.2f}"
+                f" viol-free {low('eval/violation_free'):.2f} length {float(np.max(metrics['eval/episode_length'])):,.0f}"
+            )
         if not self.quiet:
             print(text, flush=True)
         return text

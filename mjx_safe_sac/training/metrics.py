@@ -227,6 +227,17 @@ class Pace:
         return (now - t0) * (target - done) / (done - done0) if done > done0 else float("inf")
 
 
+def eval_text(row: dict[str, Any]) -> str:
+    """The progress line's part for an evaluation during training (``periodic_eval``), where the row has
+    one; else empty."""
+    if "eval/goal_rate" not in row:
+        return ""
+    return (
+        f" | eval: goal {row['eval/goal_rate']:.2f} coll-free {row['eval/collision_free']:.2f}"
+        f" viol-free {row['eval/violation_free']:.2f} length {row['eval/episode_length']:,.0f}"
+    )
+
+
 class Progress:
     """One line per logged iteration: where the run is, how fast, and when it will finish."""
 
@@ -262,5 +273,6 @@ class Progress:
             f" | {env_steps_per_s:,.0f} steps/s {updates_per_s:,.0f} upd/s"
             f" | {'early phase ends in' if early else 'ETA'} {duration(eta) if math.isfinite(eta) else '?'}"
         )
+        text += eval_text(row)
         print(text, file=self.stream, flush=True)
         return text

@@ -44,6 +44,7 @@ UPDATE_METRIC_KEYS = (
     "qc_mean",
     "actor_loss",
     "entropy",
+    "alpha",
     "lambda_loss",
 )
 EPISODE_KEYS = ("episode_return", "episode_length", "episode_violations", "collided", "reached_goal")
@@ -72,6 +73,8 @@ FINITE_FIELDS = (
     "critic_opt",
     "cost_critic_opt",
     "lambda_opt",
+    "log_alpha",
+    "alpha_opt",
 )
 
 
@@ -355,7 +358,9 @@ def make_trainer(cfg: Config) -> Trainer:
         """One iteration with ``phase``'s number of updates and lambda clock (the rest is ``cfg``'s)."""
         n_updates = phase.train.updates_per_iteration
         # lambda's clock: the env steps one lambda step stands for (Config.lambda_clock_scale).
-        update = make_update(sac, action_size, phase.log_prob_offset, axis, phase.lambda_clock_scale)
+        update = make_update(
+            sac, action_size, phase.log_prob_offset, axis, phase.lambda_clock_scale, phase.target_entropy
+        )
         local = functools.partial(local_iteration, n_updates=n_updates, update=update)
         if axis is None:
             return local

@@ -1,0 +1,84 @@
+"""Evaluation during training: the deterministic policy (tanh of the mean) on envs of its own.
+
+Every ``TrainConfig.eval_every`` env steps the trainer's host loop calls ``evaluate(actor_params, key)``:
+``eval_envs`` envs, each reset at a random obstacle phase, step until each has finished one episode (or
+the time limit), and the episodes' figures come back as ``eval/*`` metrics. Its keys come from the run's
+seed and the env-step count (``eval_key``), never from the training state's key, so training computes the
+same with evaluation on or off. ``eval.py`` measures a finished run the same way, with more episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mjx_safe_sac.agents.networks import deterministic_action, make_networks
+from mjx_safe_sac.config import Config
+from mjx_safe_sac.envs import env as env_lib
+
+# The metric names, in the order the progress line and the docs give them.
+EVAL_KEYS = (
+    "eval/goal_rate",  # episodes that reached the goal
+    "eval/collision_free",  # episodes without a collision
+    "eval/violation_free",  # episodes with no step inside H
+    "eval/episode_length",  # mean steps per episode (a time-out counts max_episode_steps)
+    "eval/episode_return",  # mean return
+)
+# Folded into the seed's key: a stream no other part of training draws from.
+EVAL_STREAM = 0x65_76_61_6C  # "eval"
+
+Evaluate = Callable[[Any, jax.Array], dict[str, jax.Array]]
+
+
+def eval_key(seed: int, env_steps: int) -> jax.Array:
+    """The key of the evaluation after ``env_steps`` env steps of the run with ``seed``: a new set of
+    obstacle phases each time, the same ones on a rerun."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM), env_steps)
+
+
+def due(cfg: Config, steps_before: int, steps_after: int, last: bool) -> bool:
+    """Whether the iteration from ``steps_before`` to ``steps_after`` env steps ends with an evaluation:
+    it crossed a multiple of ``eval_every``, or it is the run's last one."""
+    every = cfg.train.eval_every
+    return every > 0 and (last or steps_after // every > steps_before // every)
+
+
+def make_evaluate(cfg: Config) -> Evaluate:
+    """``evaluate(actor_params, key) -> {eval/*: ()}``, pure (jit or vmap it over seeds)."""
+    env = env_lib.SafeReachEnv(dataclasses.replace(cfg.env, obstacle_phase="random"))
+    sac = cfg.sac
+    actor = make_networks(env.action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max).actor
+    n, limit = cfg.train.eval_envs, cfg.env.max_episode_steps
+    zeros = jnp.zeros((n,), jnp.float32)
+
+    def evaluate(actor_params: Any, key: jax.Array) -> dict[str, jax.Array]:
+        state = jax.vmap(env.reset)(jax.random.split(key, n))
+        record = {k: zeros for k in ("episode_return", "episode_length", "episode_violations", "collided",
+                                     "reached_goal")}  # fmt: skip
+
+        def running(carry: tuple) -> jax.Array:
+            _, finished, _, t = carry
+            return jnp.logical_and(t < limit, ~jnp.all(finished))
+
+        def step(carry: tuple) -> tuple:
+            state, finished, record, t = carry
+            nxt = jax.vmap(env.step)(state, deterministic_action(actor, actor_params, state.obs))
+            ends = (nxt.done > 0) & ~finished  # each env's first episode, ending now
+            record = {k: jnp.where(ends, nxt.metrics[k], v) for k, v in record.items()}
+            return nxt, finished | ends, record, t + 1
+
+        carry = (state, jnp.zeros((n,), bool), record, jnp.zeros((), jnp.int32))
+        _, _, record, _ = jax.lax.while_loop(running, step, carry)
+        return {
+            "eval/goal_rate": jnp.mean(record["reached_goal"]),
+            "eval/collision_free": jnp.mean(record["collided"] == 0),
+            "eval/violation_free": jnp.mean(record["episode_violations"] == 0),
+            "eval/episode_length": jnp.mean(record["episode_length"]),
+            "eval/episode_return": jnp.mean(record["episode_return"]),
+        }
+
+    return evaluate
