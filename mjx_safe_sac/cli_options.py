@@ -56,7 +56,7 @@ HELP = {
     "keep_checkpoints": "how many of the newest checkpoints to keep",
     "eval_every": "env steps between evaluations of the deterministic policy during training (and one at the "
     "end), logged as eval/*; 0: off",
-    "eval_envs": "envs of each evaluation during training, one episode each at a random obstacle phase",
+    "eval_batch": "envs of each evaluation during training, one episode each at a random obstacle phase",
     # sac
     "method": f"actor objective: one of {', '.join(METHODS)}",
     "gamma": "discount",

@@ -524,11 +524,11 @@ class TrainConfig:
     # ~2 s against ~0.11 s per iteration, so every 1000 costs < 2% (bench/checkpoint_cost.py).
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3  # the newest this many checkpoints are kept
-    # Every eval_every env steps (and at the end), the deterministic policy on eval_envs envs of its own,
+    # Every eval_every env steps (and at the end), the deterministic policy on eval_batch envs of its own,
     # each at a random obstacle phase, for one episode each: eval/* in metrics.jsonl, TensorBoard and the
     # progress line. Its keys are its own, so training computes the same with it on or off. 0: off.
     eval_every: int = 100_000
-    eval_envs: int = 32
+    eval_batch: int = 32
 
     def __post_init__(self) -> None:
         self.validate()
@@ -578,7 +578,7 @@ class TrainConfig:
         _check_int(self, "checkpoint_every", 1)
         _check_int(self, "keep_checkpoints", 1)
         _check_int(self, "eval_every", 0)
-        _check_int(self, "eval_envs", 1)
+        _check_int(self, "eval_batch", 1)
 
     def _updates_per_vector_step(self) -> Fraction:
         # Exact arithmetic (floats are binary fractions), so "a whole number of updates" is decided exactly.
@@ -775,7 +775,7 @@ RESUMABLE_FIELDS = (
     "checkpoint_every",
     "keep_checkpoints",
     "eval_every",
-    "eval_envs",
+    "eval_batch",
 )
 # Fields that set the shapes of the saved training state (the rest change what training computes).
 # (control too: position control adds the servos, so mjx.Data carries their ctrl and forces.)

@@ -1,7 +1,7 @@
 """Evaluation during training: the deterministic policy (tanh of the mean) on envs of its own.
 
 Every ``TrainConfig.eval_every`` env steps the trainer's host loop calls ``evaluate(actor_params, key)``:
-``eval_envs`` envs, each reset at a random obstacle phase, step until each has finished one episode (or
+``eval_batch`` envs, each reset at a random obstacle phase, step until each has finished one episode (or
 the time limit), and the episodes' figures come back as ``eval/*`` metrics. Its keys come from the run's
 seed and the env-step count (``eval_key``), never from the training state's key, so training computes the
 same with evaluation on or off. ``eval.py`` measures a finished run the same way, with more episodes.
@@ -52,7 +52,7 @@ def make_evaluate(cfg: Config) -> Evaluate:
     env = env_lib.SafeReachEnv(dataclasses.replace(cfg.env, obstacle_phase="random"))
     sac = cfg.sac
     actor = make_networks(env.action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max).actor
-    n, limit = cfg.train.eval_envs, cfg.env.max_episode_steps
+    n, limit = cfg.train.eval_batch, cfg.env.max_episode_steps
     zeros = jnp.zeros((n,), jnp.float32)
 
     def evaluate(actor_params: Any, key: jax.Array) -> dict[str, jax.Array]:
