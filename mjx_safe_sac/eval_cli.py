@@ -39,14 +39,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("run_dir", nargs="?", type=Path, help="run directory written by train.py")
     parser.add_argument(
-        "--episodes", type=int, default=100, metavar="N", help="episodes to count (default: 100)"
+        "--episodes", type=int, default=200, metavar="N", help="episodes to count (default: 200)"
     )
     parser.add_argument(
         "--num-envs",
         type=int,
-        default=1,
+        default=16,
         metavar="M",
-        help="batched environments (default: 1; see --obstacle-phase)",
+        help="batched environments, each at its own obstacle phase under --obstacle-phase random "
+        "(default: 16)",
     )
     parser.add_argument(
         "--seed", type=int, default=0, metavar="S", help="reset and sampling seed (default: 0)"
@@ -56,10 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--obstacle-phase",
-        choices=OBSTACLE_PHASES,
-        default=None,
-        help="override the run's obstacle start (default: as trained); with 'start' and the deterministic "
-        "policy all envs run the same episodes, 'random' gives each env its own phase",
+        choices=(*OBSTACLE_PHASES, "trained"),
+        default="random",
+        help="where each env's obstacle starts: random (the default: each env at its own phase of the "
+        "path, so the episodes sample the obstacle's motion instead of repeating one phase), start (the "
+        "paper's start; with the deterministic policy every env then runs the same episodes), or trained "
+        "(as the run's config says)",
     )
     parser.add_argument(
         "--compare",
@@ -167,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             args.seed,
             args.stochastic,
             record_episodes=args.video_episodes if rendering else 0,
-            obstacle_phase=args.obstacle_phase,
+            obstacle_phase=None if args.obstacle_phase == "trained" else args.obstacle_phase,
         )
         try:
             out = write_outputs(run.path, summary, result.episodes)
