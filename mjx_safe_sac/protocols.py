@@ -89,6 +89,20 @@ ABLATION_FACTORS: dict[str, Any] = {
 }
 
 
+# -- the entropy bonus's forms (docs/entropy.md) ---------------------------------------------------------
+
+# uniform: the default (log pi relative to the uniform policy, fixed alpha); action: log pi of the [-1, 1]
+# action (the default before 0.7); joint: of the joint increment (the paper's code); alpha_auto: SAC's
+# automatic temperature, with the default's units and with action units.
+ENTROPY_VARIANTS: dict[str, Any] = {
+    "uniform": lambda method, base: {"sac": {"entropy_units": "uniform", "alpha_auto": False}},
+    "action": lambda method, base: {"sac": {"entropy_units": "action", "alpha_auto": False}},
+    "joint": lambda method, base: {"sac": {"entropy_units": "joint", "alpha_auto": False}},
+    "alpha_auto": lambda method, base: {"sac": {"entropy_units": "uniform", "alpha_auto": True}},
+    "alpha_auto_action": lambda method, base: {"sac": {"entropy_units": "action", "alpha_auto": True}},
+}
+
+
 # -- the penalizers issue's experiments: the multiplier rule, and one lambda per point of L -------------
 
 # Every rule of penalizers.py under the experiment's one actor objective (--method).

@@ -100,6 +100,19 @@ EXPERIMENTS = {
             variants=protocols.ABLATION_FACTORS,
         ),
         Experiment(
+            "entropy",
+            "The entropy bonus's forms: relative to the uniform policy (the default), in action units, in "
+            "joint units (the paper's code), and SAC's learnt temperature (docs/entropy.md).",
+            "entropy",
+            tuple(protocols.ENTROPY_VARIANTS),
+            "forms",
+            str,
+            10_000,
+            section="",
+            per_method=True,
+            variants=protocols.ENTROPY_VARIANTS,
+        ),
+        Experiment(
             "multipliers",
             "The multiplier rules (gradient, PID, augmented Lagrangian) under one actor objective (--method).",
             "multiplier",

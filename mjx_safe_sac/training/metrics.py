@@ -245,7 +245,7 @@ class Progress:
         self,
         total_steps: int,
         start_steps: int = 0,
-        stream: TextIO = sys.stdout,
+        stream: TextIO | None = None,  # None: sys.stdout as it is when a line is printed
         early_env_steps: int = 0,
     ) -> None:
         self.total_steps = total_steps
@@ -274,5 +274,5 @@ class Progress:
             f" | {'early phase ends in' if early else 'ETA'} {duration(eta) if math.isfinite(eta) else '?'}"
         )
         text += eval_text(row)
-        print(text, file=self.stream, flush=True)
+        print(text, file=self.stream or sys.stdout, flush=True)
         return text
