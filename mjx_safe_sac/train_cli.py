@@ -40,7 +40,7 @@ EXIT_WRITE_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_NONFINITE = 3
 EXIT_INTERRUPTED = 130
-WALL_CLOCK_COLUMNS = ("env_steps_per_s", "updates_per_s", "wall_time")  # differ between identical runs
+WALL_CLOCK_COLUMNS = ("env_steps_per_s", "updates_per_s", "wall_time", "eval/wall_time")  # differ between identical runs
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -257,7 +257,9 @@ def test_nonfinite_quantities_names_the_culprits(template):
     leaf = state.agent.critic_target["params"]
     poisoned = jax.tree.map(lambda x: x.at[(0,) * x.ndim].set(jnp.inf), leaf)
     agent = state.agent.replace(critic_target={"params": poisoned})
-    row = {k: 0.0 for k in ("critic_loss", "q_mean", "cost_critic_loss", "qc_mean", "actor_loss", "entropy")}
+    row = dict.fromkeys(
+        ("critic_loss", "q_mean", "cost_critic_loss", "qc_mean", "actor_loss", "entropy", "alpha"), 0.0
+    )
     row.update(lambda_loss=float("nan"), lagrange_multiplier=-10.0)
     assert not bool(tree_is_finite(agent))
     assert nonfinite_quantities(row, agent) == ["lambda_loss", "critic_target"]

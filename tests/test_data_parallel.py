@@ -65,7 +65,11 @@ def test_a_split_run_keeps_the_agent_replicated_and_the_buffer_sharded(worker) -
 
 
 def _rows(path: Path) -> list[dict]:
-    return [{k: v for k, v in json.loads(line).items() if k not in TIMING} for line in path.open()]
+    """The training rows; evaluations aside (a run stopped short evaluates at its stop)."""
+    return [
+        {k: v for k, v in json.loads(line).items() if k not in TIMING and not k.startswith("eval/")}
+        for line in path.open()
+    ]
 
 
 TRAIN = [sys.executable, str(ROOT / "train.py")]

@@ -26,8 +26,14 @@ EARLY_ITERATIONS, EARLY_UPDATES, MAIN_UPDATES = 8, 32, 8
 
 
 def _rows(run: Path) -> list[dict]:
+    """The training rows; evaluations aside (a run stopped short evaluates at its stop, which the
+    uninterrupted run passes without one)."""
     return [
-        {k: v for k, v in json.loads(line).items() if k not in WALL_CLOCK_COLUMNS}
+        {
+            k: v
+            for k, v in json.loads(line).items()
+            if k not in WALL_CLOCK_COLUMNS and not k.startswith("eval/")
+        }
         for line in (run / "metrics.jsonl").open()
     ]
 

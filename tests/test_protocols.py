@@ -72,7 +72,7 @@ def test_joint_units_offset() -> None:
     cfg = Config(sac=SACConfig(entropy_units="joint"))
     assert cfg.log_prob_offset == pytest.approx(6 * math.log(1 / 0.0698132))  # ~15.97 nats
     assert cfg.log_prob_offset == pytest.approx(15.97, abs=0.01)
-    assert Config().log_prob_offset == 0.0
+    assert Config(sac=SACConfig(entropy_units="action")).log_prob_offset == 0.0
 
 
 @pytest.mark.parametrize("method", ["scalarized", "lagrangian"])
