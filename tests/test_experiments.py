@@ -458,41 +458,13 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path, capsy
 
 # A wide goal (0.3 m) makes some random-policy episodes end early at the goal, and which ones differs by
 # seed: seed 1 has its 13th episode about 900 env steps before seeds 0 and 2 (the others run to the limit).
+# Action units (the default before 0.7): the seeds' episodes then end where the test needs them.
 UNEVEN = [
-    "compare",
-    "--methods",
-    "scalarized",
-    "--seeds",
-    "3",
-    "--num-envs",
-    "4",
-    "--total-steps",
-    "4096",
-    "--episodes",
-    "13",
-    "--steps-per-iteration",
-    "16",
-    "--updates-per-step",
-    "1",
-    "--buffer-size",
-    "4096",
-    "--warmup-steps",
-    "256",
-    "--batch-size",
-    "32",
-    "--hidden-sizes",
-    "16",
-    "16",
-    "--max-episode-steps",
-    "200",
-    "--goal-tolerance",
-    "0.3",
-    "--checkpoint-every",
-    "4",
-    "--entropy-units",
-    "action",
-    "--quiet",
-]  # fmt: skip  (action units: the seeds' episodes then end where the test needs them, between checkpoints)
+    "compare", "--methods", "scalarized", "--seeds", "3", "--num-envs", "4", "--total-steps", "4096",
+    "--episodes", "13", "--steps-per-iteration", "16", "--updates-per-step", "1", "--buffer-size", "4096",
+    "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16", "--max-episode-steps", "200",
+    "--goal-tolerance", "0.3", "--checkpoint-every", "4", "--entropy-units", "action", "--quiet",
+]  # fmt: skip
 
 
 def test_a_finished_seed_leaves_and_a_stop_after_it_resumes_to_the_same_runs(tmp_path, monkeypatch):
