@@ -5,4 +5,4 @@ from mjx_safe_sac.xla_flags import apply_xla_flags as _apply_xla_flags
 
 _apply_xla_flags()
 
-__version__ = "0.6.0"
+__version__ = "0.7.0"
