@@ -14,7 +14,7 @@ An experiment is a list of configurations (one value of one swept field each) ti
 - ``multipliers``: the multiplier rules of ``penalizers`` (gradient, PID, augmented), one method;
 - ``per_link``: one lambda for the arm against one per point of L (``--per-link-lambda``), one method;
 - ``generalisation``: train on the paper's task and on random_bounce with 2 obstacles
-  (``generalisation.TRAINING_TASKS``), then evaluate every run on every task variant
+  (``protocols.TRAINING_TASKS``), then evaluate every run on every task variant
   (``generalisation.EVAL_VARIANTS``) into ROOT/generalisation.json and .md; ``--evaluate-only`` (or
   ``--resume ROOT`` once training is done) evaluates finished runs alone, skipping evaluations on disk.
 

@@ -92,7 +92,7 @@ ABLATION_FACTORS: dict[str, Any] = {
 # -- the entropy bonus's forms (docs/entropy.md) ---------------------------------------------------------
 
 # uniform: the default (log pi relative to the uniform policy, fixed alpha); action: log pi of the [-1, 1]
-# action (the default before 0.7); joint: of the joint increment (the paper's code); alpha_auto: SAC's
+# action (what a config.json without entropy_units ran with, config.LEGACY_VALUES); joint: of the joint increment (the paper's code); alpha_auto: SAC's
 # automatic temperature, with the default's units and with action units.
 ENTROPY_VARIANTS: dict[str, Any] = {
     "uniform": lambda method, base: {"sac": {"entropy_units": "uniform", "alpha_auto": False}},
@@ -103,7 +103,7 @@ ENTROPY_VARIANTS: dict[str, Any] = {
 }
 
 
-# -- the penalizers issue's experiments: the multiplier rule, and one lambda per point of L -------------
+# -- the multiplier experiments: the rule, and one lambda per point of L ---------------------------------
 
 # Every rule of penalizers.py under the experiment's one actor objective (--method).
 MULTIPLIER_VARIANTS: dict[str, Any] = {
@@ -114,6 +114,16 @@ MULTIPLIER_VARIANTS: dict[str, Any] = {
 LAMBDA_FORMS: dict[str, Any] = {
     "scalar": lambda method, base: {"sac": {"per_link_lambda": False}},
     "per_link": lambda method, base: {"sac": {"per_link_lambda": True}},
+}
+
+
+# -- the generalisation experiment's training tasks (its evaluation: evaluation/generalisation.py) ------
+
+# The paper's task, and random_bounce with two obstacles; every trained policy is then evaluated on every
+# task variant (generalisation.EVAL_VARIANTS).
+TRAINING_TASKS: dict[str, Any] = {
+    "paper": lambda method, base: {},
+    "random2": lambda method, base: {"env": {"obstacle_motion": "random_bounce", "num_obstacles": 2}},
 }
 
 

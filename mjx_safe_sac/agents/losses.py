@@ -40,9 +40,9 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from mjx_safe_sac.agents import penalizers
+from mjx_safe_sac.agents.batch import Transition
 from mjx_safe_sac.agents.networks import Networks, make_networks, sample_action
 from mjx_safe_sac.config import SACConfig
-from mjx_safe_sac.training.replay import Transition
 
 Params = Any
 

@@ -29,12 +29,13 @@ import dataclasses
 import functools
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mjx_safe_sac import protocols
 from mjx_safe_sac.config import EnvConfig, SACConfig
 
 if TYPE_CHECKING:
@@ -45,12 +46,9 @@ if TYPE_CHECKING:
 # JAX, MJX and the env are imported where used, as in experiment_runner: experiments.py imports this
 # module for its registry, and its --help and --dry-run should not take seconds.
 
-# Training configurations: (method, base config) -> overrides (``protocols.apply_overrides``), as the
-# ablation's factors.
-TRAINING_TASKS: dict[str, Callable[[str, Any], dict[str, dict[str, Any]]]] = {
-    "paper": lambda method, base: {},
-    "random2": lambda method, base: {"env": {"obstacle_motion": "random_bounce", "num_obstacles": 2}},
-}
+# The training configurations, (method, base config) -> overrides as the ablation's factors: defined with
+# the other experiments' variants (training must not import evaluation), named here too.
+TRAINING_TASKS = protocols.TRAINING_TASKS
 
 # Evaluation variants: EnvConfig fields set over the defaults of TASK_FIELDS.
 EVAL_VARIANTS: dict[str, dict[str, Any]] = {

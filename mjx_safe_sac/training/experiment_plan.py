@@ -13,7 +13,6 @@ from typing import Any
 
 from mjx_safe_sac import protocols
 from mjx_safe_sac.config import METHODS, Config, ConfigError
-from mjx_safe_sac.evaluation import generalisation
 from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE
 
 
@@ -139,12 +138,12 @@ EXPERIMENTS = {
             "Train on the paper's task and on random_bounce with 2 obstacles, then evaluate every trained "
             "policy on every task variant.",
             "task",
-            tuple(generalisation.TRAINING_TASKS),
+            tuple(protocols.TRAINING_TASKS),
             "train_tasks",
             str,
             10_000,
             section="",
-            variants=generalisation.TRAINING_TASKS,
+            variants=protocols.TRAINING_TASKS,
             fixed_fields=frozenset({"obstacle_motion", "num_obstacles", "obstacle_speed_range"}),
             evaluates=True,
         ),

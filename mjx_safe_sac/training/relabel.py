@@ -28,9 +28,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mjx_safe_sac.agents.batch import Transition
 from mjx_safe_sac.config import Config, EnvConfig
 from mjx_safe_sac.envs import geometry, task
-from mjx_safe_sac.training.replay import Transition
 
 
 def obstacle_path(cfg: EnvConfig) -> jax.Array:

@@ -6,20 +6,12 @@ size of the insert, not of the buffer (Brax's roll-based buffer copies everythin
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-
-class Transition(NamedTuple):
-    obs: jax.Array  # (..., obs_size)
-    action: jax.Array  # (..., action_size)
-    reward: jax.Array  # (...)
-    cost: jax.Array  # (...), or (..., 6) per-link costs under per_link_lambda
-    next_obs: jax.Array  # (..., obs_size), the observation reached, before any auto-reset
-    terminal: jax.Array  # (...) 1.0 where the episode ended as terminal (not on truncation)
+# Defined with the agent, which reads it; replay.Transition is importable too.
+from mjx_safe_sac.agents.batch import Transition
 
 
 @struct.dataclass
