@@ -13,8 +13,8 @@ Temperature (``alpha_auto`` only): minimise E[alpha (-log pi - H_target)] over l
 action units, so alpha falls while the policy's entropy is above H_target and rises below it.
 Lambda objective (Eq. 11 with the code's signal): minimise -softplus_beta(lambda) * sum_batch(c - d)
 (or Q_c(s, a) - d with lambda_signal="qc"), so lambda rises while the batch's cost exceeds d.
-Lambda enters the actor loss raw, from ``lambda_init`` (the paper starts it at -10; the default 100, floored
-at ``lambda_min`` 0).
+Lambda enters the actor loss raw. It starts at ``lambda_init`` (100 by default) and is clipped to
+``lambda_min`` (0 by default) after each step; the paper protocol starts it at -10 with no floor.
 
 Per link (``per_link_lambda``, SPEC section 4's coupled CMDP): c_i is point i of L inside H, Q_c has a head
 per link trained on its own c_i with the same target (y_c,i = c_i + gamma (1 - done) Qbar_c,i(s', a'); the
@@ -58,7 +58,9 @@ class AgentState:
     critic_opt: optax.OptState
     cost_critic_opt: optax.OptState
     lagrange_multiplier: jax.Array  # () raw lambda, or (6,) per link; softplus_beta(lambda) is non-negative
-    lambda_opt: optax.OptState
+    # The multiplier rule's state: lambda's Adam state (gradient), the PID's or the augmented rule's. The
+    # name is the first rule's; it stays, because checkpoints store the state under its fields' names.
+    lambda_opt: Any
     log_alpha: jax.Array  # () the entropy temperature's log; learnt only under alpha_auto
     alpha_opt: optax.OptState
     update_count: jax.Array  # () int32, updates done so far
@@ -108,14 +110,14 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
         cost_critic_target = nets.cost_critic.init(k_cost_target, obs, action)
     shape = cfg.cost_shape  # () or one lambda per link
     multiplier = jnp.full(shape, cfg.lambda_init, jnp.float32)
-    lambda_opt = opts.multiplier.init(multiplier)
+    multiplier_state = opts.multiplier.init(multiplier)
     if cfg.multiplier == "pid":  # the rule's own state takes the optimizer's place
-        multiplier, lambda_opt = (
+        multiplier, multiplier_state = (
             penalizers.pid_initial_multiplier(cfg, shape),
             penalizers.pid_init(cfg, shape),
         )
     elif cfg.multiplier == "augmented":
-        multiplier, lambda_opt = jnp.zeros(shape, jnp.float32), penalizers.augmented_init(cfg, shape)
+        multiplier, multiplier_state = jnp.zeros(shape, jnp.float32), penalizers.augmented_init(cfg, shape)
     # alpha = 0 (no entropy term) is allowed when fixed; its log is then a placeholder, never read.
     log_alpha = jnp.asarray(math.log(cfg.alpha) if cfg.alpha > 0 else 0.0, jnp.float32)
     return AgentState(
@@ -128,7 +130,7 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
         critic_opt=opts.network.init(critic_params),
         cost_critic_opt=opts.network.init(cost_critic_params),
         lagrange_multiplier=multiplier,
-        lambda_opt=lambda_opt,
+        lambda_opt=multiplier_state,
         log_alpha=log_alpha,
         alpha_opt=opts.network.init(log_alpha),
         update_count=jnp.zeros((), jnp.int32),
@@ -340,11 +342,11 @@ def make_update(
             )
             cost_rate = mean(jnp.mean(signal, axis=0))  # the whole batch's, over devices; per link if so
             if cfg.multiplier == "pid":
-                stepped_multiplier, stepped_lambda_opt = penalizers.pid_step(
+                stepped_multiplier, stepped_multiplier_state = penalizers.pid_step(
                     cfg, agent.lambda_opt, cost_rate, lambda_clock_scale
                 )
             else:
-                stepped_multiplier, stepped_lambda_opt = penalizers.augmented_step(
+                stepped_multiplier, stepped_multiplier_state = penalizers.augmented_step(
                     cfg, agent.lagrange_multiplier, agent.lambda_opt, cost_rate, lambda_clock_scale
                 )
         else:
@@ -352,16 +354,16 @@ def make_update(
                 agent.lagrange_multiplier, cost_params, lambda_batch
             )
             grad = total(grad)
-            stepped_multiplier, stepped_lambda_opt = step(
+            stepped_multiplier, stepped_multiplier_state = step(
                 opts.multiplier, agent.lagrange_multiplier, agent.lambda_opt, grad
             )
         if cfg.lambda_min is not None:  # projected gradient step: lambda stays at or above its floor
             stepped_multiplier = jnp.maximum(stepped_multiplier, cfg.lambda_min)
         count = agent.update_count + 1
         lambda_due = count % cfg.lambda_update_every == 0
-        multiplier, lambda_opt = jax.tree.map(
+        multiplier, multiplier_state = jax.tree.map(
             lambda new, old: jnp.where(lambda_due, new, old),
-            (stepped_multiplier, stepped_lambda_opt),
+            (stepped_multiplier, stepped_multiplier_state),
             (agent.lagrange_multiplier, agent.lambda_opt),
         )
 
@@ -375,7 +377,7 @@ def make_update(
             critic_opt=critic_opt,
             cost_critic_opt=cost_opt,
             lagrange_multiplier=multiplier,
-            lambda_opt=lambda_opt,
+            lambda_opt=multiplier_state,
             log_alpha=log_alpha,
             alpha_opt=alpha_opt,
             update_count=count,

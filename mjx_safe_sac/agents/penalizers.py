@@ -1,8 +1,9 @@
 """How the Lagrange multiplier moves: each rule a small state and a pure update, chosen by ``multiplier``.
 
 - ``gradient`` (the default, the paper's): Adam on lambda's loss ``-softplus_beta(lambda) sum_batch(c - d)``
-  (``losses.make_update``; its state is the Adam state). lambda starts at ``lambda_init`` (-10) and is raw:
-  below 0 it rewards cost.
+  (``losses.make_update``; its state is the Adam state). lambda starts at ``lambda_init`` (100 by default;
+  the paper protocol's -10) and enters the actor loss raw, clipped to ``lambda_min`` (0 by default, None in
+  the paper protocol): below 0 it would reward cost.
 - ``pid``: the PID Lagrangian (Stooke, Achiam & Abbeel 2020, "Responsive Safety in Reinforcement Learning
   by PID Lagrangian Methods"), on the sampled batch's cost rate ``J = mean_batch(c)`` (or ``mean Q_c`` with
   ``lambda_signal = "qc"``), once per lambda step:

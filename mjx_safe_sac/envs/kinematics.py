@@ -5,7 +5,7 @@ Why not ``mjx.kinematics`` under kinematic control: it derives every frame of ev
 through MJX's generic scan over the body tree, and tracing and compiling it was half of the cost of
 building a training program. Building the default training iteration (trace, lower, compile) took
 16.6-20.0 s with it and 8.7-8.9 s with this at XLA level 0, the tests' level; 33.5 s and 23.0 s at XLA's
-default level (2026-12-21, this project's 2-core machine, nothing else running). It is as accurate:
+default level (on this project's 2-core machine, nothing else running). It is as accurate:
 1.5e-7 m from MuJoCo C in float32 at 256 random poses, against 2.4e-7 for MJX (tests/test_kinematics.py
 checks it against MuJoCo C). Position control still steps ``mjx.step``, which needs all of ``mjx.Data``.
 

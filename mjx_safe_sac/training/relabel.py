@@ -12,15 +12,14 @@ Why: with every env's obstacle at the same place (``obstacle_phase="start"``, lo
 the obstacle at a phase only as often as the vector step passes it, the same for 64 envs as for 4,096;
 the first time the obstacle comes back through the goal region the learner has no data of it there. The
 relabelled rows carry the obstacle everywhere on its path from the first update. Lambda still steps on
-the real rows only (``SACConfig.relabel_batch_rows``): the relabelled cost rate is of the arm's states
+the real rows only (``SACConfig.lambda_batch_rows``): the relabelled cost rate is of the arm's states
 under phases the policy did not face, not the rate the constraint bounds.
 
-Measured (RESULTS.md, "Counterfactual obstacle phases at 1,024 envs"): alone it made lock step's first pass
-worse. The relabelled rows kept the arms' early real experience free of cost, lambda (stepping on the real
-rows) fell to its floor of 0 before the obstacle came back, and at lambda = 0 the actor ignores the cost
-critic; with the env's collision ending the arms drove into the obstacle. As ghosts
-(``SACConfig.obstacle_relabel_collision_terminal`` off: a counterfactual collision is a violation that goes
-on) with lambda floored at 100, 3 seeds took both passes without a collision.
+Which rows: ``SACConfig.obstacle_relabel_fraction`` of every batch (the last uniform rows, before any
+cost-balanced ones; ``train.make_trainer`` picks them). A relabelled row's terminal is the env's, a
+collision with the moved obstacle or the goal; with ``obstacle_relabel_collision_terminal`` off the
+obstacle is a ghost: a counterfactual collision counts as cost and the episode goes on. Its measured
+effect is in RESULTS.md ("Counterfactual obstacle phases at 1,024 envs").
 """
 
 from __future__ import annotations
