@@ -1,0 +1,285 @@
+#!/usr/bin/env bash
+# The command sequence behind every table of RESULTS.md, one function per experiment: its training runs,
+# then the figures, summaries and evaluations the table was read from (as CleanRL commits benchmark/sac.sh).
+#
+#   bash scripts/reproduce.sh --list                        the experiments' names, in RESULTS.md's order
+#   bash scripts/reproduce.sh EXPERIMENT [ROOT]             one experiment; its runs under ROOT (default: runs)
+#   bash scripts/reproduce.sh all [ROOT]                    every experiment, one after another
+#   bash scripts/reproduce.sh --dry-run EXPERIMENT|all [ROOT]
+#                                                           print the commands and train nothing; each
+#                                                           experiments.py call is checked with its own --dry-run
+#
+# Figures, summary.md files and records go where RESULTS.md links them, under docs/results/ (FIGURES=DIR puts
+# them under DIR instead, to compare a rerun with what is committed). Like scripts/evidence.sh, every
+# experiments.py call is skipped when its root says it is done and resumed (--resume, from its last
+# checkpoint) when it was stopped, so running the same command again after a stop goes on where it left off.
+#
+# Sections measured on defaults older than 0.7 pin those defaults (V06, V05, V04 below, as RESULTS.md's
+# "How to read these tables" lists them), so that today's code trains the configuration that was measured.
+# A rerun is another sample of it, bit for bit the same only on the same machine and code. The cost is that
+# of the original runs, hours to days on a 2-core CPU (RESULTS.md and docs/results/archive.md give each
+# part's wall-clock); `all` is every one of them.
+set -euo pipefail
+
+PY=${PYTHON:-python}
+FIGURES=${FIGURES:-docs/results}
+DRY_RUN=0
+
+# The defaults of older versions, restored under 0.7's code.
+V06=(--entropy-units action)                            # 0.6: before 0.7's entropy relative to the uniform policy
+V05=(--entropy-units action --cost-critic-bound false)  # 0.5: before 0.6's bounded cost critic
+V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's start, before 0.5's safe start
+V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
+V04=("${V04_REST[@]}" "${V04_START[@]}")
+
+EXPERIMENTS=(default_run compare paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
+    evidence_compare levers safe_scaling multipliers per_link generalisation peers)
+
+usage() {
+    sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
+    exit "${1:-0}"
+}
+
+run() {  # COMMAND...: print it, then run it (under --dry-run: print only)
+    printf '+'
+    printf ' %q' "$@"
+    printf '\n'
+    if ((!DRY_RUN)); then "$@"; fi
+}
+
+status() {  # prints missing, running or done for experiment root $1
+    if [[ ! -f $1/experiment.json ]]; then echo missing; return; fi
+    "$PY" -c 'import json, sys; print(json.load(open(sys.argv[1])).get("status", "running"))' \
+        "$1/experiment.json"
+}
+
+experiment() {  # DIR ARGS...: python -m mjx_safe_sac.experiments ARGS --out DIR; skipped if done, resumed if stopped
+    local dir=$1
+    shift
+    if ((DRY_RUN)); then
+        run "$PY" -m mjx_safe_sac.experiments "$@" --out "$dir"
+        "$PY" -m mjx_safe_sac.experiments "$@" --out "$dir" --dry-run | sed 's/^/    /'
+        return
+    fi
+    case $(status "$dir") in
+        done) echo "reproduce: $dir is done, skipped" ;;
+        missing) run "$PY" -m mjx_safe_sac.experiments "$@" --out "$dir" ;;
+        *)
+            echo "reproduce: resuming $dir"
+            run "$PY" -m mjx_safe_sac.experiments --resume "$dir"
+            ;;
+    esac
+}
+
+plots() { run "$PY" -m mjx_safe_sac.plots "$@"; }
+
+# -- Today's defaults (0.7) against the paper ----------------------------------------------------------
+
+exp_default_run() {  # the default run: python train.py (seed 0, 64 envs, 3M env steps), eval.py, competence
+    local dir=$ROOT/default_run
+    if [[ -e $dir ]]; then
+        echo "reproduce: $dir exists, training skipped (python train.py --resume $dir continues a stopped run)"
+    else
+        run "$PY" train.py --out "$dir"
+    fi
+    run "$PY" eval.py "$dir"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$dir" --out "$FIGURES/default_run"
+}
+
+exp_compare() {  # both methods, 5 seeds, on the 0.7 defaults
+    experiment "$ROOT/compare" compare --seeds 5
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/compare" --out "$FIGURES/compare"
+}
+
+# -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------
+
+exp_paper_compare() {  # the comparison at full length, first sample: seeds 0-3 per method, then seed 4 of both
+    local e=(compare --protocol paper --episodes 10000 --total-steps 40000000 --checkpoint-every 200)
+    local d=$ROOT/paper_compare
+    experiment "$d/lm" "${e[@]}" --methods lagrangian --seeds 4
+    experiment "$d/sc" "${e[@]}" --methods scalarized --seeds 4
+    experiment "$d/seed4" "${e[@]}" --seeds 4,
+    plots "$d/lm" "$d/sc" "$d/seed4" --episodes 10000 --out "$FIGURES/paper_compare"
+}
+
+exp_evidence_paper() {  # the paper's evidence in one command (the second samples); resumes by itself
+    local part
+    if ((DRY_RUN)); then
+        run bash scripts/evidence.sh "$ROOT/evidence-paper" -- --protocol paper
+        bash scripts/evidence.sh "$ROOT/evidence-paper" -- --protocol paper --dry-run | sed 's/^/    /'
+    else
+        run bash scripts/evidence.sh "$ROOT/evidence-paper" -- --protocol paper
+    fi
+    for part in compare alpha_sweep cost_limit_sweep; do
+        run mkdir -p "$FIGURES/evidence_paper/$part"
+        run cp -r "$ROOT/evidence-paper/$part/figures/." "$FIGURES/evidence_paper/$part/"
+        run cp "$ROOT/evidence-paper/$part/experiment.json" "$FIGURES/evidence_paper/$part/"
+    done
+}
+
+paper_cost_limit_runs() {
+    experiment "$ROOT/paper_cost_limit" cost_limit_sweep --protocol paper --seeds 5 --episodes 10000 \
+        --total-steps 8000000 --checkpoint-every 500
+}
+
+exp_paper_cost_limit() {  # the cost-limit sweep (Fig. 5), first sample
+    paper_cost_limit_runs
+    plots "$ROOT/paper_cost_limit" --out "$FIGURES/paper_cost_limit"
+}
+
+exp_paper_alpha() {  # the alpha sweep (Table 2), first sample; alpha = 0.05 is the cost-limit sweep's d = 0.001
+    paper_cost_limit_runs
+    experiment "$ROOT/paper_alpha" alpha_sweep --alphas 0.1 0.2 0.3 0.4 --protocol paper --seeds 5 \
+        --episodes 6000 --total-steps 20000000 --checkpoint-every 500
+    plots "$ROOT/paper_cost_limit/scalarized-d0.001" "$ROOT/paper_alpha" --episodes 6000 --out "$FIGURES/paper_alpha"
+}
+
+# -- Measured on the 0.4 defaults (entropy in action units) --------------------------------------------
+
+exp_ablation() {  # from our defaults to the paper's code, one factor at a time, 4 seeds to 3,000 episodes
+    experiment "$ROOT/ablation" ablation --seeds 4 --episodes 3000 --total-steps 6000000 --checkpoint-every 300 \
+        --factors defaults lambda_clock_update entropy_joint goal_shell lm_x10 phase_random paper "${V04[@]}"
+    plots "$ROOT/ablation" --out "$FIGURES/ablation"
+}
+
+exp_update_ratio() {  # one update per 64, 8 and 1 env steps, both methods
+    local b=(--entropy-units action --lambda-init -10 --lambda-min none --early-env-steps 0 --cost-critic-bound false
+        --checkpoint-every 300)
+    local a=(ablation --episodes 3000) d=$ROOT/utd
+    experiment "$d/sc" "${a[@]}" --methods scalarized --factors defaults utd_1_8 --seeds 4 --total-steps 6000000 "${b[@]}"
+    experiment "$d/lm" "${a[@]}" --methods lagrangian --factors defaults --seeds 4 --total-steps 6000000 "${b[@]}"
+    experiment "$d/lm8" "${a[@]}" --methods lagrangian --factors utd_1_8 --seeds 4 --total-steps 6000000 "${b[@]}"
+    experiment "$d/one01" "${a[@]}" --methods scalarized lagrangian --factors utd_1_1 --seeds 2 --total-steps 409600 \
+        "${b[@]}"
+    experiment "$d/one23" "${a[@]}" --methods scalarized lagrangian --factors utd_1_1 --seeds 2,3 --total-steps 409600 \
+        "${b[@]}"
+    experiment "$d/lm8_3000_01" "${a[@]}" --methods lagrangian --factors utd_1_8 --seeds 2 --total-steps 12000000 \
+        "${b[@]}"
+    experiment "$d/lm8_3000_23" "${a[@]}" --methods lagrangian --factors utd_1_8 --seeds 2,3 --total-steps 12000000 \
+        "${b[@]}"
+    plots "$d/sc" "$d/lm" "$d/one01" "$d/one23/lagrangian-utd_1_1" "$d/lm8" --env-steps 409600 \
+        --out "$FIGURES/ablation_utd"
+    plots "$d/one23/scalarized-utd_1_1" --env-steps 409600 --out "$d/one23/figures_sc"
+    run cp "$d/one23/figures_sc/summary.md" "$FIGURES/ablation_utd/utd_1_1_scalarized_seeds2-3.md"
+}
+
+evidence_compare_runs() {
+    experiment "$ROOT/evidence_compare" compare --seeds 5 --episodes 10000 --total-steps 40000000 \
+        --checkpoint-every 500 "${V04[@]}"
+}
+
+exp_evidence_compare() {  # both methods, every seed to 10,000 episodes (the levers' first row)
+    evidence_compare_runs
+    plots "$ROOT/evidence_compare" --out "$FIGURES/evidence_compare"
+}
+
+# -- Levers at 64 envs: the 0.4 to 0.6 defaults (entropy in action units) ------------------------------
+
+exp_levers() {  # scalarized, 5 seeds to 10,000 episodes, one lever each; deterministic evaluation of the finals
+    local c=(compare --methods scalarized --seeds 5 --episodes 10000) d=$ROOT/levers r
+    evidence_compare_runs  # no lever: the 0.4 defaults' row
+    experiment "$d/floor0" "${c[@]}" --total-steps 2500000 --checkpoint-every 500 "${V04_REST[@]}" \
+        --lambda-init 0 --lambda-min 0
+    experiment "$d/pid" "${c[@]}" --total-steps 2500000 --checkpoint-every 500 "${V04[@]}" --multiplier pid
+    experiment "$d/lr3e-4" "${c[@]}" --total-steps 2500000 --checkpoint-every 500 "${V04[@]}" --learning-rate 3e-4
+    experiment "$d/lambda_lr0.003" "${c[@]}" --total-steps 3000000 --checkpoint-every 500 "${V04[@]}" \
+        --lambda-learning-rate 0.003
+    experiment "$d/lambda_lr0.01" "${c[@]}" --total-steps 3000000 --checkpoint-every 500 "${V04[@]}" \
+        --lambda-learning-rate 0.01
+    experiment "$d/lambda_init100" "${c[@]}" --total-steps 3000000 --checkpoint-every 500 "${V04_REST[@]}" \
+        --lambda-init 100 --lambda-min none
+    # the original was stopped at 1.23M env steps; the table counts its first 3,013 episodes
+    experiment "$d/utd16" "${c[@]}" --total-steps 2500000 --checkpoint-every 500 "${V04[@]}" --env-steps-per-update 16
+    experiment "$d/pid16" "${c[@]}" --total-steps 3500000 --checkpoint-every 500 "${V04[@]}" --multiplier pid \
+        --env-steps-per-update 16
+    experiment "$d/early_floor0" "${c[@]}" --total-steps 3000000 --checkpoint-every 100 --entropy-units action \
+        --cost-critic-bound false --early-env-steps 307200 --lambda-init 0 --lambda-min 0
+    experiment "$d/safe_start" "${c[@]}" --total-steps 3000000 --checkpoint-every 100 "${V05[@]}"
+    experiment "$d/floor10" "${c[@]}" --total-steps 3000000 --checkpoint-every 100 "${V05[@]}" --lambda-min 10
+    experiment "$d/bound" "${c[@]}" --total-steps 3000000 --checkpoint-every 100 "${V06[@]}"
+    for r in "$ROOT/evidence_compare" "$d/pid" "$d/lambda_lr0.003" "$d/lambda_lr0.01" "$d/lambda_init100" "$d/pid16" \
+        "$d/early_floor0" "$d/safe_start" "$d/floor10" "$d/bound"; do
+        run "$PY" eval.py --compare "$r"/scalarized/seed{0..4} --episodes 64 --num-envs 64 --obstacle-phase random
+    done
+}
+
+# -- Measured on the 0.6 defaults (entropy in action units) --------------------------------------------
+
+exp_safe_scaling() {  # both methods, 16 to 4,096 envs, 3 seeds, compared at 921,600 env steps per seed
+    local s=(safe_scaling --seeds 3 --checkpoint-every 100 "${V06[@]}") d=$ROOT/scaling06 n
+    for n in 16 64 256; do
+        experiment "$d/sc$n" "${s[@]}" --methods scalarized --env-counts "$n" --episodes 5000 --total-steps 1500000
+    done
+    for n in 1024 4096; do
+        experiment "$d/sc$n" "${s[@]}" --methods scalarized --env-counts "$n" --episodes 1000000 --total-steps 921600
+    done
+    experiment "$d/lm_small" "${s[@]}" --methods lagrangian --env-counts 16 64 256 --episodes 5000 --total-steps 1500000
+    experiment "$d/lm1024" "${s[@]}" --methods lagrangian --env-counts 1024 --episodes 1000000 --total-steps 921600
+    experiment "$d/lm4096" "${s[@]}" --methods lagrangian --env-counts 4096 --episodes 1000000 --total-steps 1843200
+    plots "$d/sc16" "$d/sc64" "$d/sc256" "$d/sc1024" "$d/sc4096" "$d/lm_small" "$d/lm1024" "$d/lm4096" \
+        --env-steps 921600 --out "$FIGURES/scaling06"
+}
+
+# -- Under --protocol paper: the penalizers issue ----------------------------------------------------------
+
+exp_multipliers() {  # gradient, PID and augmented Lagrangian rules, scalarized, 4 seeds to 10,000 episodes
+    experiment "$ROOT/multipliers" multipliers --protocol paper --seeds 4 --episodes 10000 --total-steps 2500000 \
+        --checkpoint-every 500
+    plots "$ROOT/multipliers/scalarized-gradient" "$ROOT/multipliers/scalarized-pid" --episodes 10000 \
+        --out "$FIGURES/multipliers"
+}
+
+exp_per_link() {  # one lambda for the arm against one per point of L
+    experiment "$ROOT/per_link" per_link --forms scalar per_link --protocol paper --seeds 4 --episodes 10000 \
+        --total-steps 2500000 --checkpoint-every 500
+    plots "$ROOT/per_link" --episodes 10000 --out "$FIGURES/per_link"
+}
+
+# -- Measured on the 0.3 defaults (= 0.4's at 64 envs; entropy in action units) -------------------------
+
+exp_generalisation() {  # train on two tasks, evaluate every final policy on 9 task variants
+    experiment "$ROOT/generalisation" generalisation --seeds 4 --episodes 10000 --total-steps 2000000 \
+        --checkpoint-every 500 "${V04[@]}"
+    run mkdir -p "$FIGURES/generalisation"
+    run cp "$ROOT/generalisation/experiment.json" "$ROOT/generalisation/generalisation.json" \
+        "$ROOT/generalisation/generalisation.md" "$FIGURES/generalisation/"
+}
+
+exp_peers() {  # Brax and Stable-Baselines3 beside ours (pip install -e ".[bench]"); ours on today's defaults
+    run mkdir -p "$FIGURES/peers"
+    run "$PY" bench/peers.py --json "$FIGURES/peers/peers.json"
+    run "$PY" bench/peers_learning.py --json "$FIGURES/peers/learning.json"
+}
+
+# -- Command line -------------------------------------------------------------------------------------------
+
+if [[ ${1:-} == --dry-run ]]; then
+    DRY_RUN=1
+    shift
+fi
+case ${1:-} in
+    "" | -h | --help) usage ;;
+    --list)
+        printf '%s\n' "${EXPERIMENTS[@]}"
+        exit 0
+        ;;
+esac
+NAME=$1
+ROOT=${2:-runs}
+if (($# > 2)); then
+    echo "reproduce: error: too many arguments: $*" >&2
+    usage 2 >&2
+fi
+if [[ $NAME == all ]]; then
+    SECONDS=0
+    for name in "${EXPERIMENTS[@]}"; do
+        echo "reproduce: == $name"
+        "exp_$name"
+    done
+    echo "reproduce: all done in $((SECONDS / 60)) min"
+elif [[ " ${EXPERIMENTS[*]} " == *" $NAME "* ]]; then
+    "exp_$NAME"
+else
+    echo "reproduce: error: unknown experiment $NAME (bash scripts/reproduce.sh --list names them)" >&2
+    exit 2
+fi
