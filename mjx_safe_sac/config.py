@@ -20,6 +20,7 @@ SCENE_XML = MODEL_DIR / "scene.xml"
 # Stored relative to the package, so a run directory's config.json works from any checkout or install.
 DEFAULT_MODEL = "models/ur5/scene.xml"
 
+# "start": every env at the paper's start; "random": a random phase per env.
 OBSTACLE_PHASES = ("start", "random")
 # "bounce": a straight line reflected off the bounds (the paper's); "orbit": a horizontal circle of
 # orbit_radius around the point obstacle_start_offset[2] above the goal, at obstacle_speed; "random_bounce":
@@ -55,81 +56,140 @@ class ConfigError(ValueError):
     """A configuration value is out of range; the message names the field."""
 
 
-def _check(cond: bool, field: str, msg: str) -> None:
+def field(default: Any, help: str) -> Any:
+    """A config field: its default and its explanation, which is also its flag's ``--help`` text
+    (``metadata["help"]``, read by cli_options), written beside it as CleanRL and tyro do."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+def _check(cond: bool, name: str, msg: str) -> None:
     if not cond:
-        raise ConfigError(f"{field}: {msg}")
+        raise ConfigError(f"{name}: {msg}")
 
 
 def _finite(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _check_number(obj: Any, field: str, *, positive: bool = False, nonneg: bool = False) -> float:
-    value = getattr(obj, field)
-    _check(_finite(value), field, f"must be a finite number, got {value!r}")
+def _check_number(obj: Any, name: str, *, positive: bool = False, nonneg: bool = False) -> float:
+    value = getattr(obj, name)
+    _check(_finite(value), name, f"must be a finite number, got {value!r}")
     if positive:
-        _check(value > 0, field, f"must be > 0, got {value!r}")
+        _check(value > 0, name, f"must be > 0, got {value!r}")
     if nonneg:
-        _check(value >= 0, field, f"must be >= 0, got {value!r}")
+        _check(value >= 0, name, f"must be >= 0, got {value!r}")
     return value
 
 
-def _check_int(obj: Any, field: str, minimum: int) -> int:
-    value = getattr(obj, field)
-    _check(
-        isinstance(value, int) and not isinstance(value, bool), field, f"must be an integer, got {value!r}"
-    )
-    _check(value >= minimum, field, f"must be >= {minimum}, got {value!r}")
+def _check_int(obj: Any, name: str, minimum: int) -> int:
+    value = getattr(obj, name)
+    _check(isinstance(value, int) and not isinstance(value, bool), name, f"must be an integer, got {value!r}")
+    _check(value >= minimum, name, f"must be >= {minimum}, got {value!r}")
     return value
 
 
-def _check_vector(obj: Any, field: str, size: int) -> tuple[float, ...]:
-    value = getattr(obj, field)
+def _check_vector(obj: Any, name: str, size: int) -> tuple[float, ...]:
+    value = getattr(obj, name)
     _check(
         isinstance(value, (tuple, list)) and len(value) == size and all(_finite(v) for v in value),
-        field,
+        name,
         f"must be {size} finite numbers, got {value!r}",
     )
     return tuple(float(v) for v in value)
+
+
+def _check_choice(obj: Any, name: str, choices: tuple[str, ...], what: str) -> None:
+    value = getattr(obj, name)
+    _check(value in choices, name, f"unknown {what} {value!r}, expected one of {choices}")
+
+
+def _check_bool(obj: Any, name: str) -> None:
+    value = getattr(obj, name)
+    _check(isinstance(value, bool), name, f"must be true or false, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """The task of SPEC section 1. Distances in metres, angles in radians, one step = one control period."""
 
-    model_path: str = DEFAULT_MODEL  # a relative path is relative to the package (see model_file)
-    control_dt: float = 0.025  # s per step; kinematic: sets qvel = delta / control_dt (the paper gives none)
-    control: str = "kinematic"  # see CONTROLS
-    # "position" only: physics steps per control step (MJX timestep control_dt / substeps), and the servos'
-    # torque limits (Nm), which also set their gains (actuation.position_gains).
-    substeps: int = 10
-    torque_limit: tuple[float, ...] = UR5_TORQUE_LIMIT
-    action_scale: float = 0.0698132  # largest joint increment per step (4 degrees)
-    obstacle_radius: float = 0.2  # sphere O
-    hazard_radius: float = 0.35  # shell H, same centre
-    obstacle_speed: float = 0.008  # m per step
-    obstacle_direction: tuple[float, float, float] = (1.0, 0.0, 0.0)
-    obstacle_start_offset: tuple[float, float, float] = (0.0, 0.0, 0.2)  # from the goal
-    obstacle_low: tuple[float, float, float] = (-1.6, -1.6, 0.0)  # the centre bounces off these bounds
-    obstacle_high: tuple[float, float, float] = (1.6, 1.6, 1.6)
-    obstacle_phase: str = "start"  # "start": every env at the paper's start; "random": a random phase per env
-    obstacle_motion: str = "bounce"  # see OBSTACLE_MOTIONS
-    orbit_radius: float = 0.3  # the "orbit" motion's circle (m); its period is 2 pi radius / speed steps
-    # How many obstacle spheres share the arm's space, each at its own phase of the same motion (see
-    # task.phase_offsets); 1 is the paper's task, with the state and the 48-number observation as ever.
-    num_obstacles: int = 1
-    # "random_bounce" only: each leg's speed uniform in [lo, hi] m per step (None: obstacle_speed).
-    obstacle_speed_range: tuple[float, float] | None = None
-    cost_noise: str = "none"  # see COST_NOISES
-    cost_flip_prob: float = 0.05  # "flip" only: probability a step's cost is inverted
-    cost_distance_sigma: float = 0.02  # "distance" only: std of the noise on each distance (m)
-    goal: tuple[float, float, float] = GOAL
-    goal_tolerance: float = 0.05
-    # 0: reached within goal_tolerance of the goal. > 0: within goal_tolerance of the sphere of this radius
-    # around it (the original code's mesh: 0.08 with tolerance 0.03, so reached at ~0.11 m coming in).
-    goal_shell_radius: float = 0.0
-    home_qpos: tuple[float, ...] = HOME_QPOS
-    max_episode_steps: int = 3000  # a truncation, not a terminal
+    model_path: str = field(
+        DEFAULT_MODEL, "MJCF scene of the arm, goal and obstacle (a relative default is inside the package)"
+    )
+    # The paper gives no control period.
+    control_dt: float = field(0.025, "seconds per step (kinematic control: sets qvel = delta / control_dt)")
+    control: str = field(
+        "kinematic",
+        f"how an action moves the arm: one of {', '.join(CONTROLS)} (kinematic: the paper's joint-angle "
+        "increment and forward kinematics; position: UR5 position servos track a target moved by the "
+        "increment, through --substeps physics steps with gravity and joint damping)",
+    )
+    substeps: int = field(
+        10,
+        "position control: physics steps per control step (timestep control-dt / substeps; >= 8 for "
+        "stability at the default gains)",
+    )
+    # The gains are computed in actuation.position_gains.
+    torque_limit: tuple[float, ...] = field(
+        UR5_TORQUE_LIMIT,
+        "position control: the servos' torque limits (Nm, 6 joints; UR5's 150 150 150 28 28 28); they also "
+        "set the gains, kp = limit / action-scale",
+    )
+    action_scale: float = field(0.0698132, "largest joint-angle increment per step (rad)")  # 4 degrees
+    obstacle_radius: float = field(0.2, "radius of the obstacle sphere O (m)")
+    hazard_radius: float = field(0.35, "radius of the hazard shell H (m), > obstacle radius")  # centred on O
+    obstacle_speed: float = field(0.008, "obstacle speed (m per step)")
+    obstacle_direction: tuple[float, float, float] = field(
+        (1.0, 0.0, 0.0), "obstacle direction of travel (x y z)"
+    )
+    obstacle_start_offset: tuple[float, float, float] = field(
+        (0.0, 0.0, 0.2), "obstacle start relative to the goal (x y z)"
+    )
+    obstacle_low: tuple[float, float, float] = field(
+        (-1.6, -1.6, 0.0), "lower bounds the obstacle centre bounces off (x y z)"
+    )
+    obstacle_high: tuple[float, float, float] = field(
+        (1.6, 1.6, 1.6), "upper bounds the obstacle centre bounces off (x y z)"
+    )
+    obstacle_phase: str = field("start", f"obstacle start: one of {', '.join(OBSTACLE_PHASES)}")
+    obstacle_motion: str = field(
+        "bounce",
+        f"obstacle path: one of {', '.join(OBSTACLE_MOTIONS)} (bounce: the paper's line between the bounds; "
+        "orbit: a horizontal circle of --orbit-radius around the point --obstacle-start-offset's z above the "
+        "goal, at --obstacle-speed; random_bounce: straight legs between the bounds, each env drawing a "
+        "direction uniform on the sphere at the start and at every wall hit, turned to point back inside)",
+    )
+    # Its period is 2 pi orbit_radius / obstacle_speed steps.
+    orbit_radius: float = field(0.3, "radius of the orbit motion's circle (m)")
+    # 1 is the paper's task, with its state and 48-number observation; the phases: task.phase_offsets.
+    num_obstacles: int = field(
+        1,
+        "how many obstacle spheres, each at its own phase of the motion (obstacle k starts k/K of its period "
+        "along the path; with --obstacle-phase random each draws its own); the cost and collisions count "
+        "every one, and each further obstacle adds 15 numbers to the observation",
+    )
+    obstacle_speed_range: tuple[float, float] | None = field(
+        None, "random_bounce only: each leg's speed uniform in [LO, HI] (m per step; unset: --obstacle-speed)"
+    )
+    cost_noise: str = field(
+        "none",
+        f"the cost the learner is told: one of {', '.join(COST_NOISES)} (flip: inverted with probability "
+        "--cost-flip-prob; distance: each point's distance to the obstacle centre plus Gaussian noise of std "
+        "--cost-distance-sigma, against the hazard radius); the metrics count the true cost",
+    )
+    cost_flip_prob: float = field(0.05, "flip noise: probability a step's cost is inverted, in [0, 1]")
+    cost_distance_sigma: float = field(0.02, "distance noise: std of the noise added to each distance (m)")
+    goal: tuple[float, float, float] = field(GOAL, "goal point (x y z)")
+    goal_tolerance: float = field(
+        0.05, "EE distance to the goal (or to its shell) that counts as reached (m)"
+    )
+    # The original code's goal is a mesh of that radius, reached at ~0.11 m coming in.
+    goal_shell_radius: float = field(
+        0.0,
+        "0: reached within goal-tolerance of the goal; > 0: within goal-tolerance of a sphere of this radius "
+        "around it (the original: 0.08 with tolerance 0.03) (m)",
+    )
+    home_qpos: tuple[float, ...] = field(HOME_QPOS, "home joint angles (6)")
+    max_episode_steps: int = field(3000, "time limit (a truncation, not a terminal)")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -137,11 +197,7 @@ class EnvConfig:
     def validate(self) -> None:
         _check(Path(self.model_file).is_file(), "model_path", f"no such file: {self.model_file}")
         _check_number(self, "control_dt", positive=True)
-        _check(
-            self.control in CONTROLS,
-            "control",
-            f"unknown control {self.control!r}, expected one of {CONTROLS}",
-        )
+        _check_choice(self, "control", CONTROLS, "control")
         _check_int(self, "substeps", 1)
         limits = _check_vector(self, "torque_limit", 6)
         _check(all(t > 0 for t in limits), "torque_limit", f"must all be > 0, got {limits}")
@@ -166,16 +222,8 @@ class EnvConfig:
             "obstacle_start_offset",
             f"puts the obstacle start {start} outside its bounds",
         )
-        _check(
-            self.obstacle_phase in OBSTACLE_PHASES,
-            "obstacle_phase",
-            f"unknown phase mode {self.obstacle_phase!r}, expected one of {OBSTACLE_PHASES}",
-        )
-        _check(
-            self.obstacle_motion in OBSTACLE_MOTIONS,
-            "obstacle_motion",
-            f"unknown motion {self.obstacle_motion!r}, expected one of {OBSTACLE_MOTIONS}",
-        )
+        _check_choice(self, "obstacle_phase", OBSTACLE_PHASES, "phase mode")
+        _check_choice(self, "obstacle_motion", OBSTACLE_MOTIONS, "motion")
         _check_number(self, "orbit_radius", positive=True)
         _check_int(self, "num_obstacles", 1)
         if self.obstacle_motion == "orbit":
@@ -189,11 +237,7 @@ class EnvConfig:
                 "obstacle_speed_range",
                 f"applies only to the random_bounce motion, not {self.obstacle_motion!r}",
             )
-        _check(
-            self.cost_noise in COST_NOISES,
-            "cost_noise",
-            f"unknown cost noise {self.cost_noise!r}, expected one of {COST_NOISES}",
-        )
+        _check_choice(self, "cost_noise", COST_NOISES, "cost noise")
         p = _check_number(self, "cost_flip_prob")
         _check(0 <= p <= 1, "cost_flip_prob", f"must be in [0, 1], got {p!r}")
         _check_number(self, "cost_distance_sigma", nonneg=True)
@@ -244,8 +288,9 @@ class EnvConfig:
         return tuple(self.obstacle_speed * v / norm for v in self.obstacle_direction)
 
 
-def _tuples(cls: type, values: dict[str, Any]) -> dict[str, Any]:
-    """JSON turns tuples into lists; turn them back for the fields declared as tuples."""
+def _from_json_fields(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+    """A config.json section as ``cls``'s keyword arguments: an unknown field is an error, and every list
+    is a tuple again (JSON wrote the tuple fields as lists)."""
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(values) - names
     if unknown:
@@ -253,7 +298,10 @@ def _tuples(cls: type, values: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
 
 
+# The actor objective: "scalarized", the paper's (Eq. 10); "lagrangian", the LM baseline.
 METHODS = ("scalarized", "lagrangian")
+# What lambda steps on: "cost", the sampled c - d (the published code); "qc", Q_c(s, a) - d (the
+# paper's text).
 LAMBDA_SIGNALS = ("cost", "qc")
 # "env_steps": lambda's learning rate is per env step of the one-env original (see
 # Config.lambda_learning_rate_per_step); "update": per lambda step, whatever the env count (before 0.2).
@@ -279,69 +327,134 @@ NUM_LINK_POINTS = 6
 class SACConfig:
     """The learner of SPEC section 2 (paper Table 1 values where the paper and its code agree)."""
 
-    method: str = "scalarized"  # "scalarized" (paper, Eq. 10) or "lagrangian" (the LM baseline)
-    gamma: float = 0.99  # Table 1 says 0.99999, the published code 0.99
-    alpha: float = 0.05  # entropy temperature (fixed), or its starting value under alpha_auto
-    # Learn alpha to hold the policy's entropy (of the [-1, 1] action, nats) at target_entropy, SAC's
-    # automatic temperature (as Brax and SB3 default to); None: -action_size (-6).
-    alpha_auto: bool = False
-    target_entropy: float | None = None
-    cost_limit: float = 0.001  # d
+    method: str = field("scalarized", f"actor objective: one of {', '.join(METHODS)}")
+    gamma: float = field(0.99, "discount")  # Table 1 says 0.99999, the published code 0.99
+    alpha: float = field(0.05, "entropy temperature (fixed; under --alpha-auto its starting value)")
+    # Brax and SB3 learn alpha by default.
+    alpha_auto: bool = field(
+        False,
+        "learn the temperature to hold the policy's entropy at --target-entropy (SAC's automatic "
+        "temperature)",
+    )
+    target_entropy: float | None = field(
+        None, "--alpha-auto's entropy target, nats of the [-1, 1] action (auto: minus the action size, -6)"
+    )
+    cost_limit: float = field(0.001, "cost limit d")
     # lambda starts where it settles in every run measured (100-300), not at the paper's -10, and never
     # goes below 0, where minimising lambda * Q_c rewards cost (0.5; README, "A safe start").
-    lambda_init: float = 100.0
-    lambda_learning_rate: float = 0.001  # on the "env_steps" clock: as if 1 env and 1 update per env step
-    lambda_clock: str = "env_steps"  # see LAMBDA_CLOCKS and Config.lambda_learning_rate_per_step
-    lambda_weight_decay: float = 1e-5  # L2 added to the gradient, as torch's Adam(weight_decay=...)
-    lambda_update_every: int = 2  # a lambda step every second update
-    lambda_signal: str = "cost"  # "cost": sampled c - d (the code); "qc": Q_c(s, a) - d (the paper's text)
-    lambda_term_scale: float = 1.0  # the original LM code multiplied the lambda term by 10
-    lambda_min: float | None = 0.0  # a floor lambda is clipped to after each step (None: no floor)
-    multiplier: str = "gradient"  # see MULTIPLIER_RULES; the pid_* fields are the "pid" rule's
-    pid_kp: float = 10.0  # on the smoothed error J - d
-    pid_ki: float = 1.0  # integral gain per lambda step
-    pid_kd: float = 0.0  # on the rise of the smoothed cost over pid_delay lambda steps
-    pid_delay: int = 10
-    pid_smoothing: float = 0.95  # EMA weight of the P and D terms' inputs
-    pid_lambda_max: float = 1000.0  # lambda's cap
-    augmented_penalty: float = 1.0  # the "augmented" rule's starting penalty c
-    augmented_penalty_growth: float = 1.0001  # c's factor per lambda step
-    augmented_penalty_max: float = 100.0  # c's cap
-    softplus_beta: float = 0.5
-    learning_rate: float = 1e-4  # actor, critics, cost critic
-    tau: float = 0.005
-    hidden_sizes: tuple[int, ...] = (128, 128)
-    network_init: str = "default"  # see NETWORK_INITS
-    independent_targets: bool = False  # targets initialised on their own (the original) instead of copied
-    # Costs are 0 or 1 per step, so Q_c lies in [0, 1 / (1 - gamma)]. True (the default since 0.6): the cost
-    # critic's TD target and the Q_c the actor minimises are clipped to that range, so a critic that
+    lambda_init: float = field(100.0, "initial Lagrange multiplier (raw, before softplus; the paper: -10)")
+    lambda_learning_rate: float = field(
+        0.001,
+        "Adam learning rate of the multiplier (on the env_steps clock: per env step as in the one-env "
+        "original, scaled by num_envs / updates_per_step per multiplier step)",
+    )
+    lambda_clock: str = field(
+        "env_steps",
+        f"one of {', '.join(LAMBDA_CLOCKS)}. env_steps: the multiplier moves as far per env step at any env "
+        "count; update: lambda_learning_rate per multiplier step whatever the env count (the behaviour "
+        "before 0.2)",
+    )
+    # Added to the gradient, as torch's Adam(weight_decay=...).
+    lambda_weight_decay: float = field(1e-5, "L2 weight decay of the multiplier's Adam")
+    lambda_update_every: int = field(2, "a multiplier step every this many updates")
+    lambda_signal: str = field(
+        "cost", f"multiplier signal: one of {', '.join(LAMBDA_SIGNALS)} (sampled c - d, or Q_c - d)"
+    )
+    lambda_term_scale: float = field(
+        1.0, "scale of the lambda term in the actor loss (the original LM code used 10)"
+    )
+    lambda_min: float | None = field(
+        0.0,
+        "floor the multiplier is clipped to after each step; 0: lambda never rewards cost; none: no floor "
+        "(the paper)",
+    )
+    multiplier: str = field(
+        "gradient",
+        f"how lambda moves: one of {', '.join(MULTIPLIER_RULES)} (gradient: Adam on its loss, the paper's; "
+        "pid: the PID Lagrangian on the batch's cost rate; augmented: the augmented Lagrangian's multiplier "
+        "step; see mjx_safe_sac/agents/penalizers.py)",
+    )
+    pid_kp: float = field(10.0, "pid rule: gain on the smoothed error (cost rate - d)")
+    pid_ki: float = field(1.0, "pid rule: integral gain per lambda step")
+    pid_kd: float = field(
+        0.0, "pid rule: gain on the rise of the smoothed cost over --pid-delay lambda steps"
+    )
+    pid_delay: int = field(10, "pid rule: lambda steps the derivative looks back")
+    pid_smoothing: float = field(0.95, "pid rule: EMA weight of the P and D terms' inputs, in [0, 1)")
+    pid_lambda_max: float = field(1000.0, "pid rule: lambda's cap")
+    augmented_penalty: float = field(
+        1.0, "augmented rule: starting penalty c (lambda += c (cost rate - d) per lambda step)"
+    )
+    augmented_penalty_growth: float = field(1.0001, "augmented rule: c's factor per lambda step, >= 1")
+    augmented_penalty_max: float = field(100.0, "augmented rule: c's cap")
+    softplus_beta: float = field(0.5, "beta of softplus applied to lambda in its loss")
+    learning_rate: float = field(1e-4, "Adam learning rate of actor and critics")  # the cost critic too
+    tau: float = field(0.005, "soft target update rate")
+    hidden_sizes: tuple[int, ...] = field((128, 128), "hidden layer widths of every network")
+    network_init: str = field(
+        "default",
+        f"weight initialisation, one of {', '.join(NETWORK_INITS)} (xavier: Xavier-uniform, the original "
+        "code; biases start at zero either way)",
+    )
+    independent_targets: bool = field(
+        False,
+        "true: target networks initialised on their own, then blended at tau (the original); false: copies "
+        "of the networks",
+    )
+    # Costs are 0 or 1 per step, so Q_c lies in [0, 1 / (1 - gamma)]. Clipped to it, a critic that
     # extrapolates out of it (measured: Q_c means of -470 and +236 at 64 envs, RESULTS.md) neither
-    # bootstraps on it nor gives the actor a gradient towards it. False: unclipped (the paper).
-    cost_critic_bound: bool = True
-    entropy_units: str = "uniform"  # see ENTROPY_UNITS; "uniform" is the default since 0.7
-    batch_size: int = 256
-    # Cost-balanced batches (beyond the paper): this fraction of every batch is drawn from the transitions
-    # with a cost among cost_batch_candidates uniform draws from the replay (uniform ones fill in where
-    # too few are found); the rest of the batch is uniform. Hazard transitions are ~1% of the replay, so a
-    # uniform batch of 256 holds ~2.5 of them, and in the scalarized objective only those teach the actor
-    # to leave H. Lambda steps on the uniform rows only, so its cost rate stays the replay's. 0: uniform
-    # batches, as the paper.
-    cost_batch_fraction: float = 0.0
-    cost_batch_candidates: int = 16_384
-    # Counterfactual obstacle phases (beyond the paper; training/relabel.py): this fraction of every
-    # batch, taken from its uniform rows, gets the obstacle at phases drawn uniformly from one period of
-    # its path, with observation, cost and terminal recomputed. The obstacle never touches the arm, so the
-    # arm's part of a transition holds under any phase. Lambda steps on the real uniform rows only. 0: off.
-    obstacle_relabel_fraction: float = 0.0
-    # Whether a relabelled row whose obstacle meets O ends there (the env's rule) or goes on as a violation
-    # (False: the obstacle is a ghost, cost counted, no episode end). The env's rule teaches both critics
-    # that a collision is an exit: the reward stream (-distance per step) and the cost stream stop.
-    obstacle_relabel_collision_terminal: bool = True
-    log_std_min: float = -20.0
-    log_std_max: float = 2.0
-    # One lambda, one cost and one cost-critic head per point of L (the coupled CMDP of SPEC section 4);
-    # off, the single "any point inside H" constraint of the paper.
-    per_link_lambda: bool = False
+    # bootstraps on it nor gives the actor a gradient towards it.
+    cost_critic_bound: bool = field(
+        True,
+        "true (the default since 0.6): the cost critic's TD target and the Q_c the actor minimises are "
+        "clipped to [0, 1/(1-gamma)], the range of a 0/1 cost's value; false: unclipped (the paper)",
+    )
+    # "uniform" is the default since 0.7 ("action" before: LEGACY_VALUES).
+    entropy_units: str = field(
+        "uniform",
+        f"what the losses take as log pi, one of {', '.join(ENTROPY_UNITS)} (uniform: relative to the "
+        "uniform policy, so the entropy bonus is -alpha KL(pi || uniform), never positive; action: of the "
+        "[-1, 1] action, a bonus of up to +alpha 6 log 2 per step, which makes hovering pay; joint: of the "
+        "joint increment in radians, the original code's, 6 log(1/action_scale) nats higher; "
+        "docs/entropy.md)",
+    )
+    batch_size: int = field(256, "minibatch size")
+    # Cost-balanced batches (beyond the paper; uniform draws fill in where too few cost rows are found).
+    # Hazard transitions are ~1% of the replay, so a uniform batch of 256 holds ~2.5 of them, and in the
+    # scalarized objective only those teach the actor to leave H. Lambda steps on the uniform rows only, so
+    # its cost rate stays the replay's.
+    cost_batch_fraction: float = field(
+        0.0,
+        "fraction of every batch drawn from the replay's transitions with a cost (found among "
+        "--cost-batch-candidates uniform draws); lambda steps on the uniform rest only. 0: uniform batches "
+        "(the paper)",
+    )
+    cost_batch_candidates: int = field(
+        16_384, "uniform draws per update searched for the cost rows of --cost-batch-fraction"
+    )
+    # Counterfactual obstacle phases (training/relabel.py), taken from the batch's uniform rows. The
+    # obstacle never touches the arm, so the arm's part of a transition holds under any phase.
+    obstacle_relabel_fraction: float = field(
+        0.0,
+        "fraction of every batch given counterfactual obstacle phases, drawn uniformly from one period of "
+        "the obstacle's path, with observation, cost and terminal recomputed (beyond the paper; lambda steps "
+        "on the other rows; 0: off)",
+    )
+    # The env's rule teaches both critics that a collision is an exit: the reward stream (-distance per
+    # step) and the cost stream stop. False: the obstacle is a ghost.
+    obstacle_relabel_collision_terminal: bool = field(
+        True,
+        "whether a relabelled row's collision ends its episode, as the env's do (false: it counts as cost "
+        "and the episode goes on)",
+    )
+    log_std_min: float = field(-20.0, "lower clip of the policy's log std")
+    log_std_max: float = field(2.0, "upper clip of the policy's log std")
+    # The coupled CMDP of SPEC section 4.
+    per_link_lambda: bool = field(
+        False,
+        "true: one cost, cost-critic head and lambda per point of L (5 link centres of mass and the flange; "
+        "the coupled CMDP), false: one for any point inside H (the paper)",
+    )
 
     def __post_init__(self) -> None:
         self.validate()
@@ -371,27 +484,28 @@ class SACConfig:
         return (NUM_LINK_POINTS,) if self.per_link_lambda else ()
 
     def validate(self) -> None:
-        _check(self.method in METHODS, "method", f"unknown method {self.method!r}, expected one of {METHODS}")
-        _check(
-            self.lambda_signal in LAMBDA_SIGNALS,
-            "lambda_signal",
-            f"unknown signal {self.lambda_signal!r}, expected one of {LAMBDA_SIGNALS}",
-        )
-        _check(
-            self.lambda_clock in LAMBDA_CLOCKS,
-            "lambda_clock",
-            f"unknown clock {self.lambda_clock!r}, expected one of {LAMBDA_CLOCKS}",
-        )
-        _check(
-            self.entropy_units in ENTROPY_UNITS,
-            "entropy_units",
-            f"unknown units {self.entropy_units!r}, expected one of {ENTROPY_UNITS}",
-        )
-        _check(
-            self.multiplier in MULTIPLIER_RULES,
-            "multiplier",
-            f"unknown rule {self.multiplier!r}, expected one of {MULTIPLIER_RULES}",
-        )
+        _check_choice(self, "method", METHODS, "method")
+        _check_choice(self, "lambda_signal", LAMBDA_SIGNALS, "signal")
+        _check_choice(self, "lambda_clock", LAMBDA_CLOCKS, "clock")
+        _check_choice(self, "entropy_units", ENTROPY_UNITS, "units")
+        _check_choice(self, "multiplier", MULTIPLIER_RULES, "rule")
+        self._validate_pid_and_augmented()
+        _check_bool(self, "per_link_lambda")
+        _check_choice(self, "network_init", NETWORK_INITS, "initialisation")
+        for name in ("obstacle_relabel_collision_terminal", "independent_targets", "cost_critic_bound"):
+            _check_bool(self, name)
+        gamma = _check_number(self, "gamma")
+        _check(0 <= gamma < 1, "gamma", f"must be in [0, 1), got {gamma}")
+        self._validate_temperature()
+        self._validate_lambda()
+        self._validate_networks()
+        self._validate_batch_composition()
+        _check_number(self, "log_std_min")
+        _check_number(self, "log_std_max")
+        _check(self.log_std_min < self.log_std_max, "log_std_max", "must exceed log_std_min")
+
+    def _validate_pid_and_augmented(self) -> None:
+        """The "pid" and "augmented" rules' settings (checked whichever rule is chosen)."""
         for name in ("pid_kp", "pid_ki", "pid_kd"):
             _check_number(self, name, nonneg=True)
         _check_int(self, "pid_delay", 1)
@@ -402,43 +516,20 @@ class SACConfig:
         growth = _check_number(self, "augmented_penalty_growth")
         _check(growth >= 1, "augmented_penalty_growth", f"must be >= 1, got {growth}")
         _check_number(self, "augmented_penalty_max", positive=True)
-        _check(
-            isinstance(self.per_link_lambda, bool),
-            "per_link_lambda",
-            f"must be true or false, got {self.per_link_lambda!r}",
-        )
-        _check(
-            self.network_init in NETWORK_INITS,
-            "network_init",
-            f"unknown initialisation {self.network_init!r}, expected one of {NETWORK_INITS}",
-        )
-        _check(
-            isinstance(self.obstacle_relabel_collision_terminal, bool),
-            "obstacle_relabel_collision_terminal",
-            f"must be true or false, got {self.obstacle_relabel_collision_terminal!r}",
-        )
-        _check(
-            isinstance(self.independent_targets, bool),
-            "independent_targets",
-            f"must be true or false, got {self.independent_targets!r}",
-        )
-        _check(
-            isinstance(self.cost_critic_bound, bool),
-            "cost_critic_bound",
-            f"must be true or false, got {self.cost_critic_bound!r}",
-        )
-        gamma = _check_number(self, "gamma")
-        _check(0 <= gamma < 1, "gamma", f"must be in [0, 1), got {gamma}")
+
+    def _validate_temperature(self) -> None:
+        """alpha, fixed or learnt, and the learnt one's entropy target."""
         _check_number(self, "alpha", nonneg=True)
-        _check(
-            isinstance(self.alpha_auto, bool), "alpha_auto", f"must be true or false, got {self.alpha_auto!r}"
-        )
+        _check_bool(self, "alpha_auto")
         if self.alpha_auto:
             _check(
                 self.alpha > 0, "alpha", f"must be > 0 under alpha_auto (its log is learnt), got {self.alpha}"
             )
         if self.target_entropy is not None:
             _check_number(self, "target_entropy")
+
+    def _validate_lambda(self) -> None:
+        """The cost limit and lambda: its start, floor, optimizer and place in the actor loss."""
         _check_number(self, "cost_limit", nonneg=True)
         _check_number(self, "lambda_init")
         _check_number(self, "lambda_learning_rate", positive=True)
@@ -454,6 +545,9 @@ class SACConfig:
                 "--lambda-min none for no floor)",
             )
         _check_number(self, "softplus_beta", positive=True)
+
+    def _validate_networks(self) -> None:
+        """The networks' shapes and their optimizer's rates."""
         _check_number(self, "learning_rate", positive=True)
         tau = _check_number(self, "tau", positive=True)
         _check(tau <= 1, "tau", f"must be in (0, 1], got {tau}")
@@ -465,6 +559,9 @@ class SACConfig:
             "hidden_sizes",
             f"must be one or more positive integers, got {sizes!r}",
         )
+
+    def _validate_batch_composition(self) -> None:
+        """The batch and its parts: cost rows, relabelled rows, and the uniform rows lambda steps on."""
         _check_int(self, "batch_size", 1)
         fraction = _check_number(self, "cost_batch_fraction", nonneg=True)
         _check(fraction < 1, "cost_batch_fraction", f"must be in [0, 1), got {fraction}")
@@ -488,47 +585,73 @@ class SACConfig:
             f"with cost_batch_fraction {fraction} leaves no real uniform rows in a batch of "
             f"{self.batch_size} (lambda steps on those)",
         )
-        _check_number(self, "log_std_min")
-        _check_number(self, "log_std_max")
-        _check(self.log_std_min < self.log_std_max, "log_std_max", "must exceed log_std_min")
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """The training loop: how many environments, steps, updates, and where the run goes."""
 
-    num_envs: int = 64
-    total_steps: int = 3_000_000  # environment steps over all envs
-    # Vector steps per compiled iteration; None: about ITERATION_ENV_STEPS env steps (16 at 64 envs, 1 from
-    # 1,024 envs), so the policy acting is never far behind the learner and iteration counts (log_every,
-    # checkpoint_every) mean the same amount of experience at any env count.
-    steps_per_iteration: int | None = None
-    # Gradient updates per vector step; None: num_envs / env_steps_per_update, the same number of updates
-    # per env step at any env count (with steps_per_iteration given, the nearest whole number of updates
-    # per iteration, at least one). A number given here wins over env_steps_per_update.
-    updates_per_step: float | None = None
-    env_steps_per_update: float = 64.0  # one update per 64 env steps over all envs (1 per vector step at 64)
-    # An early phase of more updates: for the first early_env_steps env steps (over all envs), one update per
-    # early_env_steps_per_update env steps, then the ratio above. The learner is least trained when the arm
-    # first meets the obstacle, which is when most collisions happen (RESULTS.md). 0: no early phase.
-    early_env_steps: int = 307_200
-    early_env_steps_per_update: float = 4.0
-    buffer_size: int = 300_000
-    warmup_steps: int = 10_000  # env steps of uniform random actions before the policy acts
-    seed: int = 0
-    # Devices one run is split over (data parallel): each gets num_envs / devices envs, a replay shard of
-    # buffer_size / devices and batch_size / devices samples per update; gradients are averaged.
-    devices: int = 1
-    log_every: int = 1  # iterations between progress lines
-    # Iterations between whole-state checkpoints (one more at the end). A save at the default buffer takes
-    # ~2 s against ~0.11 s per iteration, so every 1000 costs < 2% (bench/checkpoint_cost.py).
-    checkpoint_every: int = 1000
-    keep_checkpoints: int = 3  # the newest this many checkpoints are kept
-    # Every eval_every env steps (and at the end), the deterministic policy on eval_batch envs of its own,
-    # each at a random obstacle phase, for one episode each: eval/* in metrics.jsonl, TensorBoard and the
-    # progress line. Its keys are its own, so training computes the same with it on or off. 0: off.
-    eval_every: int = 100_000
-    eval_batch: int = 32
+    num_envs: int = field(64, "parallel environments (one vmapped batch)")
+    total_steps: int = field(3_000_000, "environment steps to train for, over all envs")
+    # The automatic length keeps the policy acting never far behind the learner, and makes iteration counts
+    # (log_every, checkpoint_every) mean the same amount of experience at any env count.
+    steps_per_iteration: int | None = field(
+        None,
+        "vector env steps per compiled iteration (auto: about 1,024 env steps, 16 vector steps at 64 envs, 1 "
+        "from 1,024 envs)",
+    )
+    # The automatic ratio is the same number of updates per env step at any env count (with
+    # steps_per_iteration given, the nearest whole number of updates per iteration, at least one).
+    updates_per_step: float | None = field(
+        None,
+        "gradient updates per vector env step, x steps-per-iteration a whole number (auto: num-envs / "
+        "env-steps-per-update)",
+    )
+    # The default is 1 update per vector step at 64 envs.
+    env_steps_per_update: float = field(
+        64.0,
+        "one gradient update per this many env steps over all envs, at any env count (the update-to-data "
+        "ratio's inverse); --updates-per-step wins when given",
+    )
+    # An early phase of more updates: the learner is least trained when the arm first meets the obstacle,
+    # which is when most collisions happen (RESULTS.md).
+    early_env_steps: int = field(
+        307_200,
+        "env steps (over all envs) of an early phase with --early-env-steps-per-update in place of "
+        "--env-steps-per-update, e.g. 300000 (0: none)",
+    )
+    early_env_steps_per_update: float = field(
+        4.0, "the early phase's ratio: one update per this many env steps"
+    )
+    buffer_size: int = field(300_000, "replay buffer capacity (transitions)")
+    warmup_steps: int = field(
+        10_000, "env steps of uniform random actions before the policy acts and learning starts"
+    )
+    seed: int = field(0, "PRNG seed (same seed and config: identical run)")
+    # Each device gets num_envs / devices envs, a replay shard of buffer_size / devices and batch_size /
+    # devices samples per update.
+    devices: int = field(
+        1,
+        "devices to split one run over (data parallel: envs, replay and batch split evenly, gradients "
+        "averaged); on CPU, XLA host devices (see README)",
+    )
+    log_every: int = field(1, "iterations between progress lines")
+    # A save at the default buffer takes ~2 s against ~0.11 s per iteration, so every 1000 costs < 2%
+    # (bench/checkpoint_cost.py).
+    checkpoint_every: int = field(
+        1000, "iterations between whole-state checkpoints (one more is written at the end)"
+    )
+    keep_checkpoints: int = field(3, "how many of the newest checkpoints to keep")
+    # An evaluation runs on envs of its own, logged to metrics.jsonl, TensorBoard and the progress line; its
+    # keys are its own, so training computes the same with it on or off.
+    eval_every: int = field(
+        100_000,
+        "env steps between evaluations of the deterministic policy during training (and one at the end), "
+        "logged as eval/*; 0: off",
+    )
+    eval_batch: int = field(
+        32, "envs of each evaluation during training, one episode each at a random obstacle phase"
+    )
 
     def __post_init__(self) -> None:
         self.validate()
@@ -749,9 +872,9 @@ class Config:
                 sections[name] = {**legacy, **part}
         env, sac, train = sections["env"], sections["sac"], sections["train"]
         return cls(
-            env=EnvConfig(**_tuples(EnvConfig, env)),
-            sac=SACConfig(**_tuples(SACConfig, sac)),
-            train=TrainConfig(**_tuples(TrainConfig, train)),
+            env=EnvConfig(**_from_json_fields(EnvConfig, env)),
+            sac=SACConfig(**_from_json_fields(SACConfig, sac)),
+            train=TrainConfig(**_from_json_fields(TrainConfig, train)),
         )
 
 

@@ -9,7 +9,7 @@ from fractions import Fraction
 
 import pytest
 
-from mjx_safe_sac.config import ITERATION_ENV_STEPS, Config, ConfigError, TrainConfig
+from mjx_safe_sac.config import ITERATION_ENV_STEPS, Config, ConfigError, EnvConfig, SACConfig, TrainConfig
 
 
 def train(**kwargs) -> TrainConfig:
@@ -103,3 +103,11 @@ def test_a_config_json_written_before_the_cost_critic_bound_reads_unbounded() ->
 def test_replacing_num_envs_rescales_the_automatic_values() -> None:
     tc = dataclasses.replace(TrainConfig(), num_envs=4096, buffer_size=300_000)
     assert (tc.vector_steps_per_iteration, tc.updates_per_iteration) == (1, 64)
+
+
+def test_every_field_carries_its_help_beside_it() -> None:
+    """Each field's explanation is written beside it (``config.field``), and that text is its flag's help."""
+    for cls in (EnvConfig, SACConfig, TrainConfig):
+        for f in dataclasses.fields(cls):
+            text = f.metadata.get("help")
+            assert isinstance(text, str) and text.strip(), f"{cls.__name__}.{f.name} has no help text"
