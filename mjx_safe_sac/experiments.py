@@ -71,7 +71,8 @@ from mjx_safe_sac.training.experiment_plan import (
     expand,
     parse_seeds,
 )
-from mjx_safe_sac.training.experiment_runner import NonFiniteError, ResumeError, run_plan
+from mjx_safe_sac.training.experiment_runner import ResumeError, run_plan
+from mjx_safe_sac.training.loop import NonFiniteError
 from mjx_safe_sac.training.metrics import EXPERIMENT_FILE
 
 PROG = "python -m mjx_safe_sac.experiments"

@@ -34,13 +34,15 @@ from mjx_safe_sac.cli_options import (
     flag,
 )
 from mjx_safe_sac.config import RESUMABLE_FIELDS, Config, ConfigError, TrainConfig, check_resumable
+from mjx_safe_sac.training.loop import Hooks, Record
 from mjx_safe_sac.training.metrics import CONFIG_FILE
 
 EXIT_WRITE_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_NONFINITE = 3
 EXIT_INTERRUPTED = 130
-WALL_CLOCK_COLUMNS = ("env_steps_per_s", "updates_per_s", "wall_time", "eval/wall_time")  # differ between identical runs
+# The metrics.jsonl columns that differ between two runs of the same config (the machine's time).
+WALL_CLOCK_COLUMNS = ("env_steps_per_s", "updates_per_s", "wall_time", "eval/wall_time")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -204,17 +206,17 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
     if main_process:
         _write_config(out, cfg, atomic_write_bytes)
     trainer = make_trainer(cfg)
-    tc = cfg.train
+    train_cfg = cfg.train
     if not quiet and main_process:
-        print(f"devices: {_devices_line(tc.devices)}", flush=True)
+        print(f"devices: {_devices_line(train_cfg.devices)}", flush=True)
         print(
-            f"training {cfg.sac.method} on {tc.num_envs} envs for {tc.total_steps:,} env steps "
-            f"({tc.num_iterations} iterations of {tc.env_steps_per_iteration} steps and "
-            f"{tc.updates_per_iteration} updates{_update_ratio(tc)}; lambda's Adam rate {cfg.lambda_learning_rate_per_step:g} per "
+            f"training {cfg.sac.method} on {train_cfg.num_envs} envs for {train_cfg.total_steps:,} env steps "
+            f"({train_cfg.num_iterations} iterations of {train_cfg.env_steps_per_iteration} steps and "
+            f"{train_cfg.updates_per_iteration} updates{_update_ratio(train_cfg)}; lambda's Adam rate {cfg.lambda_learning_rate_per_step:g} per "
             f"lambda step on the {cfg.sac.lambda_clock} clock){_early_phase(cfg)}; compiling...",
             flush=True,
         )
-    state = jax.jit(trainer.init, out_shardings=trainer.state_sharding)(jax.random.PRNGKey(tc.seed))
+    state = jax.jit(trainer.init, out_shardings=trainer.state_sharding)(jax.random.PRNGKey(train_cfg.seed))
     if trainer.state_sharding is None:
         # Committed to the device, as a restored checkpoint's arrays are: the iteration then compiles to
         # the same program from scratch and on resume, so JAX_COMPILATION_CACHE_DIR serves a resumed run.
@@ -234,10 +236,10 @@ def _devices_line(used: int) -> str:
     )
 
 
-def _update_ratio(tc: TrainConfig) -> str:
-    if tc.updates_per_iteration == 0:
+def _update_ratio(train_cfg: TrainConfig) -> str:
+    if train_cfg.updates_per_iteration == 0:
         return ""
-    return f", one per {tc.env_steps_per_iteration / tc.updates_per_iteration:g} env steps"
+    return f", one per {train_cfg.env_steps_per_iteration / train_cfg.updates_per_iteration:g} env steps"
 
 
 def _early_phase(cfg: Config) -> str:
@@ -348,29 +350,20 @@ def train_loop(
     quiet: bool = False,
     purge_step: int | None = None,
 ) -> int:
-    """Run iterations ``state.iteration + 1 .. num_iterations``: log each, stop on a non-finite one,
-    checkpoint every ``checkpoint_every`` and at the end, then write params.msgpack."""
-    import jax
+    """Run iterations ``state.iteration + 1 .. num_iterations`` (``loop.run_loop``): log each, stop on a
+    non-finite one, checkpoint every ``checkpoint_every`` and at the end, then write params.msgpack."""
+    from mjx_safe_sac.training import checkpoint, distributed
+    from mjx_safe_sac.training.loop import NonFiniteError, run_loop
+    from mjx_safe_sac.training.metrics import RunLogger, episode_columns
 
-    from mjx_safe_sac.training import checkpoint, distributed, periodic_eval
-    from mjx_safe_sac.training.metrics import Progress, RunLogger, episode_columns
-    from mjx_safe_sac.training.train import completed_episodes, nonfinite_quantities
-
-    tc = cfg.train
-    evaluate = jax.jit(periodic_eval.make_evaluate(cfg)) if tc.eval_every else None
-    # Donating the state lets XLA update the replay buffer in place instead of copying it each iteration.
-    # With an early phase its program runs first; the main one compiles when the phase ends.
-    main_program = jax.jit(trainer.iteration, donate_argnums=0)
-    early = cfg.early_phase()
-    early_program = jax.jit(trainer.early_iteration, donate_argnums=0) if early else None
-    saved_config = cfg.to_dict()
+    train_cfg = cfg.train
     # In a multi-process run the others compute, take part in gathering each checkpoint, and write nothing.
     main_process = distributed.is_main_process()
     quiet = quiet or not main_process
     manager, logger = _NoWrites(), _NoWrites()
     try:
         if main_process:
-            manager = checkpoint.open_manager(out, keep=tc.keep_checkpoints)
+            manager = checkpoint.open_manager(out, keep=train_cfg.keep_checkpoints)
             logger = RunLogger(
                 out,
                 tensorboard=tensorboard,
@@ -379,54 +372,26 @@ def train_loop(
             )
     except (checkpoint.CheckpointError, OSError) as exc:
         fail(str(exc), EXIT_WRITE_FAILED)
-    last_saved = manager.latest_step()
-    progress = Progress(
-        tc.total_steps, start_steps=int(state.env_steps), early_env_steps=tc.early_env_steps if early else 0
-    )
-    first = int(state.iteration) + 1
+    hooks = _OneRun(cfg, manager, logger, start_steps=int(state.env_steps), quiet=quiet)
     try:
-        t_last = time.perf_counter()
-        for i in range(first, tc.num_iterations + 1):
-            steps_before = int(state.env_steps)
-            in_early = tc.in_early_phase(steps_before)  # never without an early phase
-            phase, iteration = (early, early_program) if in_early else (cfg, main_program)
-            if (
-                early is not None
-                and not in_early
-                and steps_before - tc.env_steps_per_iteration < tc.early_env_steps
-            ):
-                progress.restart(steps_before)  # the first main iteration: its pace, not the early one's
-            state, metrics, episodes = iteration(state)
-            metrics, episodes = jax.device_get((metrics, episodes))
-            if not metrics["all_finite"]:
-                bad = ", ".join(nonfinite_quantities(metrics, state.agent))
-                kept = f"the last good checkpoint is {checkpoint.checkpoint_dir(out) / str(last_saved)}"
-                fail(
-                    f"non-finite {bad} at iteration {i}: training stopped, nothing saved from it; "
-                    + (kept if last_saved is not None else "no checkpoint had been written yet"),
-                    EXIT_NONFINITE,
-                )
-            now = time.perf_counter()
-            dt, t_last = now - t_last, now
-            row = dict(metrics)
-            row["env_steps_per_s"] = tc.env_steps_per_iteration / dt
-            row["updates_per_s"] = (phase.train.updates_per_iteration / dt) if row["learning"] else 0.0
-            row["wall_time"] = dt
-            steps_after = int(metrics["env_steps"])
-            if evaluate is not None and periodic_eval.due(
-                cfg, steps_before, steps_after, i == tc.num_iterations
-            ):
-                key = periodic_eval.eval_key(tc.seed, steps_after)
-                row.update(jax.device_get(evaluate(state.agent.actor_params, key)))
-                t_last, row["eval/wall_time"] = time.perf_counter(), time.perf_counter() - now
-            row = logger.log(row, completed_episodes(episodes, steps_before, tc.num_envs))
-            if i % tc.checkpoint_every == 0 or i == tc.num_iterations:
-                logger.sync()  # the rows a checkpoint vouches for are on disk before it is
-                host_state = distributed.host_copy(state)  # on every process: it gathers the shards
-                if main_process:
-                    last_saved = checkpoint.save_checkpoint(manager, host_state, saved_config)
-            if not quiet and (i % tc.log_every == 0 or i == tc.num_iterations or "eval/goal_rate" in row):
-                progress.line(row, row["env_steps_per_s"], row["updates_per_s"])
+        try:
+            state, _ = run_loop(
+                cfg,
+                trainer,
+                state,
+                hooks,
+                start=int(state.iteration),
+                checkpoint_every=train_cfg.checkpoint_every,
+                checkpoint_at_end=True,
+            )
+        except NonFiniteError as exc:
+            last_saved = hooks.last_saved
+            kept = f"the last good checkpoint is {checkpoint.checkpoint_dir(out) / str(last_saved)}"
+            fail(
+                f"{exc}: training stopped, nothing saved from it; "
+                + (kept if last_saved is not None else "no checkpoint had been written yet"),
+                EXIT_NONFINITE,
+            )
         if main_process:
             checkpoint.save_params(out / checkpoint.PARAMS_FILE, state.agent)
         logger.close()
@@ -440,6 +405,81 @@ def train_loop(
     if not quiet:
         print(f"done: {out}", flush=True)
     return 0
+
+
+class _OneRun(Hooks):
+    """``loop.run_loop``'s hooks for one run: one program per phase (jitted, compiled at its first call),
+    one logger, one progress line, and a checkpoint of the whole state (gathered on every process of a
+    multi-process run, written by process 0)."""
+
+    def __init__(self, cfg: Config, manager: Any, logger: Any, start_steps: int, quiet: bool) -> None:
+        import jax
+
+        from mjx_safe_sac.training import distributed, periodic_eval
+        from mjx_safe_sac.training.metrics import Progress
+
+        self.cfg, self.manager, self.logger, self.quiet = cfg, manager, logger, quiet
+        train_cfg = cfg.train
+        self._programs: dict[Any, Any] = {}
+        self._evaluate = jax.jit(periodic_eval.make_evaluate(cfg)) if train_cfg.eval_every else None
+        self._saved_config = cfg.to_dict()
+        self._main_process = distributed.is_main_process()
+        early = train_cfg.early_env_steps if cfg.early_phase() else 0
+        self.progress = Progress(train_cfg.total_steps, start_steps=start_steps, early_env_steps=early)
+        self.last_saved = manager.latest_step()  # the newest checkpoint on disk, for a non-finite stop
+        self._row: dict[str, Any] = {}
+
+    def program(self, iteration: Any, state: Any) -> tuple[Any, Any]:
+        import jax
+
+        if iteration not in self._programs:
+            # Donating the state lets XLA update the replay buffer in place instead of copying it each
+            # iteration.
+            self._programs[iteration] = jax.jit(iteration, donate_argnums=0)
+        return self._programs[iteration], state
+
+    def to_host(self, tree: Any) -> Any:
+        import jax
+
+        return jax.device_get(tree)
+
+    def seeds(self) -> None:
+        return None
+
+    def evaluate(self, state: Any, env_steps: int) -> dict[str, Any]:
+        import jax
+
+        from mjx_safe_sac.training import periodic_eval
+
+        key = periodic_eval.eval_key(self.cfg.train.seed, env_steps)
+        return jax.device_get(self._evaluate(state.agent.actor_params, key))
+
+    def on_early_phase_end(self, env_steps: int) -> None:
+        self.progress.restart(env_steps)  # the main phase's pace, not the early one's
+
+    def on_row(self, record: Record) -> None:
+        from mjx_safe_sac.training.train import completed_episodes
+
+        episodes = completed_episodes(record.episodes, record.env_steps_before, self.cfg.train.num_envs)
+        self._row = self.logger.log(record.row(), episodes)
+
+    def on_progress(self, record: Record) -> None:
+        if not self.quiet:
+            self.progress.line(self._row, self._row["env_steps_per_s"], self._row["updates_per_s"])
+
+    def stops(self, state: Any, record: Record) -> bool:
+        return False
+
+    def sync_logs(self) -> None:
+        self.logger.sync()
+
+    def on_checkpoint(self, state: Any, record: Record) -> Any:
+        from mjx_safe_sac.training import checkpoint, distributed
+
+        host_state = distributed.host_copy(state)  # on every process: it gathers the shards
+        if self._main_process:
+            self.last_saved = checkpoint.save_checkpoint(self.manager, host_state, self._saved_config)
+        return state
 
 
 class _NoWrites:

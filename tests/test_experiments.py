@@ -412,7 +412,8 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path, capsy
     proc.wait()
     record = json.loads((part / EXPERIMENT_FILE).read_text())
     assert [c["status"] for c in record["configurations"]] == ["done", "running"]
-    # A seed whose config.json no longer matches what the experiment expands to is refused, untouched.
+    # A seed whose config.json no longer matches what the experiment expands to (in a field train.py's
+    # --resume may not change either) is refused, untouched.
     config_file = part / "lagrangian" / "seed1" / "config.json"
     original = config_file.read_text()
     edited = json.loads(original)
@@ -423,7 +424,7 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path, capsy
     with pytest.raises(SystemExit) as exc:
         main(["--resume", str(part), "--quiet"])
     err = capsys.readouterr().err
-    assert exc.value.code == 2 and "sac.alpha was 0.3" in err, err
+    assert exc.value.code == 2 and "config.json: alpha: cannot change on resume (0.3 in the" in err, err
     assert (part / "lagrangian" / "seed1" / "metrics.jsonl").read_bytes() == rows_before
     config_file.write_text(original)
     # The killed sitting's wall-clock, as its checkpoint carries it: the resumed configuration counts it.

@@ -14,15 +14,11 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from mjx_safe_sac.training.loop import Hooks, NonFiniteError, Record
 from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE, Pace, duration
 
 if TYPE_CHECKING:
-    from mjx_safe_sac.config import Config
     from mjx_safe_sac.training.experiment_plan import Group, Plan
-
-
-class NonFiniteError(RuntimeError):
-    """A seed's losses or parameters went NaN/Inf (train.py's guard flag, ``all_finite``)."""
 
 
 class ResumeError(RuntimeError):
@@ -188,13 +184,12 @@ def _start_afresh(group: Group, dirs: list[Path]) -> None:
         _write_json(d / CONFIG_FILE, group.seed_config(seed).to_dict())
 
 
-def _check_same_configs(group: Group, dirs: list[Path]) -> None:
+def _check_same_configs(group: Group, dirs: list[Path], done_env_steps: int) -> None:
     """Refuse to continue a configuration whose seeds' config.json (written when it started) differs from
-    what the experiment expands to now (a changed default, an edited file): the run would not be the one
-    its checkpoint came from. Fields the file lacks read as their defaults, as everywhere."""
-    import dataclasses
-
-    from mjx_safe_sac.config import Config, ConfigError
+    what the experiment expands to now (a changed default, an edited file) in a field a resume may not
+    change (``config.check_resumable``, train.py's check): the run would not be the one its checkpoint
+    came from. Fields the file lacks read as their defaults, as everywhere."""
+    from mjx_safe_sac.config import Config, ConfigError, check_resumable
 
     for seed, d in zip(group.seeds, dirs):
         path = d / CONFIG_FILE
@@ -202,18 +197,10 @@ def _check_same_configs(group: Group, dirs: list[Path]) -> None:
             written = Config.from_dict(json.loads(path.read_text()))
         except (OSError, ValueError, ConfigError, TypeError) as exc:
             raise ResumeError(f"--resume: {path}: unreadable ({exc})") from None
-        now = group.seed_config(seed)
-        for section in ("env", "sac", "train"):
-            for f in dataclasses.fields(getattr(now, section)):
-                was, value = (
-                    getattr(getattr(written, section), f.name),
-                    getattr(getattr(now, section), f.name),
-                )
-                if was != value and f.name != "total_steps":  # rewritten to the steps run once done
-                    raise ResumeError(
-                        f"--resume: {path}: {section}.{f.name} was {was!r} when the run started, the "
-                        f"experiment now gives {value!r}; the run would not be the checkpointed one"
-                    )
+        try:
+            check_resumable(written, group.seed_config(seed), done_env_steps)
+        except ConfigError as exc:
+            raise ResumeError(f"--resume: {path}: {exc}") from None
 
 
 def run_group(
@@ -225,25 +212,27 @@ def run_group(
     checkpoint_every: int = 1000,
     resume: bool = False,
 ) -> dict:
-    """Train all seeds of one configuration as one vmapped, jitted program; write one run dir per seed.
+    """Train all seeds of one configuration as one vmapped, jitted program (``loop.run_loop`` with the
+    hooks of ``_SeedGroup``); write one run dir per seed.
 
     With an episode stop, a seed that has finished its episodes stops there (its parameters and
     config.json written at that step, no rows after it) and leaves the program at the next checkpoint,
     where the others go on recompiled for the smaller seed axis: its slots go to the seeds still short,
-    instead of to training that no table counts. Every
-    ``checkpoint_every`` iterations the seeds still training are checkpointed in ROOT/CONFIG/checkpoints
-    (the newest kept, all removed once the configuration is done). With ``resume``, a configuration with a
-    checkpoint continues from it, its seeds' rows cut back to it; one without starts afresh."""
+    instead of to training that no table counts. Every ``checkpoint_every`` iterations the seeds still
+    training are checkpointed in ROOT/CONFIG/checkpoints (the newest kept, all removed once the
+    configuration is done). With ``resume``, a configuration with a checkpoint continues from it, its
+    seeds' rows cut back to it; one without starts afresh."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from mjx_safe_sac.training import checkpoint, periodic_eval
+    from mjx_safe_sac.training import checkpoint
     from mjx_safe_sac.training import metrics as metrics_lib
-    from mjx_safe_sac.training.train import completed_episodes, make_trainer
+    from mjx_safe_sac.training.loop import run_loop
+    from mjx_safe_sac.training.train import make_trainer
 
     t_start = time.perf_counter()
-    tc = group.config.train
+    train_cfg = group.config.train
     columns = metrics_lib.episode_columns(group.config.env.cost_noise)  # of episodes.csv
     dirs = [group.run_dir(plan.root, s) for s in group.seeds]
     group_dir = plan.root / group.name
@@ -253,17 +242,16 @@ def run_group(
         _start_afresh(group, dirs)
 
     trainer = make_trainer(group.config)
-    # The seeds' evaluations during training, as train.py's (its own keys per seed), as one vmapped program.
-    evaluate = jax.jit(jax.vmap(periodic_eval.make_evaluate(group.config))) if tc.eval_every else None
     # Positions (in group.seeds) of the seeds still training, and what each finished seed ran.
     active = list(range(len(group.seeds)))
     finished: dict[int, dict[str, int]] = {}
+    episodes = {i: 0 for i in active}  # each seed's episodes so far
     # Training and wall-clock time of earlier sittings, carried in the checkpoint, so that a configuration
     # resumed across sessions reports its whole cost.
     done_iterations, earlier_train_s, earlier_wall_s = 0, 0.0, 0.0
     if saved:
-        _check_same_configs(group, dirs)
         step = saved[-1]
+        _check_same_configs(group, dirs, step * train_cfg.env_steps_per_iteration)
         try:
             meta = checkpoint.read_meta(group_dir, step)
             active = [int(i) for i in meta["config"].get("active", active)]
@@ -278,6 +266,7 @@ def run_group(
             )
             state = checkpoint.restore_checkpoint(group_dir, step, template, meta)
             for j, i in enumerate(active):
+                episodes[i] = meta["episodes"][j]
                 keep_metrics = metrics_lib.metrics_rows_to_keep(dirs[i], step)
                 keep_episodes = metrics_lib.episode_rows_to_keep(
                     dirs[i], meta["env_steps"], meta["episodes"][j], columns
@@ -302,50 +291,15 @@ def run_group(
         state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
         del states
 
-    # An early phase (train.early_env_steps) runs its own program; the main one compiles when it ends.
-    early = group.config.early_phase()
-
-    def compile_program(real_state: Any, phase: Config) -> tuple[Any, Any, float]:
-        """``phase``'s iteration (the early phase's or the main one) compiled for the seeds of
-        ``real_state`` (its leading axis), padded to the slots the devices take with copies of the last
-        seed (computed, never written)."""
-        n = len(jax.tree.leaves(real_state)[0])
-        slots, sharding = seed_sharding(n)
-        if slots > n:
-            real_state = jax.tree.map(lambda x: jnp.concatenate([x] + [x[-1:]] * (slots - n)), real_state)
-        if sharding is not None:
-            real_state = jax.device_put(real_state, sharding)
-        t = time.perf_counter()
-        shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
-        # Donating the state lets XLA update the replay buffers in place instead of copying them.
-        iteration = trainer.early_iteration if phase is early else trainer.iteration
-        program = jax.jit(jax.vmap(iteration), donate_argnums=0, **shardings).lower(real_state)
-        return program.compile(), real_state, time.perf_counter() - t
-
     # The first program's seed slots and devices, for the record (later ones only have fewer seeds).
     first_slots, first_sharding = seed_sharding(len(active))
     if not quiet:
         where = f" over {len(first_sharding.mesh.devices)} devices" if first_sharding is not None else ""
         print(
-            f"[{label}] {len(active)} seeds x {tc.num_envs} envs as one program{where}; compiling...",
+            f"[{label}] {len(active)} seeds x {train_cfg.num_envs} envs as one program{where}; compiling...",
             flush=True,
         )
-    steps = done_iterations * tc.env_steps_per_iteration
-    phase = early if tc.in_early_phase(steps) else group.config  # never early without an early phase
-    iteration, state, compile_s = compile_program(state, phase)
-
-    def real(tree: Any, keep: Any = None) -> Any:
-        """The seeds still training of a padded tree (or those of them at positions ``keep``)."""
-        index = slice(len(active)) if keep is None else jnp.asarray(keep)
-        return jax.tree.map(lambda x: x[index], tree)
-
-    def write_final(i: int, agent: Any, env_steps: int, episodes: int) -> None:
-        checkpoint.save_params(dirs[i] / checkpoint.PARAMS_FILE, agent)
-        # The env steps it ran: the config then says how long this run trained.
-        _write_json(dirs[i] / CONFIG_FILE, group.seed_config(group.seeds[i], total_steps=env_steps).to_dict())
-        finished[i] = {"env_steps": env_steps, "episodes": episodes}
-
-    purge = done_iterations * tc.env_steps_per_iteration + 1 if done_iterations else None
+    purge = done_iterations * train_cfg.env_steps_per_iteration + 1 if done_iterations else None
     loggers = {
         i: metrics_lib.RunLogger(dirs[i], tensorboard=tensorboard, purge_step=purge, columns=columns)
         for i in active
@@ -353,128 +307,56 @@ def run_group(
     progress = GroupProgress(
         label,
         plan.episodes,
-        tc.total_steps,
+        train_cfg.total_steps,
         quiet,
         resumed=done_iterations > 0,
-        early_env_steps=tc.early_env_steps if early else 0,
+        early_env_steps=train_cfg.early_env_steps if group.config.early_phase() else 0,
     )
-    rates: list[tuple[float, float]] = []
     manager = checkpoint.open_manager(group_dir, keep=1)
+    run = _SeedGroup(
+        group,
+        label,
+        dirs,
+        active,
+        finished,
+        episodes,
+        loggers,
+        progress,
+        manager,
+        quiet,
+        episode_stop=plan.episodes,
+        earlier_s=(earlier_train_s, earlier_wall_s),
+        t_start=t_start,
+    )
     try:
-        t_train = t_last = time.perf_counter()
-        recompile_s = 0.0
-        for _ in range(done_iterations, tc.num_iterations):
-            if phase is early and not tc.in_early_phase(steps):
-                phase = group.config
-                if not quiet:
-                    print(
-                        f"[{label}] the early phase ends at {steps:,} env steps; recompiling...", flush=True
-                    )
-                iteration, state, more_s = compile_program(real(state), phase)
-                compile_s += more_s
-                recompile_s += more_s
-                t_last = time.perf_counter()
-                progress.restart()
-            state, metrics, episodes = iteration(state)
-            metrics, episodes = jax.device_get(real((metrics, episodes)))
-            now = time.perf_counter()
-            dt, t_last = now - t_last, now
-            learning = bool(metrics["learning"][0])
-            updates = phase.train.updates_per_iteration
-            rate = (tc.env_steps_per_iteration / dt, updates / dt if learning else 0.0)
-            rates.append(rate)
-            # Positions of the seeds still training: a finished one is computed until the next checkpoint
-            # drops it from the program, and nothing of it is written, checked or counted.
-            training = [j for j, i in enumerate(active) if i not in finished]
-            evaluated: dict[str, Any] = {}
-            if evaluate is not None and periodic_eval.due(
+        try:
+            state, done_iterations = run_loop(
                 group.config,
-                steps,
-                steps + tc.env_steps_per_iteration,
-                done_iterations + 1 == tc.num_iterations,
-            ):
-                keys = jnp.stack(
-                    [
-                        periodic_eval.eval_key(group.seeds[i], steps + tc.env_steps_per_iteration)
-                        for i in active
-                    ]
-                )
-                evaluated = jax.device_get(evaluate(real(state.agent.actor_params), keys))
-                evaluated["eval/wall_time"] = np.full(len(active), time.perf_counter() - now)
-                t_last = time.perf_counter()
-            for j in training:
-                i = active[j]
-                row = {k: v[j] for k, v in metrics.items()}
-                row.update(env_steps_per_s=rate[0], updates_per_s=rate[1], wall_time=dt)
-                row.update({k: v[j] for k, v in evaluated.items()})
-                loggers[i].log(row, completed_episodes(_seed_slice(episodes, j), steps, tc.num_envs))
-            steps += tc.env_steps_per_iteration
-            done_iterations += 1
-            if "all_finite" in metrics:
-                bad = [group.seeds[active[j]] for j in training if not metrics["all_finite"][j]]
-                if bad:
-                    raise NonFiniteError(
-                        f"{label}: seeds {bad} went non-finite at iteration {done_iterations}"
-                    )
-            if done_iterations % tc.log_every == 0 or evaluated:
-                seen = {**metrics, **evaluated}
-                progress.line({k: v[training] for k, v in seen.items()}, rate)
-            episodes_now = [int(e) for e in metrics["cum_episodes"]]
-            if plan.episodes is not None:
-                done = [j for j in training if episodes_now[j] >= plan.episodes]
-                if done:
-                    agents = jax.device_get(real(state.agent))
-                    for j in done:
-                        write_final(active[j], _seed_slice(agents, j), steps, episodes_now[j])
-                        loggers.pop(active[j]).close()
-                    if not quiet and len(finished) < len(group.seeds):
-                        gone = ", ".join(str(group.seeds[active[j]]) for j in done)
-                        print(
-                            f"[{label}] seed{'s' if len(done) > 1 else ''} {gone} finished "
-                            f"{plan.episodes:,} episodes at {steps:,} env steps; it leaves the program at "
-                            "the next checkpoint",
-                            flush=True,
-                        )
-                if len(finished) == len(group.seeds):
-                    active = []
-                    break
-            if done_iterations % checkpoint_every == 0 and done_iterations < tc.num_iterations:
-                # Finished seeds leave the program here, so it recompiles (~18 s) at most once per
-                # checkpoint interval, and a resumed run has the shapes the uninterrupted one had.
-                keep = [j for j, i in enumerate(active) if i not in finished]
-                if len(keep) < len(active):
-                    state = real(state, keep)
-                    active = [active[j] for j in keep]
-                    if not quiet:
-                        go_on = f"{len(active)} seed{'s go' if len(active) > 1 else ' goes'} on"
-                        print(f"[{label}] {go_on}, recompiling...", flush=True)
-                    iteration, state, more_s = compile_program(state, phase)
-                    compile_s += more_s
-                    recompile_s += more_s  # not training time, nor the next iteration's
-                for logger in loggers.values():
-                    logger.sync()  # the rows a checkpoint vouches for are on disk before it is
-                now = time.perf_counter()
-                meta_config = {
-                    "group": group.name,
-                    "train_s": earlier_train_s + now - t_train - recompile_s,
-                    "wall_clock_s": earlier_wall_s + now - t_start,
-                    "active": active,
-                    "finished": {str(i): v for i, v in finished.items()},
-                }
-                checkpoint.save_checkpoint(manager, real(state), meta_config)
-                t_last = time.perf_counter()  # the next iteration's wall_time is its own
-        train_s = earlier_train_s + time.perf_counter() - t_train - recompile_s
-        if active:  # stopped by the step cap: the seeds still short of their episodes end here
-            agents = jax.device_get(real(state.agent))
-            for j, i in enumerate(active):
-                if i not in finished:
-                    write_final(i, _seed_slice(agents, j), steps, int(metrics["cum_episodes"][j]))
+                trainer,
+                state,
+                run,
+                start=done_iterations,
+                checkpoint_every=checkpoint_every,
+                checkpoint_at_end=False,  # a finished configuration keeps its run dirs, not its checkpoint
+            )
+        except NonFiniteError as exc:
+            raise NonFiniteError(exc.iteration, seeds=exc.seeds, where=label) from None
+        train_s = run.train_s()
+        steps = done_iterations * train_cfg.env_steps_per_iteration
+        # Stopped by the step cap: the seeds still short of their episodes end here.
+        short = [j for j, i in enumerate(run.active) if i not in finished]
+        if short:
+            agents = jax.device_get(run.active_seeds(state.agent))
+            for j in short:
+                i = run.active[j]
+                run.write_final(i, _seed_slice(agents, j), steps, episodes[i])
         steps_by_seed = [finished[i]["env_steps"] for i in range(len(group.seeds))]
         episodes_by_seed = [finished[i]["episodes"] for i in range(len(group.seeds))]
         if not quiet:
             print(
                 f"[{label}] done: {done_iterations:,} iterations; env steps per seed {steps_by_seed}, "
-                f"episodes per seed {episodes_by_seed}; {train_s:.0f} s training + {compile_s:.0f} s compiling",
+                f"episodes per seed {episodes_by_seed}; {train_s:.0f} s training + "
+                f"{run.compile_s:.0f} s compiling",
                 flush=True,
             )
     finally:
@@ -483,12 +365,13 @@ def run_group(
             logger.close()
     # Finished: its run directories hold everything; the checkpoint (the whole buffer of every seed) goes.
     shutil.rmtree(checkpoint.checkpoint_dir(group_dir), ignore_errors=True)
+    rates = run.rates
     learning_rates = [r for r in rates if r[1] > 0] or rates
     return {
         "wall_clock_s": earlier_wall_s + time.perf_counter() - t_start,
         "devices": 1 if first_sharding is None else len(first_sharding.mesh.devices),
         "seed_slots": first_slots,
-        "compile_s": compile_s,
+        "compile_s": run.compile_s,
         "train_s": train_s,
         "iterations": done_iterations,
         "env_steps_per_seed": steps_by_seed,
@@ -499,6 +382,198 @@ def run_group(
         # Median over the learning iterations; it rises as finished seeds leave the program.
         "updates_per_s_per_seed": float(np.median([r[1] for r in learning_rates])),
     }
+
+
+class _SeedGroup(Hooks):
+    """``loop.run_loop``'s hooks for one configuration's seeds vmapped as one program.
+
+    ``active`` are the positions (in ``group.seeds``) of the seeds in the program, in its seed axis; the
+    program pads them to the slots the devices take (copies of the last seed: computed, never written).
+    A seed that has finished its episodes (``finished``) stays in the program, unwritten, until the next
+    checkpoint drops it; the rows the loop sees (``to_host``) are those of the seeds still training."""
+
+    def __init__(
+        self,
+        group: Group,
+        label: str,
+        dirs: list[Path],
+        active: list[int],
+        finished: dict[int, dict[str, int]],
+        episodes: dict[int, int],
+        loggers: dict[int, Any],
+        progress: GroupProgress,
+        manager: Any,
+        quiet: bool,
+        episode_stop: int | None,
+        earlier_s: tuple[float, float],
+        t_start: float,
+    ) -> None:
+        import jax
+
+        from mjx_safe_sac.training import periodic_eval
+
+        self.group, self.label, self.dirs, self.quiet = group, label, dirs, quiet
+        self.active, self.finished, self.episodes = active, finished, episodes
+        self.loggers, self.progress, self.manager = loggers, progress, manager
+        self.episode_stop = episode_stop  # each seed stops at this many episodes (None: at the step cap)
+        # The seeds' evaluations during training, as train.py's (its own keys per seed), vmapped.
+        make = periodic_eval.make_evaluate(group.config)
+        self._evaluate = jax.jit(jax.vmap(make)) if group.config.train.eval_every else None
+        self._program: Any = None
+        self._compiled_for: tuple | None = None  # (the iteration, the active seeds) it was compiled for
+        self._training: list[int] = []  # positions in ``active`` of the seeds whose rows are written
+        self.compile_s = 0.0
+        self.rates: list[tuple[float, float]] = []  # (env steps/s, updates/s) of every iteration
+        # Training and wall-clock time of earlier sittings (the checkpoint's), and when this one started.
+        self.earlier_train_s, self.earlier_wall_s = earlier_s
+        self.t_start, self.t_train = t_start, time.perf_counter()
+
+    def train_s(self) -> float:
+        """Training time so far, earlier sittings' included; compiling is not training."""
+        return self.earlier_train_s + time.perf_counter() - self.t_train - self.compile_s
+
+    def active_seeds(self, tree: Any, keep: Any = None) -> Any:
+        """The active seeds of a padded tree (or those of them at positions ``keep``)."""
+        import jax
+        import jax.numpy as jnp
+
+        index = slice(len(self.active)) if keep is None else jnp.asarray(keep)
+        return jax.tree.map(lambda x: x[index], tree)
+
+    def program(self, iteration: Any, state: Any) -> tuple[Any, Any]:
+        """``iteration`` vmapped and compiled for the active seeds, recompiled when the phase or the
+        seeds changed; the state padded to the slots and placed on the devices."""
+        import jax
+        import jax.numpy as jnp
+
+        if self._compiled_for == (iteration, tuple(self.active)):
+            return self._program, state
+        n = len(self.active)
+        state = self.active_seeds(state)
+        slots, sharding = seed_sharding(n)
+        if slots > n:
+            state = jax.tree.map(lambda x: jnp.concatenate([x] + [x[-1:]] * (slots - n)), state)
+        if sharding is not None:
+            state = jax.device_put(state, sharding)
+        t = time.perf_counter()
+        shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
+        # Donating the state lets XLA update the replay buffers in place instead of copying them.
+        lowered = jax.jit(jax.vmap(iteration), donate_argnums=0, **shardings).lower(state)
+        self._program = lowered.compile()
+        self.compile_s += time.perf_counter() - t  # not training time, nor the next iteration's
+        self._compiled_for = (iteration, tuple(self.active))
+        return self._program, state
+
+    def to_host(self, tree: Any) -> Any:
+        import jax
+        import numpy as np
+
+        # A finished seed is computed until the next checkpoint drops it from the program, and nothing of
+        # it is written, checked or counted.
+        self._training = [j for j, i in enumerate(self.active) if i not in self.finished]
+        host = jax.device_get(self.active_seeds(tree))
+        return jax.tree.map(lambda x: np.asarray(x)[self._training], host)
+
+    def seeds(self) -> list[int]:
+        return [self.group.seeds[self.active[j]] for j in self._training]
+
+    def evaluate(self, state: Any, env_steps: int) -> dict[str, Any]:
+        import jax
+        import jax.numpy as jnp
+        import numpy as np
+
+        from mjx_safe_sac.training import periodic_eval
+
+        keys = jnp.stack([periodic_eval.eval_key(self.group.seeds[i], env_steps) for i in self.active])
+        evaluated = jax.device_get(self._evaluate(self.active_seeds(state.agent.actor_params), keys))
+        return {k: np.asarray(v)[self._training] for k, v in evaluated.items()}
+
+    def on_early_phase_end(self, env_steps: int) -> None:
+        if not self.quiet:
+            print(
+                f"[{self.label}] the early phase ends at {env_steps:,} env steps; recompiling...", flush=True
+            )
+        self.progress.restart()
+
+    def on_row(self, record: Record) -> None:
+        from mjx_safe_sac.training.train import completed_episodes
+
+        timing = record.timing
+        self.rates.append((timing["env_steps_per_s"], timing["updates_per_s"]))
+        num_envs = self.group.config.train.num_envs
+        for position, j in enumerate(self._training):
+            i = self.active[j]
+            episodes = completed_episodes(
+                _seed_slice(record.episodes, position), record.env_steps_before, num_envs
+            )
+            self.loggers[i].log(record.row(position), episodes)
+            self.episodes[i] = int(record.metrics["cum_episodes"][position])
+
+    def on_progress(self, record: Record) -> None:
+        rate = (record.timing["env_steps_per_s"], record.timing["updates_per_s"])
+        self.progress.line({**record.metrics, **record.evaluation}, rate)
+
+    def stops(self, state: Any, record: Record) -> bool:
+        """The episode stop: a seed that has finished its episodes writes its final files here; all of
+        them finished, the configuration stops."""
+        import jax
+
+        if self.episode_stop is None:
+            return False
+        done = [p for p, j in enumerate(self._training) if self.episodes[self.active[j]] >= self.episode_stop]
+        if done:
+            agents = jax.device_get(self.active_seeds(state.agent))
+            for p in done:
+                j = self._training[p]
+                i = self.active[j]
+                self.write_final(i, _seed_slice(agents, j), record.env_steps, self.episodes[i])
+                self.loggers.pop(i).close()
+            if not self.quiet and len(self.finished) < len(self.group.seeds):
+                gone = ", ".join(str(self.group.seeds[self.active[self._training[p]]]) for p in done)
+                print(
+                    f"[{self.label}] seed{'s' if len(done) > 1 else ''} {gone} finished "
+                    f"{self.episode_stop:,} episodes at {record.env_steps:,} env steps; it leaves the "
+                    "program at the next checkpoint",
+                    flush=True,
+                )
+        return len(self.finished) == len(self.group.seeds)
+
+    def write_final(self, i: int, agent: Any, env_steps: int, episodes: int) -> None:
+        """Seed ``i``'s final files: its parameters, and its config.json with the env steps it ran (the
+        config then says how long this run trained)."""
+        from mjx_safe_sac.training import checkpoint
+
+        checkpoint.save_params(self.dirs[i] / checkpoint.PARAMS_FILE, agent)
+        seed_config = self.group.seed_config(self.group.seeds[i], total_steps=env_steps)
+        _write_json(self.dirs[i] / CONFIG_FILE, seed_config.to_dict())
+        self.finished[i] = {"env_steps": env_steps, "episodes": episodes}
+
+    def sync_logs(self) -> None:
+        for logger in self.loggers.values():
+            logger.sync()
+
+    def on_checkpoint(self, state: Any, record: Record) -> Any:
+        """Finished seeds leave the program here (the next iteration recompiles, ~18 s, at most once per
+        checkpoint interval, and a resumed run has the shapes the uninterrupted one had); then the seeds
+        still training are checkpointed."""
+        from mjx_safe_sac.training import checkpoint
+
+        keep = [j for j, i in enumerate(self.active) if i not in self.finished]
+        if len(keep) < len(self.active):
+            state = self.active_seeds(state, keep)
+            self.active[:] = [self.active[j] for j in keep]
+            if not self.quiet:
+                go_on = f"{len(self.active)} seed{'s go' if len(self.active) > 1 else ' goes'} on"
+                print(f"[{self.label}] {go_on}, recompiling...", flush=True)
+        meta_config = {
+            "group": self.group.name,
+            "train_s": self.train_s(),
+            "wall_clock_s": self.earlier_wall_s + time.perf_counter() - self.t_start,
+            "active": self.active,
+            "finished": {str(i): v for i, v in self.finished.items()},
+        }
+        checkpoint.save_checkpoint(self.manager, self.active_seeds(state), meta_config)
+        return state
 
 
 class GroupProgress:

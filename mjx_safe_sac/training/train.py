@@ -9,7 +9,8 @@ One iteration, top to bottom:
      ``early_env_steps``, the early phase's own number: a second program, which the host loop picks);
   4. reduce the iteration's metrics on the device.
 The whole training state is one pytree, so it can be checkpointed whole and vmapped over seeds.
-The Python loop around it (in the CLI) only logs and saves.
+The host loop around it (``loop.run_loop``, for train.py and for an experiment's seeds) picks the
+phase's program, logs, evaluates and checkpoints.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.sharding import PartitionSpec
 
 from mjx_safe_sac.agents.losses import (
     AgentState,
@@ -152,11 +154,11 @@ def make_trainer(cfg: Config) -> Trainer:
     With ``train.early_env_steps`` > 0 there is a second iteration, ``early_iteration``, which differs only
     in its number of updates and lambda's clock; the caller runs it while ``TrainConfig.in_early_phase``."""
     env = env_lib.SafeReachEnv(cfg.env)
-    sac, tc = cfg.sac, cfg.train
-    n_envs, n_steps = tc.num_envs, tc.vector_steps_per_iteration
-    n_devices = tc.devices
+    sac, train_cfg = cfg.sac, cfg.train
+    n_envs, n_steps = train_cfg.num_envs, train_cfg.vector_steps_per_iteration
+    n_devices = train_cfg.devices
     axis = DEVICE_AXIS if n_devices > 1 else None
-    local_envs, local_capacity = n_envs // n_devices, tc.buffer_size // n_devices
+    local_envs, local_capacity = n_envs // n_devices, train_cfg.buffer_size // n_devices
     local_batch = sac.batch_size // n_devices
     cost_rows = sac.cost_batch_rows(local_batch)  # 0: uniform batches
     relabel_rows = sac.relabel_batch_rows(local_batch)  # 0: no counterfactual obstacle phases
@@ -166,7 +168,7 @@ def make_trainer(cfg: Config) -> Trainer:
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)  # the actor's
     per_link = sac.per_link_lambda
-    learning_starts = max(tc.warmup_steps, sac.batch_size)
+    learning_starts = max(train_cfg.warmup_steps, sac.batch_size)
     noisy = cfg.env.cost_noise != "none"
     # The episode records: the true counts, and with cost noise the observed (noisy) violation count too.
     episode_keys = EPISODE_KEYS + ((env_lib.OBSERVED_VIOLATIONS,) if noisy else ())
@@ -200,7 +202,7 @@ def make_trainer(cfg: Config) -> Trainer:
         k_policy, k_random = jax.random.split(key)
         policy_action, _ = sample_action(nets.actor, actor_params, env_state.obs, k_policy)
         random_action = jax.random.uniform(k_random, policy_action.shape, minval=-1.0, maxval=1.0)
-        action = jnp.where(env_steps < tc.warmup_steps, random_action, policy_action)  # (N, 6)
+        action = jnp.where(env_steps < train_cfg.warmup_steps, random_action, policy_action)  # (N, 6)
         next_state = jax.vmap(env.step)(env_state, action)
         # Per link: each point of L's own indicator, from the observation the step scored (its any is the
         # env's cost; Config rules out cost noise here, so these are the true costs).
@@ -327,10 +329,11 @@ def make_trainer(cfg: Config) -> Trainer:
 
     # Split over devices: what each device keeps for itself (buffer, envs, key) has a leading device
     # axis, sharded; the agent, counters and totals are replicated.
-    P = jax.sharding.PartitionSpec
     own_fields = ("buffer", "env_state", "key")
+    replicated, sharded = PartitionSpec(), PartitionSpec(axis)
     specs = TrainState(
-        agent=P(), buffer=P(axis), env_state=P(axis), key=P(axis), env_steps=P(), iteration=P(), totals=P()
+        agent=replicated, buffer=sharded, env_state=sharded, key=sharded, env_steps=replicated,
+        iteration=replicated, totals=replicated,
     )  # fmt: skip
     mesh = device_mesh(n_devices) if axis is not None else None
 
@@ -351,7 +354,11 @@ def make_trainer(cfg: Config) -> Trainer:
         # step (the agent, counters, metrics and episodes are replicated by construction: pmean'd gradients,
         # psum'd counts, gathered records).
         return jax.shard_map(
-            per_device, mesh=mesh, in_specs=(specs,), out_specs=(specs, P(), P()), check_vma=False
+            per_device,
+            mesh=mesh,
+            in_specs=(specs,),
+            out_specs=(specs, replicated, replicated),
+            check_vma=False,
         )
 
     def build_iteration(phase: Config) -> Iteration:
@@ -369,7 +376,9 @@ def make_trainer(cfg: Config) -> Trainer:
     sharding = None
     if mesh is not None:
         sharding = jax.tree.map(
-            lambda spec: jax.sharding.NamedSharding(mesh, spec), specs, is_leaf=lambda x: isinstance(x, P)
+            lambda spec: jax.sharding.NamedSharding(mesh, spec),
+            specs,
+            is_leaf=lambda x: isinstance(x, PartitionSpec),
         )
     early = cfg.early_phase()
     return Trainer(
