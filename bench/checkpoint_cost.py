@@ -45,17 +45,19 @@ def main() -> None:
     from mjx_safe_sac.training.train import make_trainer
 
     cfg = Config()
-    tc = cfg.train
+    train_cfg = cfg.train
     trainer = make_trainer(cfg)
     iteration = jax.jit(trainer.iteration, donate_argnums=0)
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(tc.seed))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(train_cfg.seed))
     t0 = time.perf_counter()
     state, metrics, _ = iteration(state)
     jax.block_until_ready(metrics)
     print(f"compile + first iteration: {time.perf_counter() - t0:.1f} s", flush=True)
 
     # Fill the buffer (or just get past warm-up), then time learning iterations.
-    target = tc.buffer_size if args.fill else tc.warmup_steps + tc.env_steps_per_iteration
+    target = (
+        train_cfg.buffer_size if args.fill else train_cfg.warmup_steps + train_cfg.env_steps_per_iteration
+    )
     while int(state.buffer.size) < target:
         state, metrics, _ = iteration(state)
     times = []
@@ -66,9 +68,9 @@ def main() -> None:
         times.append(time.perf_counter() - t)
     it_s = statistics.median(times)
     print(
-        f"buffer {int(state.buffer.size):,}/{tc.buffer_size:,} transitions after {int(state.iteration)} "
-        f"iterations; one learning iteration ({tc.env_steps_per_iteration} env steps, "
-        f"{tc.updates_per_iteration} updates): {it_s * 1e3:.1f} ms (median of {len(times)})",
+        f"buffer {int(state.buffer.size):,}/{train_cfg.buffer_size:,} transitions after {int(state.iteration)} "
+        f"iterations; one learning iteration ({train_cfg.env_steps_per_iteration} env steps, "
+        f"{train_cfg.updates_per_iteration} updates): {it_s * 1e3:.1f} ms (median of {len(times)})",
         flush=True,
     )
 
@@ -85,7 +87,7 @@ def main() -> None:
             saves.append(time.perf_counter() - t)
         manager.close()
         apparent, on_disk = disk_usage(checkpoint.checkpoint_dir(run_dir) / str(step))
-        template = jax.eval_shape(trainer.init, jax.random.PRNGKey(tc.seed))
+        template = jax.eval_shape(trainer.init, jax.random.PRNGKey(train_cfg.seed))
         meta = checkpoint.read_meta(run_dir, step)
         t = time.perf_counter()
         restored = checkpoint.restore_checkpoint(run_dir, step, template, meta)
@@ -94,13 +96,13 @@ def main() -> None:
 
     state_bytes = sum(x.nbytes for x in jax.tree.leaves(state))
     save_s = statistics.median(saves)
-    train_between = tc.checkpoint_every * it_s
+    train_between = train_cfg.checkpoint_every * it_s
     print(f"training state in memory: {state_bytes / 2**20:.1f} MiB")
     print(f"checkpoint: {apparent / 2**20:.1f} MiB in its files, {on_disk / 2**20:.1f} MiB on disk (du)")
     print(f"one save: {save_s:.2f} s (median of {len(saves)}: {', '.join(f'{s:.2f}' for s in saves)})")
     print(f"one restore: {restore_s:.2f} s")
     print(
-        f"overhead at --checkpoint-every {tc.checkpoint_every} ({tc.checkpoint_every * tc.env_steps_per_iteration:,} "
+        f"overhead at --checkpoint-every {train_cfg.checkpoint_every} ({train_cfg.checkpoint_every * train_cfg.env_steps_per_iteration:,} "
         f"env steps, {train_between:.1f} s of training): {100 * save_s / (train_between + save_s):.1f}% of wall time"
     )
 

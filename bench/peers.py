@@ -72,9 +72,8 @@ def ours(num_envs, updates_per_step, fill, timed_iterations):
         state, metrics, _ = iteration(state)
     jax.block_until_ready(state)
     dt = time.perf_counter() - t
-    tc = train
-    steps = timed_iterations * tc.env_steps_per_iteration
-    updates = timed_iterations * tc.updates_per_iteration
+    steps = timed_iterations * train.env_steps_per_iteration
+    updates = timed_iterations * train.updates_per_iteration
     return {"env_steps_per_s": steps / dt, "updates_per_s": updates / dt,
             "buffer_size_after": int(state.buffer.size), "seconds": dt}
 

@@ -70,9 +70,9 @@ for _ in range(iters):
     state, metrics, _ = step(state)
 jax.block_until_ready(state)
 dt = (time.perf_counter() - t) / iters
-tc = cfg.train
+train_cfg = cfg.train
 print(json.dumps({"devices": jax.device_count(), "seconds_per_iteration": dt,
-                  "env_steps_per_s": tc.env_steps_per_iteration / dt, "updates_per_s": tc.updates_per_iteration / dt}))
+                  "env_steps_per_s": train_cfg.env_steps_per_iteration / dt, "updates_per_s": train_cfg.updates_per_iteration / dt}))
 """
 
 

@@ -52,18 +52,21 @@ def iteration_rate(cfg: Config, iterations: int) -> tuple[float, float]:
     trainer = make_trainer(cfg)
     iteration = jax.jit(trainer.iteration, donate_argnums=0)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    tc = cfg.train
-    warm = -(-max(tc.warmup_steps, cfg.sac.batch_size) // tc.env_steps_per_iteration) + 2
+    train_cfg = cfg.train
+    warm = -(-max(train_cfg.warmup_steps, cfg.sac.batch_size) // train_cfg.env_steps_per_iteration) + 2
     for _ in range(warm):
         state, metrics, _ = iteration(state)
     jax.block_until_ready(state)
-    assert tc.updates_per_iteration == 0 or bool(metrics["learning"])
+    assert train_cfg.updates_per_iteration == 0 or bool(metrics["learning"])
     t = time.perf_counter()
     for _ in range(iterations):
         state, metrics, _ = iteration(state)
     jax.block_until_ready(state)
     dt = time.perf_counter() - t
-    return iterations * tc.env_steps_per_iteration / dt, iterations * tc.updates_per_iteration / dt
+    return (
+        iterations * train_cfg.env_steps_per_iteration / dt,
+        iterations * train_cfg.updates_per_iteration / dt,
+    )
 
 
 def dense_flops(cfg: Config) -> float:
@@ -168,14 +171,17 @@ def main() -> None:
         )
     except ConfigError as exc:
         parser.error(str(exc))
-    tc = base.train
+    train_cfg = base.train
     variants = {
         "full iteration": base,
         "collect only (no updates)": dataclasses.replace(
-            base, train=dataclasses.replace(tc, updates_per_step=0.0)
+            base, train=dataclasses.replace(train_cfg, updates_per_step=0.0)
         ),
         "updates-dominated (1 update per env step)": dataclasses.replace(
-            base, train=dataclasses.replace(tc, steps_per_iteration=1, updates_per_step=float(args.num_envs))
+            base,
+            train=dataclasses.replace(
+                train_cfg, steps_per_iteration=1, updates_per_step=float(args.num_envs)
+            ),
         ),
     }
     results: dict = {
@@ -183,14 +189,14 @@ def main() -> None:
         "protocol": args.protocol,
         "method": args.method,
         "config": {
-            "steps_per_iteration": tc.vector_steps_per_iteration,
-            "updates_per_step": tc.updates_per_vector_step,
-            "buffer_size": tc.buffer_size,
+            "steps_per_iteration": train_cfg.vector_steps_per_iteration,
+            "updates_per_step": train_cfg.updates_per_vector_step,
+            "buffer_size": train_cfg.buffer_size,
         },
     }
     print(
         f"{args.num_envs} envs, protocol {args.protocol} ({args.method}), batch {base.sac.batch_size}, "
-        f"hidden {base.sac.hidden_sizes}, buffer {tc.buffer_size:,}"
+        f"hidden {base.sac.hidden_sizes}, buffer {train_cfg.buffer_size:,}"
     )
     print(f"{'configuration':36s} {'env-steps/s':>12s} {'updates/s':>10s}")
     for name, cfg in variants.items():
@@ -202,33 +208,33 @@ def main() -> None:
     analytic = dense_flops(base)
     peak = matmul_gflops()
     chain = chain_gflops(base.sac.batch_size, base.sac.hidden_sizes[0])
-    ups = results["updates-dominated (1 update per env step)"]["updates_per_s"]
+    updates_per_s = results["updates-dominated (1 update per env step)"]["updates_per_s"]
     results.update(
         update_flops_xla=xla,
         update_flops_analytic=analytic,
         matmul_gflops=peak,
         chain_gflops=chain,
-        update_gflops=xla * ups / 1e9,
+        update_gflops=xla * updates_per_s / 1e9,
     )
     print(
         f"\nFLOPs of one update: {xla / 1e6:.1f} M (XLA cost analysis), {analytic / 1e6:.1f} M (dense layers, analytic)"
     )
     print(
-        f"updates-only rate {ups:.1f}/s -> {xla * ups / 1e9:.1f} GFLOP/s; 1024x1024 f32 matmul here: {peak:.1f} GFLOP/s"
+        f"updates-only rate {updates_per_s:.1f}/s -> {xla * updates_per_s / 1e9:.1f} GFLOP/s; 1024x1024 f32 matmul here: {peak:.1f} GFLOP/s"
     )
     width = base.sac.hidden_sizes[0]
     print(
         f"a {base.sac.batch_size}x{width} @ {width}x{width} chain here: {chain:.1f} GFLOP/s; the update reaches "
-        f"{xla * ups / 1e9 / chain:.0%} of it"
+        f"{xla * updates_per_s / 1e9 / chain:.0%} of it"
     )
     print(
         f"ceiling at the 1024x1024 rate: {peak * 1e9 / xla:.0f} updates/s; at the chain's: {chain * 1e9 / xla:.0f}"
     )
 
-    inserts = insert_times(tc.buffer_size, tc.env_steps_per_iteration)
+    inserts = insert_times(train_cfg.buffer_size, train_cfg.env_steps_per_iteration)
     results["insert_seconds"] = inserts
     print(
-        f"\nring buffer insert of {tc.env_steps_per_iteration} transitions into {tc.buffer_size:,}: "
+        f"\nring buffer insert of {train_cfg.env_steps_per_iteration} transitions into {train_cfg.buffer_size:,}: "
         f"{inserts['10%'] * 1e3:.3f} ms at 10% full, {inserts['100%'] * 1e3:.3f} ms at 100% full"
     )
     if args.json:

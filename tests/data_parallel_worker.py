@@ -21,7 +21,8 @@ from mjx_safe_sac.config import Config, EnvConfig, SACConfig, TrainConfig  # noq
 from mjx_safe_sac.training.replay import Transition  # noqa: E402
 from mjx_safe_sac.training.train import DEVICE_AXIS, device_mesh, make_trainer  # noqa: E402
 
-P = jax.sharding.PartitionSpec
+# shard_map's specs: the agent and key on every device, a batch split over them.
+REPLICATED, SPLIT = jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec(DEVICE_AXIS)
 SAC = SACConfig(batch_size=64, hidden_sizes=(32, 32))
 OBS, ACT = 48, 6
 
@@ -66,7 +67,11 @@ def one_update_checks() -> dict:
             return new, metrics
 
         fn = jax.shard_map(
-            body, mesh=mesh, in_specs=(P(), P(DEVICE_AXIS), P()), out_specs=(P(), P()), check_vma=False
+            body,
+            mesh=mesh,
+            in_specs=(REPLICATED, SPLIT, REPLICATED),
+            out_specs=(REPLICATED, REPLICATED),
+            check_vma=False,
         )
         return jax.jit(fn)(agent, stacked, key)
 
@@ -94,7 +99,8 @@ def lambda_sum_check(agent, key: jax.Array, batch: Transition, mesh) -> dict:
     parallel = make_update(cfg, ACT, axis_name=DEVICE_AXIS, lambda_clock_scale=10.0)
     fn = jax.shard_map(
         lambda agent, batch, key: parallel(agent, jax.tree.map(lambda x: x[0], batch), key),
-        mesh=mesh, in_specs=(P(), P(DEVICE_AXIS), P()), out_specs=(P(), P()), check_vma=False,
+        mesh=mesh, in_specs=(REPLICATED, SPLIT, REPLICATED), out_specs=(REPLICATED, REPLICATED),
+        check_vma=False,
     )  # fmt: skip
     stacked = jax.tree.map(lambda x: jnp.stack([x, x]), batch)
     split, _ = jax.jit(fn)(agent, stacked, key)

@@ -296,13 +296,13 @@ def check_root(plan: Plan) -> None:
 
 def describe(plan: Plan) -> str:
     """The expansion, as --dry-run prints it."""
-    tc = plan.groups[0].config.train
+    train_cfg = plan.groups[0].config.train
     stop = f"{plan.episodes:,} episodes per seed, at most " if plan.episodes else ""
     lines = [
         f"experiment {plan.experiment.name}: {len(plan.groups)} configurations x {len(plan.groups[0].seeds)} "
         f"seeds = {len(plan.run_dirs())} runs under {plan.root}",
-        f"stop: {stop}{plan.total_steps:,} env steps per seed ({tc.num_iterations:,} iterations of "
-        f"{tc.env_steps_per_iteration} env steps and {tc.updates_per_iteration} updates, {tc.num_envs} envs)"
+        f"stop: {stop}{plan.total_steps:,} env steps per seed ({train_cfg.num_iterations:,} iterations of "
+        f"{train_cfg.env_steps_per_iteration} env steps and {train_cfg.updates_per_iteration} updates, {train_cfg.num_envs} envs)"
         if not plan.experiment.per_method
         else f"stop: {stop}the env steps shown per configuration",
     ]
