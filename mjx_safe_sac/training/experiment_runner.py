@@ -160,7 +160,7 @@ def _seed_slice(tree: Any, i: int) -> Any:
 
 def seed_sharding(num_seeds: int) -> tuple[int, Any]:
     """How many seed slots to run (``num_seeds`` padded to a multiple of the devices used) and the sharding
-    of the seed axis over the local devices (None on one device: today's single-device program)."""
+    of the seed axis over the local devices (None on one device: the plain single-device program)."""
     import jax
     import numpy as np
 

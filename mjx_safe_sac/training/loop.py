@@ -9,10 +9,11 @@ seeds vmapped (``experiment_runner``).
   5. evaluates the deterministic policy when ``periodic_eval.due`` (the ``eval/*`` columns);
   6. hands the iteration to the hooks to write, then to show (at ``log_every``, an evaluation, the end);
   7. stops early where the hooks say so (an experiment's episode stop);
-  8. every ``checkpoint_every`` iterations syncs the logs, then checkpoints (the rows a checkpoint vouches
-     for are on disk before it is).
-``wall_time`` is the iteration's own: the host's work for the previous row counts, compiling, evaluating
-and checkpointing do not.
+  8. every ``checkpoint_every`` iterations (and after the last, if asked) syncs the logs, then checkpoints
+     (the rows a checkpoint vouches for are on disk before it is).
+``wall_time`` runs from the end of the previous iteration (the host's work for its row counts) less what
+``Hooks.program`` took (an experiment compiles there; train.py's jit compiles inside its program's first
+call, which counts), an evaluation and a checkpoint.
 
 What differs between one run and seeds vmapped lives in its ``Hooks``: how a program is compiled and the
 state placed for it, which seeds' rows come back and where they go, what a checkpoint holds, an episode

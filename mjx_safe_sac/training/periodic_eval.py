@@ -1,8 +1,9 @@
 """Evaluation during training: the deterministic policy (tanh of the mean) on envs of its own.
 
-Every ``TrainConfig.eval_every`` env steps the trainer's host loop calls ``evaluate(actor_params, key)``:
-``eval_batch`` envs, each reset at a random obstacle phase, step until each has finished one episode (or
-the time limit), and the episodes' figures come back as ``eval/*`` metrics. Its keys come from the run's
+Every ``TrainConfig.eval_every`` env steps the host loop (``loop.run_loop``) calls
+``evaluate(actor_params, key)``: ``eval_batch`` envs, each reset at a random obstacle phase, step until
+each has finished one episode (or the time limit), and the episodes' figures come back as ``eval/*``
+metrics. Its keys come from the run's
 seed and the env-step count (``eval_key``), never from the training state's key, so training computes the
 same with evaluation on or off. ``eval.py`` measures a finished run the same way, with more episodes.
 """
