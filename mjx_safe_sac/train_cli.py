@@ -443,9 +443,6 @@ class _OneRun(Hooks):
 
         return jax.device_get(tree)
 
-    def seeds(self) -> None:
-        return None
-
     def evaluate(self, state: Any, env_steps: int) -> dict[str, Any]:
         import jax
 
@@ -466,9 +463,6 @@ class _OneRun(Hooks):
     def on_progress(self, record: Record) -> None:
         if not self.quiet:
             self.progress.line(self._row, self._row["env_steps_per_s"], self._row["updates_per_s"])
-
-    def stops(self, state: Any, record: Record) -> bool:
-        return False
 
     def sync_logs(self) -> None:
         self.logger.sync()
