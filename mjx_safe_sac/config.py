@@ -406,10 +406,10 @@ class SACConfig:
     # bootstraps on it nor gives the actor a gradient towards it.
     cost_critic_bound: bool = field(
         True,
-        "true (the default since 0.6): the cost critic's TD target and the Q_c the actor minimises are "
+        "true (the default): the cost critic's TD target and the Q_c the actor minimises are "
         "clipped to [0, 1/(1-gamma)], the range of a 0/1 cost's value; false: unclipped (the paper)",
     )
-    # "uniform" is the default since 0.7 ("action" before: LEGACY_VALUES).
+    # "action" in a config.json written without the field (LEGACY_VALUES).
     entropy_units: str = field(
         "uniform",
         f"what the losses take as log pi, one of {', '.join(ENTROPY_UNITS)} (uniform: relative to the "
@@ -666,21 +666,21 @@ class TrainConfig:
         if self.updates_per_step is not None:
             _check_number(self, "updates_per_step", nonneg=True)
             ratio_field = "updates_per_step"
-        ups = self._updates_per_vector_step()
+        updates_per_vector_step = self._updates_per_vector_step()
         if self.steps_per_iteration is not None:
             steps = self.steps_per_iteration
             _check(
-                (ups * steps).denominator == 1,
+                (updates_per_vector_step * steps).denominator == 1,
                 ratio_field,
-                f"gives {float(ups):g} updates per vector step, which times steps_per_iteration ({steps}) "
+                f"gives {float(updates_per_vector_step):g} updates per vector step, which times steps_per_iteration ({steps}) "
                 "must be a whole number of updates",
             )
         else:
-            steps = self._auto_steps_per_iteration(ups)
+            steps = self._auto_steps_per_iteration(updates_per_vector_step)
             _check(
                 steps <= MAX_AUTO_ITERATION_FACTOR * max(1, round(ITERATION_ENV_STEPS / self.num_envs)),
                 ratio_field,
-                f"gives {float(ups):g} updates per vector step, which needs {steps} vector steps per iteration "
+                f"gives {float(updates_per_vector_step):g} updates per vector step, which needs {steps} vector steps per iteration "
                 "for a whole number of updates; choose a rounder value or set steps_per_iteration",
             )
         _check_int(self, "early_env_steps", 0)
@@ -714,11 +714,11 @@ class TrainConfig:
         steps = self.steps_per_iteration
         return Fraction(max(1, round(ratio * steps)), steps)
 
-    def _auto_steps_per_iteration(self, ups: Fraction) -> int:
-        # The smallest multiple of ups' denominator (so the updates are whole) at or above the vector steps
+    def _auto_steps_per_iteration(self, updates_per_vector_step: Fraction) -> int:
+        # The smallest multiple of updates_per_vector_step' denominator (so the updates are whole) at or above the vector steps
         # that make ~ITERATION_ENV_STEPS env steps.
         wanted = max(1, round(ITERATION_ENV_STEPS / self.num_envs))
-        return -(-wanted // ups.denominator) * ups.denominator
+        return -(-wanted // updates_per_vector_step.denominator) * updates_per_vector_step.denominator
 
     @property
     def vector_steps_per_iteration(self) -> int:
