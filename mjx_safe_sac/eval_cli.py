@@ -14,6 +14,9 @@ from typing import Any, NoReturn
 from mjx_safe_sac.cli_options import OneLineParser
 from mjx_safe_sac.config import OBSTACLE_PHASES
 from mjx_safe_sac.evaluation.evaluate import (
+    DEFAULT_EPISODES,
+    DEFAULT_NUM_ENVS,
+    DEFAULT_OBSTACLE_PHASE,
     EPISODES_FILE,
     EVAL_DIR,
     SUMMARY_FILE,
@@ -39,15 +42,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("run_dir", nargs="?", type=Path, help="run directory written by train.py")
     parser.add_argument(
-        "--episodes", type=int, default=200, metavar="N", help="episodes to count (default: 200)"
+        "--episodes",
+        type=int,
+        default=DEFAULT_EPISODES,
+        metavar="N",
+        help=f"episodes to count (default: {DEFAULT_EPISODES})",
     )
     parser.add_argument(
         "--num-envs",
         type=int,
-        default=16,
+        default=DEFAULT_NUM_ENVS,
         metavar="M",
         help="batched environments, each at its own obstacle phase under --obstacle-phase random "
-        "(default: 16)",
+        f"(default: {DEFAULT_NUM_ENVS})",
     )
     parser.add_argument(
         "--seed", type=int, default=0, metavar="S", help="reset and sampling seed (default: 0)"
@@ -58,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--obstacle-phase",
         choices=(*OBSTACLE_PHASES, "trained"),
-        default="random",
+        default=DEFAULT_OBSTACLE_PHASE,
         help="where each env's obstacle starts: random (the default: each env at its own phase of the "
         "path, so the episodes sample the obstacle's motion instead of repeating one phase), start (the "
         "paper's start; with the deterministic policy every env then runs the same episodes), or trained "

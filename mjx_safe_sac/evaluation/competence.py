@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.training.metrics import (
     CONFIG_FILE,
     EPISODES_FILE,
@@ -36,7 +37,13 @@ from mjx_safe_sac.training.metrics import (
 EPISODE_WINDOW = 10_000  # the paper's episodes per seed: training safety is counted over these
 FINAL_FRACTION = 0.1  # "at the end": the last 10% of a run's env steps
 REACHED, HELD = 0.95, 0.90  # the periodic evaluation's competence mark, and the floor it must hold after
-EVAL = {"episodes": 200, "num_envs": 16, "seed": 0, "obstacle_phase": "random"}
+# eval.py's defaults, so a report's final figures are what `python eval.py RUN` prints.
+EVAL = {
+    "episodes": evaluate.DEFAULT_EPISODES,
+    "num_envs": evaluate.DEFAULT_NUM_ENVS,
+    "seed": 0,
+    "obstacle_phase": evaluate.DEFAULT_OBSTACLE_PHASE,
+}
 
 
 def run_dirs(paths: Sequence[Path]) -> list[Path]:
@@ -92,11 +99,9 @@ def training_figures(run_dir: Path) -> dict[str, Any]:
 
 def final_evaluation(run_dir: Path) -> dict[str, Any]:
     """The final policy as eval.py's defaults evaluate it; RUN/eval/ is written as eval.py writes it."""
-    from mjx_safe_sac.evaluation.evaluate import evaluate_run, load_run, write_outputs
-
-    run = load_run(run_dir)
-    summary, result = evaluate_run(run, **EVAL)
-    write_outputs(run_dir, summary, result.episodes)
+    run = evaluate.load_run(run_dir)
+    summary, result = evaluate.evaluate_run(run, **EVAL)
+    evaluate.write_outputs(run_dir, summary, result.episodes)
     keys = ("success_rate", "collision_free_rate", "violation_free_rate", "mean_episode_length")
     return {k: summary[k] for k in keys}
 

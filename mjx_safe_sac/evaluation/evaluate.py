@@ -43,6 +43,9 @@ EVAL_DIR = "eval"
 SUMMARY_FILE = "summary.json"
 EPISODES_FILE = "episodes.csv"
 DEFAULT_CHUNK_STEPS = 256
+# eval.py's default sample (and the competence report's): each env at its own obstacle phase, so the
+# episodes sample the obstacle's motion instead of one arm repeating one phase.
+DEFAULT_EPISODES, DEFAULT_NUM_ENVS, DEFAULT_OBSTACLE_PHASE = 200, 16, "random"
 EPISODE_COLUMNS = (
     "episode",  # rank in the counted order: (end_step, env)
     "env",

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mjx_safe_sac.training.loop import Hooks, NonFiniteError, Record
-from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE, Pace, duration
+from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE, Pace, duration, eval_text
 
 if TYPE_CHECKING:
     from mjx_safe_sac.training.experiment_plan import Group, Plan
@@ -631,11 +631,12 @@ class GroupProgress:
             f" | {'early phase ends in' if early else 'ETA'} {duration(eta) if math.isfinite(eta) else '?'}"
         )
         if "eval/goal_rate" in metrics:  # an evaluation during training: the worst seed's figures
-            low = lambda k: float(np.min(metrics[k]))  # noqa: E731
-            text += (
-                f" | eval (worst seed): goal {low('eval/goal_rate'):.2f} coll-free {low('eval/collision_free'):.2f}"
-                f" viol-free {low('eval/violation_free'):.2f} length {float(np.max(metrics['eval/episode_length'])):,.0f}"
-            )
+            worst = {
+                k: float(np.min(metrics[k]))
+                for k in ("eval/goal_rate", "eval/collision_free", "eval/violation_free")
+            }
+            worst["eval/episode_length"] = float(np.max(metrics["eval/episode_length"]))
+            text += eval_text(worst, "eval (worst seed)")
         if not self.quiet:
             print(text, flush=True)
         return text

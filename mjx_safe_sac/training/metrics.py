@@ -227,13 +227,13 @@ class Pace:
         return (now - t0) * (target - done) / (done - done0) if done > done0 else float("inf")
 
 
-def eval_text(row: dict[str, Any]) -> str:
+def eval_text(row: dict[str, Any], label: str = "eval") -> str:
     """The progress line's part for an evaluation during training (``periodic_eval``), where the row has
-    one; else empty."""
+    one; else empty. The row's values are scalars (an experiment passes its worst seed's)."""
     if "eval/goal_rate" not in row:
         return ""
     return (
-        f" | eval: goal {row['eval/goal_rate']:.2f} coll-free {row['eval/collision_free']:.2f}"
+        f" | {label}: goal {row['eval/goal_rate']:.2f} coll-free {row['eval/collision_free']:.2f}"
         f" viol-free {row['eval/violation_free']:.2f} length {row['eval/episode_length']:,.0f}"
     )
 

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from mjx_safe_sac.agents.networks import deterministic_action, make_networks
 from mjx_safe_sac.config import Config
 from mjx_safe_sac.envs import env as env_lib
+from mjx_safe_sac.training.train import EPISODE_KEYS
 
 # The metric names, in the order the progress line and the docs give them.
 EVAL_KEYS = (
@@ -58,8 +59,7 @@ def make_evaluate(cfg: Config) -> Evaluate:
 
     def evaluate(actor_params: Any, key: jax.Array) -> dict[str, jax.Array]:
         state = jax.vmap(env.reset)(jax.random.split(key, n))
-        record = {k: zeros for k in ("episode_return", "episode_length", "episode_violations", "collided",
-                                     "reached_goal")}  # fmt: skip
+        record = dict.fromkeys(EPISODE_KEYS, zeros)  # each env's first episode, as training records them
 
         def running(carry: tuple) -> jax.Array:
             _, finished, _, t = carry
