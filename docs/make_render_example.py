@@ -15,7 +15,7 @@ import imageio.v3 as iio
 import numpy as np
 
 from mjx_safe_sac import config
-from mjx_safe_sac.evaluation import render
+from mjx_safe_sac.envs import render
 
 OUTPUT = Path(__file__).resolve().parent / "render_example.png"
 

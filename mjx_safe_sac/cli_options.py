@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from collections.abc import Collection
 from pathlib import Path
 from typing import Any, NoReturn
@@ -143,6 +144,44 @@ def config_from_args(args: argparse.Namespace, base: Config | None = None) -> Co
                 values[field.name] = tuple(value) if isinstance(value, list) else value
         parts[section] = cls(**values)
     return Config(**parts)
+
+
+CONFIG_FILE_SUFFIXES = (".json", ".yaml", ".yml")
+
+
+def read_config_file(path: Path) -> Config:
+    """The config in a JSON or YAML file (``Config.to_dict``'s layout: sections env, sac, train, each
+    optional; a run's own config.json is one). A field the file leaves out takes today's default. Any
+    problem is a ConfigError naming the file."""
+    if path.suffix.lower() not in CONFIG_FILE_SUFFIXES:
+        raise ConfigError(f"{path}: expected a {', '.join(CONFIG_FILE_SUFFIXES)} file")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: unreadable ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        if path.suffix.lower() == ".json":
+            values = json.loads(text)
+        else:
+            try:
+                import yaml
+            except ImportError:
+                raise ConfigError(f"{path}: a YAML config needs PyYAML (pip install pyyaml)") from None
+            values = yaml.safe_load(text)
+    except ConfigError:
+        raise
+    except Exception as exc:  # json's and yaml's parse errors
+        raise ConfigError(
+            f"{path}: not valid {path.suffix[1:].upper()} ({str(exc).splitlines()[0]})"
+        ) from None
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections (env, sac, train)")
+    try:
+        return Config.from_dict(values, legacy=False)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    except (TypeError, AttributeError) as exc:  # a section that is not a mapping, a misspelt key...
+        raise ConfigError(f"{path}: malformed config ({exc})") from None
 
 
 def config_error_message(exc: ConfigError) -> str:

@@ -388,7 +388,12 @@ class SACConfig:
     augmented_penalty_growth: float = field(1.0001, "augmented rule: c's factor per lambda step, >= 1")
     augmented_penalty_max: float = field(100.0, "augmented rule: c's cap")
     softplus_beta: float = field(0.5, "beta of softplus applied to lambda in its loss")
+    # The paper's: 3e-4 (SAC's, Brax's and SB3's default) reached a competent policy sooner but collided more
+    # on the way (docs/results/time_to_safe).
     learning_rate: float = field(1e-4, "Adam learning rate of actor and critics")  # the cost critic too
+    actor_learning_rate: float | None = field(
+        None, "Adam learning rate of the actor and the temperature (none: --learning-rate)"
+    )
     tau: float = field(0.005, "soft target update rate")
     hidden_sizes: tuple[int, ...] = field((128, 128), "hidden layer widths of every network")
     network_init: str = field(
@@ -549,6 +554,8 @@ class SACConfig:
     def _validate_networks(self) -> None:
         """The networks' shapes and their optimizer's rates."""
         _check_number(self, "learning_rate", positive=True)
+        if self.actor_learning_rate is not None:
+            _check_number(self, "actor_learning_rate", positive=True)
         tau = _check_number(self, "tau", positive=True)
         _check(tau <= 1, "tau", f"must be in (0, 1], got {tau}")
         sizes = self.hidden_sizes
@@ -620,6 +627,8 @@ class TrainConfig:
         "env steps (over all envs) of an early phase with --early-env-steps-per-update in place of "
         "--env-steps-per-update, e.g. 300000 (0: none)",
     )
+    # 4: one per 16 (a quarter of the updates) collided more, at either learning rate
+    # (docs/results/time_to_safe).
     early_env_steps_per_update: float = field(
         4.0, "the early phase's ratio: one update per this many env steps"
     )
@@ -861,15 +870,18 @@ class Config:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> Config:
+    def from_dict(cls, values: dict[str, Any], legacy: bool = True) -> Config:
+        """The config ``values`` describe (``to_dict``'s layout). A field a written section leaves out
+        takes its LEGACY_VALUES value with ``legacy`` (a run's own config.json, read as it ran), else
+        today's default (a config file a user wrote)."""
         unknown = set(values) - {"env", "sac", "train"}
         if unknown:
             raise ConfigError(f"{sorted(unknown)[0]}: unknown config section")
         sections = {name: values.get(name, {}) for name in ("env", "sac", "train")}
-        for name, legacy in LEGACY_VALUES.items():
+        for name, legacy_values in LEGACY_VALUES.items() if legacy else ():
             part = sections[name]
             if isinstance(part, dict) and part:  # a written section, not one left to the defaults
-                sections[name] = {**legacy, **part}
+                sections[name] = {**legacy_values, **part}
         env, sac, train = sections["env"], sections["sac"], sections["train"]
         return cls(
             env=EnvConfig(**_from_json_fields(EnvConfig, env)),

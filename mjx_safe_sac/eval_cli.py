@@ -18,17 +18,18 @@ from mjx_safe_sac.evaluation.evaluate import (
     DEFAULT_NUM_ENVS,
     DEFAULT_OBSTACLE_PHASE,
     EPISODES_FILE,
-    EVAL_DIR,
     SUMMARY_FILE,
     EvalError,
     RolloutResult,
     Run,
     auto_stride,
+    eval_dir,
     evaluate_run,
     format_summary,
     format_table,
     load_run,
     one_line,
+    parse_checkpoint,
     render_still,
     render_video,
     write_outputs,
@@ -41,6 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
         description="Evaluate a trained run: success, violations, collisions; optionally render episodes.",
     )
     parser.add_argument("run_dir", nargs="?", type=Path, help="run directory written by train.py")
+    parser.add_argument(
+        "--checkpoint",
+        type=_checkpoint_arg,
+        default="final",
+        metavar="WHICH",
+        help="the policy to evaluate: final (params.msgpack, written when training ends), latest (the newest "
+        "whole-state checkpoint: a stopped run too) or a checkpoint's iteration; a checkpoint's results go "
+        "to RUN/eval/checkpoint_N (default: final)",
+    )
     parser.add_argument(
         "--episodes",
         type=int,
@@ -125,6 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _checkpoint_arg(text: str) -> str | int:
+    try:
+        return parse_checkpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def fail(message: str) -> NoReturn:
     print(f"eval.py: error: {one_line(message)}", file=sys.stderr)
     raise SystemExit(2)
@@ -164,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     if rendering:
         _pick_gl_backend()
     try:
-        runs = [load_run(d) for d in run_dirs]  # all checked before anything runs
+        runs = [load_run(d, args.checkpoint) for d in run_dirs]  # all checked before anything runs
     except EvalError as exc:
         fail(str(exc))
     summaries = []
@@ -180,9 +197,9 @@ def main(argv: list[str] | None = None) -> int:
             obstacle_phase=None if args.obstacle_phase == "trained" else args.obstacle_phase,
         )
         try:
-            out = write_outputs(run.path, summary, result.episodes)
+            out = write_outputs(run.path, summary, result.episodes, run.checkpoint)
         except OSError as exc:
-            fail(f"{run.path / EVAL_DIR}: cannot write the results ({exc.strerror or exc})")
+            fail(f"{eval_dir(run.path, run.checkpoint)}: cannot write the results ({exc.strerror or exc})")
         summaries.append(summary)
         if len(runs) == 1:
             print(format_summary(summary))
@@ -206,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
 def _pick_gl_backend() -> None:
     """Choose the GL backend now: its EGL probe runs a subprocess, which is safe only before JAX has
     started its threads, and a missing GL library is better reported before a long rollout."""
-    from mjx_safe_sac.evaluation import render
+    from mjx_safe_sac.envs import render
 
     try:
         render.gl_backend()

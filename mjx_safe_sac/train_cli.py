@@ -32,6 +32,7 @@ from mjx_safe_sac.cli_options import (
     config_error_message,
     config_from_args,
     flag,
+    read_config_file,
 )
 from mjx_safe_sac.config import RESUMABLE_FIELDS, Config, ConfigError, TrainConfig, check_resumable
 from mjx_safe_sac.training.loop import Hooks, Record
@@ -60,6 +61,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="RUN_DIR",
         help="continue the run in RUN_DIR from its newest checkpoint (flags given with it may change only "
         f"{', '.join(flag(f) for f in RESUMABLE_FIELDS)})",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="start from the config in FILE (JSON or YAML, config.json's layout; a run's own config.json "
+        "reproduces it); flags given win; a field the file leaves out takes its default",
     )
     add_protocol_option(parser)
     add_process_options(parser)
@@ -169,8 +178,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.resume is not None:
             return resume(args)
+        base = None
+        if args.config is not None:
+            if args.protocol is not None:
+                fail("--protocol: cannot be combined with --config (the file's values are the base)")
+            try:
+                base = read_config_file(args.config)
+            except ConfigError as exc:
+                fail(str(exc))
         try:
-            cfg = config_from_args(args)
+            cfg = config_from_args(args, base=base)
         except ConfigError as exc:
             fail(config_error_message(exc))
         out = (
@@ -268,6 +285,8 @@ def resume(args: argparse.Namespace) -> int:
         fail("--out: cannot be combined with --resume (a resumed run continues in its own directory)")
     if args.protocol is not None:
         fail("--protocol: cannot be combined with --resume (the run's settings come from its config.json)")
+    if args.config is not None:
+        fail("--config: cannot be combined with --resume (the run's settings come from its config.json)")
     try:
         cfg = config_from_args(args, base=read_run_config(run_dir))
     except ConfigError as exc:

@@ -27,7 +27,7 @@ import pytest
 import xla_env  # noqa: F401  (before JAX starts: XLA_FLAGS and the compilation cache)
 
 from mjx_safe_sac import config
-from mjx_safe_sac.evaluation import render
+from mjx_safe_sac.envs import render
 
 INSTALL_HINT = "apt-get install libosmesa6 (or a GPU driver / libegl1 with Mesa for EGL)"
 

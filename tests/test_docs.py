@@ -5,7 +5,7 @@ Markers: comment lines at the top of a block, before its first command.
 
   # long-running[: why]   not executed (a full training run, a sweep, a server, an install); still checked
                           as below.
-  # needs: NAME           needs an optional extra or a system library: gym, brax, bench (their imports) or
+  # needs: NAME           needs an optional extra or a system library: gym, brax, bench, export (their imports) or
                           gl (an OpenGL backend for rendering, as tests/conftest.py decides). Where it is
                           missing, the block's run (and a python block's package imports) is skipped, with
                           the reason. A block may carry both markers.
@@ -16,7 +16,7 @@ Every block is checked, marked or not, without running anything long:
   - bash: it parses (``bash -n``), and each of the project's commands in it is accepted by that command's
     own parser: train.py (whose flags must also make a valid config), eval.py, ``python -m
     mjx_safe_sac.experiments`` (expanded into its runs, as ``--dry-run`` does), ``-m mjx_safe_sac.plots``,
-    ``-m mjx_safe_sac.evaluation.competence`` and the four console scripts; ``python FILE.py`` and ``bash
+    ``-m mjx_safe_sac.evaluation.competence`` and the five console scripts; ``python FILE.py`` and ``bash
     FILE`` must name a file of the checkout, ``python -m MODULE`` an importable module, and ``pip install
     ".[EXTRA]"`` extras that pyproject.toml defines.
 
@@ -79,7 +79,12 @@ CODE_LANGUAGES = ("bash", "python")
 TEXT_LANGUAGES = ("text", "json", "csv", "markdown")
 LONG = "# long-running"
 NEEDS = "# needs:"
-NEEDS_MODULES = {"gym": "gymnasium", "brax": "brax", "bench": "stable_baselines3"}  # and "gl"
+NEEDS_MODULES = {
+    "gym": "gymnasium",
+    "brax": "brax",
+    "bench": "stable_baselines3",
+    "export": "onnx",
+}  # and "gl"
 
 # The project's command lines: how a block names them, and which CLI each is.
 SCRIPTS = {"train.py": "train", "eval.py": "eval"}
@@ -93,6 +98,7 @@ CONSOLE_SCRIPTS = {
     "mjx-safe-sac-eval": "eval",
     "mjx-safe-sac-experiments": "experiments",
     "mjx-safe-sac-plots": "plots",
+    "mjx-safe-sac-export": "export",
 }
 
 
@@ -279,6 +285,10 @@ def check_cli(cli: str, args: list[str]) -> None:
         from mjx_safe_sac.evaluation import competence
 
         _parse_through_main(competence.main, args)
+    elif cli == "export":
+        from mjx_safe_sac import export
+
+        _quiet_call(lambda: export.build_parser().parse_args(args))
     else:
         raise AssertionError(cli)
 

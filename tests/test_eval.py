@@ -26,8 +26,8 @@ from mjx_safe_sac.agents.losses import init_agent
 from mjx_safe_sac.agents.networks import make_networks
 from mjx_safe_sac.config import GOAL, HOME_EE, Config
 from mjx_safe_sac.envs import env as env_lib
-from mjx_safe_sac.envs import task
-from mjx_safe_sac.evaluation import evaluate, render
+from mjx_safe_sac.envs import render, task
+from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.train_cli import main as train_main
 from mjx_safe_sac.training import checkpoint
 

@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 
 from mjx_safe_sac.config import HOME_QPOS, EnvConfig
 from mjx_safe_sac.envs import task
-from mjx_safe_sac.envs.gym_env import ENV_ID, SafeReachGymEnv
+from mjx_safe_sac.envs.gym_env import ENV_ID, SafeReachGymEnv, SafetyGymnasiumEnv
 
 
 def test_passes_gymnasium_env_checker() -> None:
@@ -24,6 +24,42 @@ def test_passes_gymnasium_env_checker() -> None:
     obs, info = env.reset(seed=0)
     assert obs.shape == (task.OBS_SIZE,) and obs.dtype == np.float64
     assert set(info) >= {"cost", "collided", "reached_goal", "obstacle_pos"}
+
+
+def test_renders_rgb_array_frames_and_passes_the_checker_with_rendering(gl) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(SafeReachGymEnv(render_mode="rgb_array", width=64, height=48))
+    env = gymnasium.make(ENV_ID, render_mode="rgb_array", width=64, height=48)
+    env.reset(seed=0)
+    first = env.render()
+    assert first.shape == (48, 64, 3) and first.dtype == np.uint8 and first.std() > 0
+    for _ in range(20):
+        env.step(np.ones(6))
+    assert np.abs(env.render().astype(int) - first.astype(int)).sum() > 0  # the arm and the obstacle moved
+    env.close()
+    assert SafeReachGymEnv().render() is None  # no render mode: no frame, and no GL needed
+    with pytest.raises(ValueError, match="render_mode 'human'"):
+        SafeReachGymEnv(render_mode="human")
+
+
+def test_the_safety_gymnasium_wrapper_returns_the_cost_as_its_own_value() -> None:
+    cfg = EnvConfig(max_episode_steps=400)
+    plain, safe = SafeReachGymEnv(cfg), SafetyGymnasiumEnv(cfg=cfg)
+    plain.reset(seed=0)
+    safe.reset(seed=0)
+    costs = []
+    for t in range(400):
+        action = np.full(6, 0.6 if t < 200 else -0.6)
+        obs, reward, terminated, truncated, info = plain.step(action)
+        obs2, reward2, cost, terminated2, truncated2, info2 = safe.step(action)
+        np.testing.assert_array_equal(obs, obs2)
+        assert (reward, terminated, truncated) == (reward2, terminated2, truncated2)
+        assert cost == info["cost"] == info2["cost"]
+        costs.append(cost)
+        if terminated or truncated:
+            break
+    assert set(costs) <= {0.0, 1.0}
 
 
 def test_step_before_reset_raises() -> None:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from mjx_safe_sac import config
-from mjx_safe_sac.evaluation import render
+from mjx_safe_sac.envs import render
 
 W, H = 160, 120
 STEPS = 24
@@ -350,7 +350,7 @@ _CHILD = """
 import json, os
 import numpy as np
 from mjx_safe_sac import config
-from mjx_safe_sac.evaluation import render
+from mjx_safe_sac.envs import render
 cfg = config.EnvConfig()
 frame = render.render_frames(cfg, np.asarray([config.HOME_QPOS]), np.asarray([cfg.obstacle_start]), width=32, height=24)
 print(json.dumps({"backend": render.gl_backend(), "env": os.environ.get("MUJOCO_GL"), "std": float(frame.std())}))

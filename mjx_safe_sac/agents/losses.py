@@ -72,16 +72,20 @@ def softplus_beta(x: jax.Array, beta: float) -> jax.Array:
 
 
 class Optimizers(struct.PyTreeNode):
-    network: optax.GradientTransformation = struct.field(pytree_node=False)
+    network: optax.GradientTransformation = struct.field(pytree_node=False)  # the critics'
+    actor: optax.GradientTransformation = struct.field(pytree_node=False)  # the actor's and alpha's
     multiplier: optax.GradientTransformation = struct.field(pytree_node=False)
 
 
 def make_optimizers(cfg: SACConfig, lambda_learning_rate: float | None = None) -> Optimizers:
-    """Adam for the networks; for lambda, Adam at ``lambda_learning_rate`` (default: the config's;
-    make_update passes it scaled by lambda's clock)."""
+    """Adam for the critics, and for the actor and the temperature at ``actor_learning_rate`` where given;
+    for lambda, Adam at ``lambda_learning_rate`` (default: the config's; make_update passes it scaled by
+    lambda's clock)."""
     lambda_lr = cfg.lambda_learning_rate if lambda_learning_rate is None else lambda_learning_rate
+    actor_lr = cfg.learning_rate if cfg.actor_learning_rate is None else cfg.actor_learning_rate
     return Optimizers(
         network=optax.adam(cfg.learning_rate),
+        actor=optax.adam(actor_lr),
         # torch's Adam(weight_decay=wd) adds wd * lambda to the gradient before the moments.
         multiplier=optax.chain(optax.add_decayed_weights(cfg.lambda_weight_decay), optax.adam(lambda_lr)),
     )
@@ -126,13 +130,13 @@ def init_agent(cfg: SACConfig, obs_size: int, action_size: int, key: jax.Array) 
         critic_target=critic_target,
         cost_critic_params=cost_critic_params,
         cost_critic_target=cost_critic_target,
-        actor_opt=opts.network.init(actor_params),
+        actor_opt=opts.actor.init(actor_params),
         critic_opt=opts.network.init(critic_params),
         cost_critic_opt=opts.network.init(cost_critic_params),
         lagrange_multiplier=multiplier,
         lambda_opt=multiplier_state,
         log_alpha=log_alpha,
-        alpha_opt=opts.network.init(log_alpha),
+        alpha_opt=opts.actor.init(log_alpha),
         update_count=jnp.zeros((), jnp.int32),
     )
 
@@ -318,14 +322,14 @@ def make_update(
             agent.actor_params, critic_params, cost_params, agent.lagrange_multiplier, batch, k_actor, alpha
         )
         grads = mean(grads)
-        actor_params, actor_opt = step(opts.network, agent.actor_params, agent.actor_opt, grads)
+        actor_params, actor_opt = step(opts.actor, agent.actor_params, agent.actor_opt, grads)
 
         # The temperature, on the actor step's own samples (their log pi, without gradient to the actor).
         log_prob = actor_metrics.pop("log_prob")
         log_alpha, alpha_opt = agent.log_alpha, agent.alpha_opt
         if cfg.alpha_auto:
             grad, _ = jax.grad(losses["alpha"], has_aux=True)(agent.log_alpha, log_prob)
-            log_alpha, alpha_opt = step(opts.network, agent.log_alpha, agent.alpha_opt, mean(grad))
+            log_alpha, alpha_opt = step(opts.actor, agent.log_alpha, agent.alpha_opt, mean(grad))
         actor_metrics["alpha"] = alpha
 
         # Lambda sees the real uniform rows only: a cost-balanced batch's last rows are drawn for their cost

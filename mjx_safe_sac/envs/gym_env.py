@@ -10,7 +10,8 @@ moves and ``mujoco.mj_step`` runs ``substeps`` times in place of the wrap and ki
 ``actuation.py``), with Gymnasium's conventions on top:
 
 * ``terminated`` on a collision or on reaching the goal, ``truncated`` at ``max_episode_steps``;
-* the cost is ``info["cost"]`` (1.0 while a point of L is inside the hazard shell H);
+* the cost is ``info["cost"]`` (1.0 while a point of L is inside the hazard shell H); ``SafetyGymnasiumEnv``
+  gives it as ``step``'s third value instead, Safety-Gymnasium's 6-tuple;
 * ``reset()`` puts the arm home and leaves the obstacle where it is (SPEC: it never resets), except on
   the first reset, a seeded reset, or with ``options={"reset_obstacle": True}``. The MJX env's
   auto-reset corresponds to calling ``reset()`` right after an episode ended.
@@ -53,10 +54,29 @@ ENV_ID = "mjx_safe_sac/SafeReach-v0"
 class SafeReachGymEnv(gymnasium.Env):
     """UR5 reaching a fixed goal while a sphere sweeps back and forth through its path (MuJoCo C)."""
 
-    metadata = {"render_modes": []}
+    # One frame per control step (control_dt 0.025 s by default: 40 frames per second of task time).
+    metadata = {"render_modes": ["rgb_array"], "render_fps": round(1.0 / EnvConfig().control_dt)}
 
-    def __init__(self, cfg: EnvConfig | None = None) -> None:
+    def __init__(
+        self,
+        cfg: EnvConfig | None = None,
+        render_mode: str | None = None,
+        width: int = 320,
+        height: int = 240,
+        camera: str | int = "overview",
+    ) -> None:
+        """``render_mode="rgb_array"``: ``render()`` returns the current frame, (height, width, 3) uint8,
+        drawn headless by ``envs.render.TaskRenderer`` (the obstacle, its shell red while the cost is 1,
+        and the goal), so Gymnasium's ``RecordVideo`` and the like can wrap the env."""
         super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode {render_mode!r}: expected None or one of {self.metadata['render_modes']}"
+            )
+        self.render_mode = render_mode
+        self._render_size, self._camera = (width, height), camera
+        self._renderer: Any = None  # made at the first render: GL is needed only then
+        self._last_cost = 0.0
         self.cfg = cfg or EnvConfig()
         self.model = actuation.load_model(self.cfg)
         self.data = mujoco.MjData(self.model)
@@ -149,6 +169,7 @@ class SafeReachGymEnv(gymnasium.Env):
         mujoco.mj_kinematics(self.model, self.data)
         self._place_obstacle()
         q = self._quantities()
+        self._last_cost = float(q.cost)
         return q.obs, self._info(q)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -173,6 +194,7 @@ class SafeReachGymEnv(gymnasium.Env):
         )
         self._place_obstacle()
         q = self._quantities()
+        self._last_cost = float(q.cost)
         self.elapsed_steps += 1
         terminated = bool(q.collided or q.reached_goal)
         truncated = self.elapsed_steps >= self.cfg.max_episode_steps and not terminated
@@ -183,6 +205,26 @@ class SafeReachGymEnv(gymnasium.Env):
                 task.observed_cost(self.cfg, points, self.obstacle_pos, q.cost, draws, np)
             )
         return q.obs, float(q.reward), terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """The current frame under ``render_mode="rgb_array"`` (None without a render mode)."""
+        if self.render_mode is None:
+            return None
+        if self.obstacle_pos is None:
+            raise RuntimeError("call reset() before render()")
+        if self._renderer is None:
+            from mjx_safe_sac.envs import render
+
+            width, height = self._render_size
+            self._renderer = render.TaskRenderer(self.cfg, width, height, self._camera)
+        pos = self.obstacle_pos if self.obstacle_pos.ndim == 1 else self.obstacle_pos[0]
+        return self._renderer.render(self.data.qpos.copy(), pos, self._last_cost)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close()
 
     # -- helpers --------------------------------------------------------------------------------------
 
@@ -216,6 +258,20 @@ class SafeReachGymEnv(gymnasium.Env):
             "obstacle_pos": self.obstacle_pos.copy(),
             "obstacle_vel": self.obstacle_vel.copy(),
         }
+
+
+class SafetyGymnasiumEnv(gymnasium.Wrapper):
+    """The twin in Safety-Gymnasium's API, which OmniSafe and other safe-RL libraries read: ``step``
+    returns ``(obs, reward, cost, terminated, truncated, info)``, the cost (1.0 while a point of the arm is
+    inside H; the noisy one a learner is given under ``cost_noise``) as its own value rather than in
+    ``info``. ``reset`` is the twin's."""
+
+    def __init__(self, env: gymnasium.Env | None = None, cfg: EnvConfig | None = None, **kwargs: Any) -> None:
+        super().__init__(env if env is not None else SafeReachGymEnv(cfg, **kwargs))
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, float(info["observed_cost"]), terminated, truncated, info
 
 
 def register() -> None:

@@ -12,7 +12,7 @@
      ``RUN_DIR/eval/summary.json`` and the per-episode rows in ``RUN_DIR/eval/episodes.csv`` (both
      written atomically), so every figure can be recounted from the rows.
   4. ``render_video`` / ``render_still``: frames replayed in MuJoCo C from the recorded joint angles,
-     obstacle centres and costs (``mjx_safe_sac.evaluation.render``), so rendering never slows the rollout.
+     obstacle centres and costs (``mjx_safe_sac.envs.render``), so rendering never slows the rollout.
 """
 
 from __future__ import annotations
@@ -89,6 +89,28 @@ class Run:
     path: Path
     cfg: Config
     params: dict[str, Any]  # checkpoint.policy_params layout, checked against cfg
+    checkpoint: str | int = (
+        "final"  # what the params are: "final" (params.msgpack) or a checkpoint's iteration
+    )
+    env_steps: int | None = None  # the env steps trained when they were saved (None: not recorded)
+
+
+# Where a run's policy comes from: its final parameters, or a whole-state checkpoint (the newest, or one
+# by iteration), so a run that was stopped before the end can be evaluated too.
+CHECKPOINT_CHOICES = ("final", "latest")
+
+
+def parse_checkpoint(text: str) -> str | int:
+    """``final``, ``latest`` or an iteration number (a checkpoint's directory name)."""
+    if text in CHECKPOINT_CHOICES:
+        return text
+    try:
+        step = int(text)
+    except ValueError:
+        step = -1
+    if step < 0:
+        raise ValueError(f"expected final, latest or an iteration number, got {text!r}")
+    return step
 
 
 @functools.lru_cache(maxsize=8)
@@ -120,8 +142,10 @@ def read_config(run_dir: Path) -> Config:
     return cfg
 
 
-def load_run(run_dir: str | Path) -> Run:
-    """Config and parameters of a run directory, checked against each other; ``EvalError`` otherwise."""
+def load_run(run_dir: str | Path, which: str | int = "final") -> Run:
+    """Config and parameters of a run directory, checked against each other; ``EvalError`` otherwise.
+    ``which``: ``final`` (``params.msgpack``, written when training finishes), ``latest`` (the newest
+    whole-state checkpoint) or a checkpoint's iteration."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         what = "not a directory" if run_dir.exists() else "no such run directory"
@@ -129,15 +153,54 @@ def load_run(run_dir: str | Path) -> Run:
     cfg = read_config(run_dir)
     env = make_env(cfg.env)
     params_path = run_dir / checkpoint.PARAMS_FILE
-    try:
-        params = checkpoint.load_params(params_path, cfg.sac, env.observation_size, env.action_size)
-    except checkpoint.CheckpointError as exc:
-        hint = "" if params_path.is_file() else " (training writes it when it finishes)"
-        raise EvalError(f"{one_line(exc)}{hint}; config: {run_dir / CONFIG_FILE}") from None
+    env_steps = None
+    if which == "final":
+        try:
+            params = checkpoint.load_params(params_path, cfg.sac, env.observation_size, env.action_size)
+        except checkpoint.CheckpointError as exc:
+            hint = (
+                ""
+                if params_path.is_file()
+                else " (training writes it when it finishes; --checkpoint latest evaluates a stopped run)"
+            )
+            raise EvalError(f"{one_line(exc)}{hint}; config: {run_dir / CONFIG_FILE}") from None
+    else:
+        which, params, env_steps = _checkpoint_params(run_dir, which)
+        params_path = checkpoint.checkpoint_dir(run_dir) / str(which)
     # A diverged run saves NaNs; evaluating them would report a meaningless policy.
     if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params["actor_params"])):
         raise EvalError(f"{params_path}: actor parameters contain NaN or inf")
-    return Run(path=run_dir, cfg=cfg, params=params)
+    return Run(path=run_dir, cfg=cfg, params=params, checkpoint=which, env_steps=env_steps)
+
+
+def _checkpoint_params(run_dir: Path, which: str | int) -> tuple[int, dict[str, Any], int]:
+    """(iteration, policy parameters, env steps) of a whole-state checkpoint, restored and checked as a
+    resume restores it, under the config it was written with."""
+    from mjx_safe_sac.training.train import make_trainer
+
+    try:
+        steps = checkpoint.checkpoint_steps(run_dir)
+        if not steps:
+            raise EvalError(f"{checkpoint.checkpoint_dir(run_dir)}: no complete checkpoint")
+        step = steps[-1] if which == "latest" else which
+        if step not in steps:
+            raise EvalError(
+                f"{checkpoint.checkpoint_dir(run_dir)}: no checkpoint {step} (kept: {', '.join(map(str, steps))})"
+            )
+        meta = checkpoint.read_meta(run_dir, step)
+        try:
+            saved = Config.from_dict(meta["config"])
+        except (ConfigError, TypeError, AttributeError) as exc:
+            raise EvalError(
+                f"{checkpoint.checkpoint_dir(run_dir) / str(step)}: the checkpoint's config is unusable ({exc})"
+            ) from None
+        trainer = make_trainer(saved)
+        template = jax.eval_shape(trainer.init, jax.random.PRNGKey(saved.train.seed))
+        state = checkpoint.restore_checkpoint(run_dir, step, template, meta)
+    except checkpoint.CheckpointError as exc:
+        raise EvalError(one_line(exc)) from None
+    params = jax.tree.map(jnp.asarray, checkpoint.policy_params(state.agent))
+    return step, params, int(meta["env_steps"])
 
 
 # -- the compiled rollout -----------------------------------------------------------------------------
@@ -357,9 +420,18 @@ def episodes_csv(episodes: Sequence[dict[str, float]]) -> str:
     return buf.getvalue()
 
 
-def write_outputs(run_dir: Path, summary: dict[str, Any], episodes: Sequence[dict[str, float]]) -> Path:
-    """``RUN_DIR/eval/summary.json`` and ``episodes.csv``, each replaced atomically; returns the eval dir."""
+def eval_dir(run_dir: Path, which: str | int = "final") -> Path:
+    """Where an evaluation's files go: ``RUN_DIR/eval`` for the final policy, ``RUN_DIR/eval/checkpoint_N``
+    for checkpoint N's, so one never replaces the other's."""
     out = Path(run_dir) / EVAL_DIR
+    return out if which == "final" else out / f"checkpoint_{which}"
+
+
+def write_outputs(
+    run_dir: Path, summary: dict[str, Any], episodes: Sequence[dict[str, float]], which: str | int = "final"
+) -> Path:
+    """``summary.json`` and ``episodes.csv`` in ``eval_dir``, each replaced atomically; returns that dir."""
+    out = eval_dir(run_dir, which)
     atomic_write_text(out / EPISODES_FILE, episodes_csv(episodes))
     atomic_write_text(out / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
     return out
@@ -400,6 +472,8 @@ def evaluate_run(
     )
     summary = {
         "run": str(run.path),
+        "checkpoint": run.checkpoint,
+        **({"trained_env_steps": run.env_steps} if run.env_steps is not None else {}),
         "method": run.cfg.sac.method,
         "train_seed": run.cfg.train.seed,
         "policy": "stochastic" if stochastic else "deterministic",
@@ -415,8 +489,10 @@ def evaluate_run(
 
 
 def format_summary(summary: dict[str, Any]) -> str:
+    which = summary.get("checkpoint", "final")
+    source = "" if which == "final" else f", checkpoint {which} at {summary['trained_env_steps']:,} env steps"
     head = (
-        f"{summary['run']} ({summary['method']}, train seed {summary['train_seed']}): "
+        f"{summary['run']} ({summary['method']}, train seed {summary['train_seed']}{source}): "
         f"{summary['policy']} policy, {summary['episodes']} episodes on {summary['num_envs']} envs, "
         f"seed {summary['seed']}, obstacle phase {summary['obstacle_phase']}"
     )
@@ -464,7 +540,7 @@ def render_video(
     fps: float,
 ) -> int:
     """Render the recorded episodes back to back into ``path`` (.mp4 or .gif); returns the frame count."""
-    from mjx_safe_sac.evaluation import render  # deferred: GL is only needed here
+    from mjx_safe_sac.envs import render  # deferred: GL is only needed here
 
     parts = []
     for rec in recordings:
@@ -495,7 +571,7 @@ def render_still(
     """Write the closest-approach frame as a PNG; returns a description of the frame."""
     import imageio.v3 as iio
 
-    from mjx_safe_sac.evaluation import render
+    from mjx_safe_sac.envs import render
 
     ep, t = closest_frame(recordings)
     rec = recordings[ep]
