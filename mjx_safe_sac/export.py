@@ -22,6 +22,9 @@ import numpy as np
 from mjx_safe_sac.cli_options import OneLineParser
 
 ONNX_OPSET = 17
+# The IR version the file declares: onnx 1.23 writes 14 by default, which onnxruntime 1.30 cannot read;
+# 10 is the oldest that holds opset 17 and what runtimes of the last two years read.
+ONNX_IR_VERSION = 10
 
 
 def actor_arrays(actor_params: Any) -> dict[str, np.ndarray]:
@@ -78,7 +81,10 @@ def onnx_model(arrays: dict[str, np.ndarray]) -> Any:
         initializers,
     )
     model = helper.make_model(
-        graph, producer_name="mjx_safe_sac", opset_imports=[helper.make_opsetid("", ONNX_OPSET)]
+        graph,
+        producer_name="mjx_safe_sac",
+        opset_imports=[helper.make_opsetid("", ONNX_OPSET)],
+        ir_version=ONNX_IR_VERSION,
     )
     onnx.checker.check_model(model)
     return model
