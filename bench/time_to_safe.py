@@ -104,23 +104,51 @@ def run_one(checkout: Path, flags: list[str], seed: int, args: argparse.Namespac
     return result
 
 
+def _capped_median(runs: list[dict], counts: str) -> float | None:
+    """The median training time over ``runs``, a run without ``counts`` (reached, safe) counting as never:
+    a side that fails on most seeds gets no time at all, so it cannot look fast."""
+    value = statistics.median(r["train_s"] if r[counts] else float("inf") for r in runs)
+    return None if value == float("inf") else value
+
+
 def summarise(runs: list[dict]) -> dict:
+    """A side's figures over its seeds. The headline, ``median_train_s``, is the time to a *safe*,
+    competent policy: a run whose training collided more than ``--max-collisions`` times counts as never
+    having got there; ``median_train_s_competent`` ignores the collisions."""
     reached = [r for r in runs if r["reached"]]
     median = lambda key: statistics.median(r[key] for r in reached) if reached else None  # noqa: E731
-    # A run that never got there counts as the cap, so a side that fails cannot look fast.
-    capped = statistics.median(r["train_s"] if r["reached"] else float("inf") for r in runs)
-    capped = None if capped == float("inf") else capped
     return {
         "seeds": len(runs),
         "reached": len(reached),
         "safe": sum(r["safe"] for r in runs),
-        "median_train_s": capped,
+        "median_train_s": _capped_median(runs, "safe"),
+        "median_train_s_competent": _capped_median(runs, "reached"),
         "median_env_steps": median("env_steps"),
         "median_updates": median("updates"),
         "median_process_s": median("process_s"),
         "median_collisions": median("collisions"),
         "median_violation_steps": median("violation_steps"),
     }
+
+
+def report(record: dict) -> None:
+    """Each side's summary and its speed-up over the first side (in the record and printed)."""
+    for side in record["sides"].values():
+        side["summary"] = summarise(side["runs"])
+    base = next(iter(record["sides"]))
+    base_s = record["sides"][base]["summary"]["median_train_s"]
+    for name, side in record["sides"].items():
+        s = side["summary"]
+        ratio = base_s / s["median_train_s"] if base_s and s["median_train_s"] else None
+        side["speedup"] = ratio
+        print(
+            f"{name}: {s['safe']}/{s['seeds']} safe and competent ({s['reached']} competent); median time to "
+            "safe and competent "
+            + (f"{s['median_train_s']:.1f} s" if s["median_train_s"] else "never (on half the seeds or more)")
+            + f"; competent at a median {s['median_env_steps']} env steps, {s['median_collisions']} "
+            "collisions; " + (f"{ratio:.2f}x faster than {base}" if ratio else "no ratio")
+        )
+    record["speedup_base"] = base
 
 
 def main() -> None:
@@ -141,7 +169,16 @@ def main() -> None:
     parser.add_argument("--goal-rate", type=float, default=0.95, help="the evaluation's goal-rate target")
     parser.add_argument("--max-collisions", type=int, default=20, help="training collisions of a safe run")
     parser.add_argument("--json", type=Path, default=None, help="write the record here")
+    parser.add_argument(
+        "--summarise", type=Path, default=None, metavar="RECORD",
+        help="only recompute and print the summaries of an existing record (e.g. a stopped benchmark's)",
+    )  # fmt: skip
     args = parser.parse_args()
+    if args.summarise is not None:
+        record = json.loads(args.summarise.read_text())
+        report(record)
+        _write(args.summarise, record)
+        return
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
     if not 0 < args.goal_rate <= 1:
@@ -191,20 +228,7 @@ def main() -> None:
                     _write(args.json, record)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    for name in record["sides"]:
-        record["sides"][name]["summary"] = summarise(record["sides"][name]["runs"])
-    base = sides[0][0]
-    for name, side in record["sides"].items():
-        s = side["summary"]
-        base_s = record["sides"][base]["summary"]["median_train_s"]
-        ratio = base_s / s["median_train_s"] if base_s and s["median_train_s"] else None
-        side["speedup_vs_" + base.replace("/", "_")] = ratio
-        print(
-            f"{name}: {s['reached']}/{s['seeds']} reached, {s['safe']} safe; median training "
-            + (f"{s['median_train_s']:.1f} s" if s["median_train_s"] else "not reached (half or more capped)")
-            + f", {s['median_env_steps']} env steps, {s['median_collisions']} collisions; "
-            + (f"{ratio:.2f}x faster than {base}" if ratio else "no ratio")
-        )
+    report(record)
     record["where"]["load_after"] = os.getloadavg()
     print(f"load average before {record['where']['load_before'][0]:.2f}, after {os.getloadavg()[0]:.2f}")
     if args.json:

@@ -73,6 +73,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_protocol_option(parser)
     add_process_options(parser)
     parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard scalars")
+    parser.add_argument(
+        "--wandb",
+        action="store_true",
+        help="also log every metrics row to Weights & Biases (pip install -e '.[wandb]'; WANDB_MODE=offline "
+        "keeps it on disk, under RUN/wandb)",
+    )
+    parser.add_argument(
+        "--wandb-project", default="mjx_safe_sac", help="the W&B project (default: %(default)s)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_config_options(parser)
     return parser
@@ -194,11 +203,18 @@ def main(argv: list[str] | None = None) -> int:
             args.out
             or Path("runs") / f"{cfg.sac.method}-seed{cfg.train.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         )
+        wandb = wandb_settings(args, cfg, out)
         join_processes(args)
         check_devices(cfg)
         if _is_main_process():
             prepare_run_dir(out)
-        return run(cfg, out, tensorboard=not args.no_tensorboard, quiet=args.quiet)
+        return run(
+            cfg,
+            out,
+            tensorboard=not args.no_tensorboard,
+            quiet=args.quiet,
+            wandb=wandb,
+        )
     except KeyboardInterrupt:
         where = args.resume or args.out
         hint = f"; continue with: python train.py --resume {where}" if where else ""
@@ -211,7 +227,24 @@ def _is_main_process() -> bool:
     return distributed.is_main_process()
 
 
-def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -> int:
+def wandb_settings(args: argparse.Namespace, cfg: Config, out: Path) -> dict[str, Any] | None:
+    """``wandb.init``'s arguments under ``--wandb`` (None without it); fails at once if wandb is missing."""
+    if not args.wandb:
+        return None
+    import importlib.util
+
+    if importlib.util.find_spec("wandb") is None:
+        fail("--wandb: needs wandb (pip install -e '.[wandb]')")
+    return {"project": args.wandb_project, "name": Path(out).name, "config": cfg.to_dict()}
+
+
+def run(
+    cfg: Config,
+    out: Path,
+    tensorboard: bool = True,
+    quiet: bool = False,
+    wandb: dict[str, Any] | None = None,
+) -> int:
     """Train from scratch into ``out`` (which must exist on process 0). JAX computes only from here on,
     after validation."""
     import jax
@@ -238,7 +271,7 @@ def run(cfg: Config, out: Path, tensorboard: bool = True, quiet: bool = False) -
         # Committed to the device, as a restored checkpoint's arrays are: the iteration then compiles to
         # the same program from scratch and on resume, so JAX_COMPILATION_CACHE_DIR serves a resumed run.
         state = jax.device_put(state, jax.local_devices()[0])
-    return train_loop(cfg, out, trainer, state, tensorboard=tensorboard, quiet=quiet)
+    return train_loop(cfg, out, trainer, state, tensorboard=tensorboard, quiet=quiet, wandb=wandb)
 
 
 def _devices_line(used: int) -> str:
@@ -291,6 +324,7 @@ def resume(args: argparse.Namespace) -> int:
         cfg = config_from_args(args, base=read_run_config(run_dir))
     except ConfigError as exc:
         fail(config_error_message(exc))
+    wandb = wandb_settings(args, cfg, run_dir)
     join_processes(args)
     main_process = _is_main_process()
     if main_process:
@@ -357,6 +391,7 @@ def resume(args: argparse.Namespace) -> int:
         tensorboard=not args.no_tensorboard,
         quiet=args.quiet,
         purge_step=meta["env_steps"] + 1,
+        wandb=wandb,
     )
 
 
@@ -368,6 +403,7 @@ def train_loop(
     tensorboard: bool = True,
     quiet: bool = False,
     purge_step: int | None = None,
+    wandb: dict[str, Any] | None = None,
 ) -> int:
     """Run iterations ``state.iteration + 1 .. num_iterations`` (``loop.run_loop``): log each, stop on a
     non-finite one, checkpoint every ``checkpoint_every`` and at the end, then write params.msgpack."""
@@ -387,6 +423,7 @@ def train_loop(
                 out,
                 tensorboard=tensorboard,
                 purge_step=purge_step,
+                wandb=wandb,
                 columns=episode_columns(cfg.env.cost_noise),
             )
     except (checkpoint.CheckpointError, OSError) as exc:

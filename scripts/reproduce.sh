@@ -32,7 +32,7 @@ V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's s
 V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
-EXPERIMENTS=(default_run compare paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
+EXPERIMENTS=(default_run compare time_to_safe paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
     evidence_compare levers safe_scaling multipliers per_link generalisation peers)
 
 usage() {
@@ -89,6 +89,28 @@ exp_default_run() {  # the default run: python train.py (seed 0, 64 envs, 3M env
 exp_compare() {  # both methods, 5 seeds, on the 0.7 defaults
     experiment "$ROOT/compare" compare --seeds 5
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/compare" --out "$FIGURES/compare"
+}
+
+exp_time_to_safe() {  # wall-clock to a safe, competent policy (the defaults against two faster schedules),
+    # then those schedules with the experiments' 5 seeds; the record's v0.7 side is this checkout at 0.7.0
+    local schedule
+    run mkdir -p "$FIGURES/time_to_safe"
+    run "$PY" bench/time_to_safe.py --seeds 3 --variant defaults= \
+        --variant "lr3e-4_early16=--learning-rate 3e-4 --early-env-steps-per-update 16" \
+        --variant "early16=--early-env-steps-per-update 16" --max-env-steps 600000 \
+        --json "$FIGURES/time_to_safe/time_to_safe.json"
+    experiment "$ROOT/time_to_safe/lr1e-4_early16" compare --methods scalarized --seeds 5 \
+        --early-env-steps-per-update 16 --total-steps 400000 --eval-every 50000
+    experiment "$ROOT/time_to_safe/critic3e-4_actor1e-4_early16" compare --methods scalarized --seeds 5 \
+        --learning-rate 3e-4 --actor-learning-rate 1e-4 --early-env-steps-per-update 16 --total-steps 400000 \
+        --eval-every 50000
+    experiment "$ROOT/time_to_safe/lr3e-4_early16" compare --seeds 5 --learning-rate 3e-4 \
+        --early-env-steps-per-update 16 --total-steps 1000000
+    for schedule in lr1e-4_early16 critic3e-4_actor1e-4_early16 lr3e-4_early16; do
+        run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/time_to_safe/$schedule" \
+            --out "$FIGURES/time_to_safe/$schedule"
+        run cp "$ROOT/time_to_safe/$schedule/experiment.json" "$FIGURES/time_to_safe/$schedule/"
+    done
 }
 
 # -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------

@@ -5,7 +5,7 @@ Markers: comment lines at the top of a block, before its first command.
 
   # long-running[: why]   not executed (a full training run, a sweep, a server, an install); still checked
                           as below.
-  # needs: NAME           needs an optional extra or a system library: gym, brax, bench, export (their imports) or
+  # needs: NAME           needs an optional extra or a system library: gym, brax, bench, export, wandb (their imports) or
                           gl (an OpenGL backend for rendering, as tests/conftest.py decides). Where it is
                           missing, the block's run (and a python block's package imports) is skipped, with
                           the reason. A block may carry both markers.
@@ -84,6 +84,7 @@ NEEDS_MODULES = {
     "brax": "brax",
     "bench": "stable_baselines3",
     "export": "onnx",
+    "wandb": "wandb",
 }  # and "gl"
 
 # The project's command lines: how a block names them, and which CLI each is.

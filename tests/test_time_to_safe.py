@@ -32,7 +32,14 @@ def test_a_run_that_never_got_there_counts_as_slowest():
     assert summary["median_train_s"] == 30.0 and summary["reached"] == 2
     # Most never got there: no time at all, so a failing side cannot look fast.
     assert time_to_safe.summarise([_run(10.0), _run(0.0, False), _run(0.0, False)])["median_train_s"] is None
-    assert time_to_safe.summarise([_run(10.0, collisions=25.0)])["safe"] == 0
+
+
+def test_a_competent_run_that_collided_too_often_is_not_safe():
+    runs = [_run(10.0, collisions=25.0), _run(40.0), _run(20.0, collisions=3.0)]
+    summary = time_to_safe.summarise(runs)
+    assert summary["safe"] == 2 and summary["reached"] == 3
+    # The fast run collided 25 times: it counts as never safe, so the median is the slowest safe one.
+    assert summary["median_train_s"] == 40.0 and summary["median_train_s_competent"] == 20.0
 
 
 def test_named_values_need_a_name():

@@ -53,7 +53,11 @@ class RunLogger:
     """Appends to a run directory's metrics and episode files; both survive a restart (append mode).
 
     ``purge_step``: on a resume, the first env-step count that TensorBoard should forget from the earlier
-    session (tensorboardX writes a purge marker, so the regenerated points do not show twice)."""
+    session (tensorboardX writes a purge marker, so the regenerated points do not show twice).
+
+    ``wandb``: also log every row to Weights & Biases, ``wandb.init``'s arguments (project, name, config;
+    its files go under ``RUN_DIR/wandb``); each session of a run is a W&B run of its own, so a resumed run
+    shows its points after the checkpoint twice there."""
 
     def __init__(
         self,
@@ -61,6 +65,7 @@ class RunLogger:
         tensorboard: bool = True,
         purge_step: int | None = None,
         columns: tuple[str, ...] = EPISODE_COLUMNS,
+        wandb: dict[str, Any] | None = None,
     ) -> None:
         self.run_dir = Path(run_dir)
         self.columns = columns  # of episodes.csv (see episode_columns)
@@ -76,6 +81,11 @@ class RunLogger:
             from tensorboardX import SummaryWriter
 
             self._tb = SummaryWriter(str(self.run_dir / TENSORBOARD_DIR), purge_step=purge_step)
+        self._wandb = None
+        if wandb is not None:
+            import wandb as wandb_lib
+
+            self._wandb = wandb_lib.init(dir=str(self.run_dir), **wandb)
 
     def log(self, metrics: dict[str, Any], episodes: list[dict[str, Any]]) -> dict[str, Any]:
         row = {k: _plain(v) for k, v in metrics.items()}
@@ -84,11 +94,12 @@ class RunLogger:
         # Whole rows reach the files every iteration, so a killed run leaves at most one torn last line.
         self._episodes.flush()
         self._metrics.flush()
+        scalars = {k: v for k, v in row.items() if isinstance(v, (int, float)) and k != "env_steps"}
         if self._tb is not None:
-            step = int(row["env_steps"])
-            for k, v in row.items():
-                if isinstance(v, (int, float)) and k not in ("env_steps",):
-                    self._tb.add_scalar(k, v, step)
+            for k, v in scalars.items():
+                self._tb.add_scalar(k, v, int(row["env_steps"]))
+        if self._wandb is not None:
+            self._wandb.log(scalars, step=int(row["env_steps"]))
         return row
 
     def flush(self) -> None:
@@ -112,6 +123,8 @@ class RunLogger:
         self._metrics.close()
         if self._tb is not None:
             self._tb.close()
+        if self._wandb is not None:
+            self._wandb.finish()
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
