@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_runs import tiny_flags
 
 import mjx_safe_sac
 from mjx_safe_sac.agents.networks import deterministic_action, make_networks
@@ -21,13 +22,11 @@ from mjx_safe_sac.evaluation.evaluate import EvalError
 from mjx_safe_sac.training import checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
-# 4 envs, iterations of 64 env steps, a checkpoint every 3; 10^6 env steps, so it is always killed.
-ENDLESS = [
-    "--num-envs", "4", "--total-steps", "1000000", "--steps-per-iteration", "16", "--updates-per-step", "0.25",
-    "--buffer-size", "2048", "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16",
-    "--max-episode-steps", "200", "--checkpoint-every", "3", "--keep-checkpoints", "2", "--eval-every", "0",
-    "--no-tensorboard", "--quiet",
-]  # fmt: skip
+# Iterations of 64 env steps, a checkpoint every 3; 10^6 env steps, so it is always killed.
+ENDLESS = tiny_flags(
+    1_000_000, "--checkpoint-every", "3", "--keep-checkpoints", "2", "--eval-every", "0", "--no-tensorboard",
+    "--quiet",
+)  # fmt: skip
 
 
 def complete_checkpoints(run: Path) -> list[int]:

@@ -7,18 +7,16 @@ import sys
 from pathlib import Path
 
 import pytest
+from tiny_runs import tiny_flags
 
 from mjx_safe_sac.cli_options import read_config_file
 from mjx_safe_sac.config import Config, ConfigError
 from mjx_safe_sac.train_cli import WALL_CLOCK_COLUMNS
 
 ROOT = Path(__file__).resolve().parent.parent
-SHORT = [
-    "--num-envs", "4", "--total-steps", "1024", "--steps-per-iteration", "16", "--updates-per-step", "0.25",
-    "--buffer-size", "2048", "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16",
-    "--max-episode-steps", "200", "--eval-every", "512", "--eval-batch", "4", "--seed", "3",
-    "--no-tensorboard", "--quiet",
-]  # fmt: skip
+SHORT = tiny_flags(
+    1024, "--eval-every", "512", "--eval-batch", "4", "--seed", "3", "--no-tensorboard", "--quiet"
+)
 
 
 def train(*args: str) -> subprocess.CompletedProcess:

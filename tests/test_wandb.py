@@ -8,13 +8,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from tiny_runs import tiny_flags
 
 ROOT = Path(__file__).resolve().parent.parent
-SHORT = [
-    "--num-envs", "4", "--total-steps", "512", "--steps-per-iteration", "16", "--updates-per-step", "0.25",
-    "--buffer-size", "2048", "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16",
-    "--max-episode-steps", "200", "--eval-every", "0", "--no-tensorboard", "--quiet",
-]  # fmt: skip
+SHORT = tiny_flags(512, "--eval-every", "0", "--no-tensorboard", "--quiet")
 
 
 def test_rows_reach_weights_and_biases_offline(tmp_path):
