@@ -57,6 +57,7 @@ from mjx_safe_sac.cli_options import (
     config_error_message,
     config_from_args,
     flag,
+    read_config_file,
 )
 from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
 from mjx_safe_sac.evaluation import generalisation
@@ -150,6 +151,14 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
         "--total-steps", type=int, default=None, dest="total_steps", help=EXPERIMENT_HELP["total_steps"]
     )
     g.add_argument("--out", type=Path, default=None, help=EXPERIMENT_HELP["out"])
+    g.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="start every run from the config in FILE (JSON or YAML, config.json's layout, as train.py "
+        "--config); the experiment's own fields and the flags given win",
+    )
     add_protocol_option(g)
     g.add_argument("--dry-run", action="store_true", help=EXPERIMENT_HELP["dry_run"])
     g.add_argument(
@@ -222,9 +231,17 @@ def evaluate_plan(root: Path, args: argparse.Namespace) -> int:
 
 def base_config(args: argparse.Namespace, exp: Experiment, method: str | None = None) -> Config:
     """The config every run shares, from the pass-through flags (the swept field keeps its default), over
-    ``--protocol``'s settings for ``method`` if one is given."""
+    ``--config``'s file or ``--protocol``'s settings for ``method`` if one is given."""
     method = method or getattr(args, "method", None) or SACConfig().method
-    start = protocols.apply(Config(), args.protocol or "default", method)
+    if getattr(args, "config", None) is not None:
+        if args.protocol is not None:
+            fail("--protocol: cannot be combined with --config (the file's values are the base)")
+        try:
+            start = read_config_file(args.config)
+        except ConfigError as exc:
+            fail(str(exc))
+    else:
+        start = protocols.apply(Config(), args.protocol or "default", method)
     # The fields the experiment sets itself have no pass-through flag; --total-steps, its own option, is
     # replaced by each configuration's cap in expand().
     return config_from_args(args, base=start)

@@ -95,3 +95,23 @@ def test_config_does_not_combine_with_protocol_or_resume(tmp_path):
     assert result.returncode == 2 and "--protocol: cannot be combined with --config" in result.stderr
     result = train("--config", str(path), "--resume", str(tmp_path))
     assert result.returncode == 2 and "--config: cannot be combined with --resume" in result.stderr
+
+
+def test_an_experiment_starts_from_the_file_too(tmp_path):
+    from mjx_safe_sac import experiments
+
+    path = tmp_path / "small.yaml"
+    path.write_text("sac:\n  hidden_sizes: [32, 32]\n  method: lagrangian\ntrain:\n  num_envs: 8\n")
+    args = experiments.build_parser().parse_args(
+        ["compare", "--config", str(path), "--seeds", "2", "--num-envs", "16", "--out", str(tmp_path / "x")]
+    )
+    plan = experiments.plan_from_args(args)
+    cfgs = {g.config.sac.method: g.config for g in plan.groups}
+    assert set(cfgs) == {"scalarized", "lagrangian"}  # the experiment's own field wins over the file's
+    for cfg in cfgs.values():
+        assert cfg.sac.hidden_sizes == (32, 32)  # from the file
+        assert cfg.train.num_envs == 16  # a flag wins over the file
+    with pytest.raises(SystemExit):
+        experiments.plan_from_args(
+            experiments.build_parser().parse_args(["compare", "--config", str(path), "--protocol", "paper"])
+        )
