@@ -184,6 +184,16 @@ def read_config_file(path: Path) -> Config:
         raise ConfigError(f"{path}: malformed config ({exc})") from None
 
 
+def config_file_base(args: argparse.Namespace) -> Config | None:
+    """``--config``'s file as the base config (None without the flag); a ConfigError when it is unusable
+    or given with ``--protocol`` (the file's values are the base, so the two cannot both be)."""
+    if getattr(args, "config", None) is None:
+        return None
+    if getattr(args, "protocol", None) is not None:
+        raise ConfigError("--protocol: cannot be combined with --config (the file's values are the base)")
+    return read_config_file(args.config)
+
+
 def config_error_message(exc: ConfigError) -> str:
     field, _, rest = str(exc).partition(": ")
     return f"{flag(field)}: {rest}" if field in HELP else str(exc)

@@ -55,9 +55,9 @@ from mjx_safe_sac.cli_options import (
     add_config_options,
     add_protocol_option,
     config_error_message,
+    config_file_base,
     config_from_args,
     flag,
-    read_config_file,
 )
 from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
 from mjx_safe_sac.evaluation import generalisation
@@ -233,14 +233,11 @@ def base_config(args: argparse.Namespace, exp: Experiment, method: str | None = 
     """The config every run shares, from the pass-through flags (the swept field keeps its default), over
     ``--config``'s file or ``--protocol``'s settings for ``method`` if one is given."""
     method = method or getattr(args, "method", None) or SACConfig().method
-    if getattr(args, "config", None) is not None:
-        if args.protocol is not None:
-            fail("--protocol: cannot be combined with --config (the file's values are the base)")
-        try:
-            start = read_config_file(args.config)
-        except ConfigError as exc:
-            fail(str(exc))
-    else:
+    try:
+        start = config_file_base(args)
+    except ConfigError as exc:
+        fail(str(exc))
+    if start is None:
         start = protocols.apply(Config(), args.protocol or "default", method)
     # The fields the experiment sets itself have no pass-through flag; --total-steps, its own option, is
     # replaced by each configuration's cap in expand().

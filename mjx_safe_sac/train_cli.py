@@ -30,9 +30,9 @@ from mjx_safe_sac.cli_options import (
     add_config_options,
     add_protocol_option,
     config_error_message,
+    config_file_base,
     config_from_args,
     flag,
-    read_config_file,
 )
 from mjx_safe_sac.config import RESUMABLE_FIELDS, Config, ConfigError, TrainConfig, check_resumable
 from mjx_safe_sac.training.loop import Hooks, Record
@@ -187,14 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.resume is not None:
             return resume(args)
-        base = None
-        if args.config is not None:
-            if args.protocol is not None:
-                fail("--protocol: cannot be combined with --config (the file's values are the base)")
-            try:
-                base = read_config_file(args.config)
-            except ConfigError as exc:
-                fail(str(exc))
+        try:
+            base = config_file_base(args)
+        except ConfigError as exc:
+            fail(str(exc))
         try:
             cfg = config_from_args(args, base=base)
         except ConfigError as exc:
