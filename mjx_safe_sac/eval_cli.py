@@ -47,9 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
         type=_checkpoint_arg,
         default="final",
         metavar="WHICH",
-        help="the policy to evaluate: final (params.msgpack, written when training ends), latest (the newest "
-        "whole-state checkpoint: a stopped run too) or a checkpoint's iteration; a checkpoint's results go "
-        "to RUN/eval/checkpoint_N (default: final)",
+        help="the policy to evaluate: final (params.msgpack, written when training ends), best (the best "
+        "evaluation during training, RUN/best), latest (the newest whole-state checkpoint: a stopped run too) "
+        "or a checkpoint's iteration; results other than final's go to RUN/eval/checkpoint_WHICH (default: "
+        "final)",
     )
     parser.add_argument(
         "--episodes",

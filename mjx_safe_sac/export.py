@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint",
         type=checkpoint_arg,
         default="final",
-        help="final (default), latest, or a checkpoint's iteration, as eval.py --checkpoint",
+        help="final (default), best, latest, or a checkpoint's iteration, as eval.py --checkpoint",
     )
     return parser
 

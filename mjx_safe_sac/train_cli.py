@@ -424,7 +424,7 @@ def train_loop(
             )
     except (checkpoint.CheckpointError, OSError) as exc:
         fail(str(exc), EXIT_WRITE_FAILED)
-    hooks = _OneRun(cfg, manager, logger, start_steps=int(state.env_steps), quiet=quiet)
+    hooks = _OneRun(cfg, manager, logger, start_steps=int(state.env_steps), quiet=quiet, run_dir=out)
     try:
         try:
             state, _ = run_loop(
@@ -464,13 +464,22 @@ class _OneRun(Hooks):
     one logger, one progress line, and a checkpoint of the whole state (gathered on every process of a
     multi-process run, written by process 0)."""
 
-    def __init__(self, cfg: Config, manager: Any, logger: Any, start_steps: int, quiet: bool) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        manager: Any,
+        logger: Any,
+        start_steps: int,
+        quiet: bool,
+        run_dir: Path | None = None,
+    ) -> None:
         import jax
 
         from mjx_safe_sac.training import distributed, periodic_eval
         from mjx_safe_sac.training.metrics import Progress
 
         self.cfg, self.manager, self.logger, self.quiet = cfg, manager, logger, quiet
+        self.run_dir = run_dir  # where the best evaluated policy goes (RUN_DIR/best)
         train_cfg = cfg.train
         self._programs: dict[Any, Any] = {}
         self._evaluate = jax.jit(periodic_eval.make_evaluate(cfg)) if train_cfg.eval_every else None
@@ -501,7 +510,10 @@ class _OneRun(Hooks):
         from mjx_safe_sac.training import periodic_eval
 
         key = periodic_eval.eval_key(self.cfg.train.seed, env_steps)
-        return jax.device_get(self._evaluate(state.agent.actor_params, key))
+        evaluation = jax.device_get(self._evaluate(state.agent.actor_params, key))
+        if self._main_process and self.run_dir is not None:  # the best evaluated policy so far, kept
+            periodic_eval.keep_best(self.run_dir, state.agent, env_steps, evaluation)
+        return evaluation
 
     def on_early_phase_end(self, env_steps: int) -> None:
         self.progress.restart(env_steps)  # the main phase's pace, not the early one's

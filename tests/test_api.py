@@ -94,7 +94,11 @@ def test_a_killed_run_evaluates_from_the_command_line(killed):
 
 @pytest.mark.parametrize(
     "which, message",
-    [("123456", "no checkpoint 123456 (kept: "), ("newest", "expected final, latest or an iteration")],
+    [
+        ("123456", "no checkpoint 123456 (kept: "),
+        ("newest", "expected final, latest, best or an iteration"),
+        ("best", "no best policy"),  # a run without evaluations during training
+    ],
 )
 def test_a_checkpoint_that_is_not_there_is_a_one_line_error(killed, which, message):
     result = eval_py(str(killed), "--checkpoint", which, "--episodes", "4")
@@ -111,7 +115,7 @@ def test_train_from_python_then_load_its_policy(tmp_path):
         sac=SACConfig(hidden_sizes=(16, 16), batch_size=32),
         train=TrainConfig(
             num_envs=4, total_steps=1024, steps_per_iteration=16, updates_per_step=0.25, buffer_size=2048,
-            warmup_steps=256, eval_every=0, early_env_steps=0,
+            warmup_steps=256, eval_every=256, eval_batch=4, early_env_steps=0,
         ),
     )  # fmt: skip
     run = mjx_safe_sac.train(cfg, out=tmp_path / "api", tensorboard=False, quiet=True)
@@ -128,6 +132,19 @@ def test_train_from_python_then_load_its_policy(tmp_path):
     with pytest.raises(ValueError, match="needs a key"):
         sampled(obs)
     assert sampled(obs, jax.random.PRNGKey(2)).shape == (8, 6)
+    # The best evaluation during training is kept: the highest-scoring of the run's evaluations, the latest
+    # of equals, with its own parameters.
+    rows = [json.loads(line) for line in (run.path / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if "eval/goal_rate" in r]
+    assert [r["env_steps"] for r in evals] == [256, 512, 768, 1024]
+    scores = [(r["eval/collision_free"], r["eval/goal_rate"], r["eval/violation_free"]) for r in evals]
+    want = max(range(len(evals)), key=lambda i: (scores[i], i))
+    best = mjx_safe_sac.load_policy(run.path, checkpoint="best")
+    assert best.run.checkpoint == "best" and best.run.env_steps == evals[want]["env_steps"]
+    record = json.loads((run.path / "best" / "evaluation.json").read_text())
+    assert record["eval/goal_rate"] == evals[want]["eval/goal_rate"]
+    if want == len(evals) - 1:  # the last evaluation is of the final parameters
+        np.testing.assert_array_equal(np.asarray(best(obs)), np.asarray(policy(obs)))
 
 
 def test_export_matches_the_jax_policy(killed, tmp_path):

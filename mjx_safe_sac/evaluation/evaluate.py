@@ -36,7 +36,7 @@ from mjx_safe_sac.agents.networks import deterministic_action, make_networks, sa
 from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig
 from mjx_safe_sac.envs import env as env_lib
 from mjx_safe_sac.envs import task
-from mjx_safe_sac.training import checkpoint
+from mjx_safe_sac.training import checkpoint, periodic_eval
 from mjx_safe_sac.training.metrics import CONFIG_FILE
 
 EVAL_DIR = "eval"
@@ -97,11 +97,11 @@ class Run:
 
 # Where a run's policy comes from: its final parameters, or a whole-state checkpoint (the newest, or one
 # by iteration), so a run that was stopped before the end can be evaluated too.
-CHECKPOINT_CHOICES = ("final", "latest")
+CHECKPOINT_CHOICES = ("final", "latest", "best")
 
 
 def parse_checkpoint(text: str) -> str | int:
-    """``final``, ``latest`` or an iteration number (a checkpoint's directory name)."""
+    """``final``, ``latest``, ``best`` or an iteration number (a checkpoint's directory name)."""
     if text in CHECKPOINT_CHOICES:
         return text
     try:
@@ -109,7 +109,7 @@ def parse_checkpoint(text: str) -> str | int:
     except ValueError:
         step = -1
     if step < 0:
-        raise ValueError(f"expected final, latest or an iteration number, got {text!r}")
+        raise ValueError(f"expected final, latest, best or an iteration number, got {text!r}")
     return step
 
 
@@ -144,8 +144,9 @@ def read_config(run_dir: Path) -> Config:
 
 def load_run(run_dir: str | Path, which: str | int = "final") -> Run:
     """Config and parameters of a run directory, checked against each other; ``EvalError`` otherwise.
-    ``which``: ``final`` (``params.msgpack``, written when training finishes), ``latest`` (the newest
-    whole-state checkpoint) or a checkpoint's iteration."""
+    ``which``: ``final`` (``params.msgpack``, written when training finishes), ``best`` (the best
+    evaluation during training so far, ``RUN_DIR/best``), ``latest`` (the newest whole-state checkpoint)
+    or a checkpoint's iteration."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         what = "not a directory" if run_dir.exists() else "no such run directory"
@@ -154,7 +155,16 @@ def load_run(run_dir: str | Path, which: str | int = "final") -> Run:
     env = make_env(cfg.env)
     params_path = run_dir / checkpoint.PARAMS_FILE
     env_steps = None
-    if which == "final":
+    if which == "best":
+        params_path = run_dir / periodic_eval.BEST_DIR / checkpoint.PARAMS_FILE
+        best = periodic_eval.read_best(run_dir)
+        if best is None or not params_path.is_file():
+            raise EvalError(
+                f"{run_dir / periodic_eval.BEST_DIR}: no best policy (it is kept at each evaluation during "
+                "training, --eval-every)"
+            )
+        env_steps = int(best["env_steps"])
+    if which in ("final", "best"):
         try:
             params = checkpoint.load_params(params_path, cfg.sac, env.observation_size, env.action_size)
         except checkpoint.CheckpointError as exc:

@@ -83,3 +83,53 @@ def make_evaluate(cfg: Config) -> Evaluate:
         }
 
     return evaluate
+
+
+# -- the best evaluated policy -------------------------------------------------------------------------
+
+# RUN_DIR/best holds the parameters of the best evaluation so far (params.msgpack, as the final ones) and
+# what it measured (evaluation.json); eval.py --checkpoint best and load_policy(..., "best") read them.
+BEST_DIR = "best"
+BEST_RECORD = "evaluation.json"
+
+
+def score(evaluation: dict[str, Any]) -> tuple[float, float, float]:
+    """How evaluations rank: collision-free first (safety is not traded for goals), then goals reached,
+    then violation-free. A later evaluation that ties replaces an earlier one (more training)."""
+    return (
+        float(evaluation["eval/collision_free"]),
+        float(evaluation["eval/goal_rate"]),
+        float(evaluation["eval/violation_free"]),
+    )
+
+
+def read_best(run_dir: Any) -> dict[str, Any] | None:
+    """The best evaluation's record (``env_steps`` and the eval/* figures), or None before there is one."""
+    import json
+    from pathlib import Path
+
+    path = Path(run_dir) / BEST_DIR / BEST_RECORD
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def keep_best(run_dir: Any, agent: Any, env_steps: int, evaluation: dict[str, Any]) -> bool:
+    """Write the agent's policy parameters to ``RUN_DIR/best`` when this evaluation scores at least the
+    best one so far; returns whether it did. Parameters first, then the record, each atomically: a crash
+    between them leaves the new parameters beside the old record, which the next evaluation overwrites."""
+    import json
+    from pathlib import Path
+
+    from mjx_safe_sac.training import checkpoint
+
+    best = read_best(run_dir)
+    if best is not None and score(evaluation) < score(best):
+        return False
+    out = Path(run_dir) / BEST_DIR
+    out.mkdir(exist_ok=True)
+    checkpoint.save_params(out / checkpoint.PARAMS_FILE, agent)
+    record = {"env_steps": int(env_steps), **{k: float(v) for k, v in evaluation.items()}}
+    checkpoint.atomic_write_bytes(out / BEST_RECORD, (json.dumps(record, indent=2) + "\n").encode())
+    return True
