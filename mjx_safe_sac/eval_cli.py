@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("run_dir", nargs="?", type=Path, help="run directory written by train.py")
     parser.add_argument(
         "--checkpoint",
-        type=_checkpoint_arg,
+        type=checkpoint_arg,
         default="final",
         metavar="WHICH",
         help="the policy to evaluate: final (params.msgpack, written when training ends), best (the best "
@@ -136,7 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _checkpoint_arg(text: str) -> str | int:
+def checkpoint_arg(text: str) -> str | int:
+    """``--checkpoint``'s argparse type (eval.py's and mjx-safe-sac-export's): ``parse_checkpoint``."""
     try:
         return parse_checkpoint(text)
     except ValueError as exc:

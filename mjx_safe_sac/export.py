@@ -91,13 +91,7 @@ def onnx_model(arrays: dict[str, np.ndarray]) -> Any:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mjx_safe_sac.evaluation.evaluate import parse_checkpoint
-
-    def checkpoint_arg(text: str) -> str | int:
-        try:
-            return parse_checkpoint(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
+    from mjx_safe_sac.eval_cli import checkpoint_arg
 
     parser = OneLineParser(
         prog="mjx-safe-sac-export",
