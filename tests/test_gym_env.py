@@ -39,6 +39,9 @@ def test_renders_rgb_array_frames_and_passes_the_checker_with_rendering(gl) -> N
     assert np.abs(env.render().astype(int) - first.astype(int)).sum() > 0  # the arm and the obstacle moved
     env.close()
     assert SafeReachGymEnv().render() is None  # no render mode: no frame, and no GL needed
+    # A frame per control step, whatever the step's length.
+    assert SafeReachGymEnv().metadata["render_fps"] == 40
+    assert SafeReachGymEnv(EnvConfig(control_dt=0.05)).metadata["render_fps"] == 20
     with pytest.raises(ValueError, match="render_mode 'human'"):
         SafeReachGymEnv(render_mode="human")
 

@@ -54,7 +54,8 @@ ENV_ID = "mjx_safe_sac/SafeReach-v0"
 class SafeReachGymEnv(gymnasium.Env):
     """UR5 reaching a fixed goal while a sphere sweeps back and forth through its path (MuJoCo C)."""
 
-    # One frame per control step (control_dt 0.025 s by default: 40 frames per second of task time).
+    # One frame per control step: 40 frames per second of task time at the default control_dt (0.025 s);
+    # an instance sets its own from its config.
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1.0 / EnvConfig().control_dt)}
 
     def __init__(
@@ -78,6 +79,7 @@ class SafeReachGymEnv(gymnasium.Env):
         self._renderer: Any = None  # made at the first render: GL is needed only then
         self._last_cost = 0.0
         self.cfg = cfg or EnvConfig()
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.cfg.control_dt)}
         self.model = actuation.load_model(self.cfg)
         self.data = mujoco.MjData(self.model)
         self.index = task.model_index(self.model)
