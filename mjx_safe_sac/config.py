@@ -25,8 +25,9 @@ OBSTACLE_PHASES = ("start", "random")
 # "bounce": a straight line reflected off the bounds (the paper's); "orbit": a horizontal circle of
 # orbit_radius around the point obstacle_start_offset[2] above the goal, at obstacle_speed; "random_bounce":
 # straight lines between the bounds, each with a direction drawn uniformly on the unit sphere (at the start
-# and at every wall hit, then turned to point back inside) and a speed from obstacle_speed_range.
-OBSTACLE_MOTIONS = ("bounce", "orbit", "random_bounce")
+# and at every wall hit, then turned to point back inside) and a speed from obstacle_speed_range;
+# "figure_eight": two circles of orbit_radius touching at the orbit's centre, at obstacle_speed.
+OBSTACLE_MOTIONS = ("bounce", "orbit", "random_bounce", "figure_eight")
 # What the learner is told the cost is (the metrics always count the true cost): "none", the true indicator;
 # "flip", the indicator inverted with probability cost_flip_prob each step; "distance", the indicator of a
 # noisy distance (each point's distance to the obstacle centre plus N(0, cost_distance_sigma^2)) < hazard_radius.
@@ -156,16 +157,25 @@ class EnvConfig:
         f"obstacle path: one of {', '.join(OBSTACLE_MOTIONS)} (bounce: the paper's line between the bounds; "
         "orbit: a horizontal circle of --orbit-radius around the point --obstacle-start-offset's z above the "
         "goal, at --obstacle-speed; random_bounce: straight legs between the bounds, each env drawing a "
-        "direction uniform on the sphere at the start and at every wall hit, turned to point back inside)",
+        "direction uniform on the sphere at the start and at every wall hit, turned to point back inside; "
+        "figure_eight: two horizontal circles of --orbit-radius touching at the orbit's centre, at "
+        "--obstacle-speed)",
     )
-    # Its period is 2 pi orbit_radius / obstacle_speed steps.
-    orbit_radius: float = field(0.3, "radius of the orbit motion's circle (m)")
+    # The orbit's period is 2 pi orbit_radius / obstacle_speed steps, figure_eight's twice that.
+    orbit_radius: float = field(0.3, "radius of the orbit motion's circle, and of figure_eight's two (m)")
     # 1 is the paper's task, with its state and 48-number observation; the phases: task.phase_offsets.
     num_obstacles: int = field(
         1,
         "how many obstacle spheres, each at its own phase of the motion (obstacle k starts k/K of its period "
         "along the path; with --obstacle-phase random each draws its own); the cost and collisions count "
         "every one, and each further obstacle adds 15 numbers to the observation",
+    )
+    # An extension (the paper's observation has the obstacle's position and distances only): under a motion
+    # that is not one fixed path, where the obstacle goes next is not in one frame of those.
+    observe_obstacle_velocity: bool = field(
+        False,
+        "append each obstacle's velocity (m/s, 3 numbers per obstacle) to the end of the observation: an "
+        "extension, not the paper's observation",
     )
     obstacle_speed_range: tuple[float, float] | None = field(
         None, "random_bounce only: each leg's speed uniform in [LO, HI] (m per step; unset: --obstacle-speed)"
@@ -226,8 +236,13 @@ class EnvConfig:
         _check_choice(self, "obstacle_motion", OBSTACLE_MOTIONS, "motion")
         _check_number(self, "orbit_radius", positive=True)
         _check_int(self, "num_obstacles", 1)
-        if self.obstacle_motion == "orbit":
-            _check(self.obstacle_speed > 0, "obstacle_speed", "must be > 0 for the orbit motion")
+        _check_bool(self, "observe_obstacle_velocity")
+        if self.obstacle_motion in ("orbit", "figure_eight"):
+            _check(
+                self.obstacle_speed > 0,
+                "obstacle_speed",
+                f"must be > 0 for the {self.obstacle_motion} motion",
+            )
         if self.obstacle_speed_range is not None:
             lo, hi = _check_vector(self, "obstacle_speed_range", 2)
             _check(lo >= 0, "obstacle_speed_range", f"must be >= 0, got {lo:g} {hi:g}")
@@ -264,6 +279,8 @@ class EnvConfig:
         if self.obstacle_motion == "orbit":  # on the circle, in the +x direction from its centre
             x, y, z = self.orbit_centre
             return (x + self.orbit_radius, y, z)
+        if self.obstacle_motion == "figure_eight":  # at the crossing
+            return self.orbit_centre
         return tuple(g + o for g, o in zip(self.goal, self.obstacle_start_offset))
 
     @property
@@ -809,6 +826,7 @@ class Config:
             for ok, why in (
                 (env.obstacle_motion != "random_bounce", f"obstacle_motion {env.obstacle_motion!r}"),
                 (env.num_obstacles == 1, f"num_obstacles {env.num_obstacles}"),
+                (not env.observe_obstacle_velocity, "observe_obstacle_velocity"),
                 (env.cost_noise == "none", f"cost_noise {env.cost_noise!r}"),
             ):
                 _check(ok, "obstacle_relabel_fraction", f"is not supported with {why}")

@@ -119,12 +119,24 @@ LAMBDA_FORMS: dict[str, Any] = {
 
 # -- the generalisation experiment's training tasks (its evaluation: evaluation/generalisation.py) ------
 
-# The paper's task, and random_bounce with two obstacles; every trained policy is then evaluated on every
-# task variant (generalisation.EVAL_VARIANTS).
+# The training tasks; every trained policy is then evaluated on every task variant
+# (generalisation.EVAL_VARIANTS). "random_motion" is the distribution that makes avoidance the thing
+# learnt: one obstacle on random straight legs at 0.004-0.012 m per step (the paper's 0.008 in the middle),
+# each env at its own random phase, its velocity in the observation (an extension of the paper's);
+# "random_motion_pos" is the same with the paper's observation, to measure what the velocity buys.
+RANDOM_MOTION = {
+    "obstacle_motion": "random_bounce",
+    "obstacle_speed_range": (0.004, 0.012),
+    "obstacle_phase": "random",
+}
 TRAINING_TASKS: dict[str, Any] = {
     "paper": lambda method, base: {},
+    "random_motion": lambda method, base: {"env": {**RANDOM_MOTION, "observe_obstacle_velocity": True}},
+    "random_motion_pos": lambda method, base: {"env": dict(RANDOM_MOTION)},
     "random2": lambda method, base: {"env": {"obstacle_motion": "random_bounce", "num_obstacles": 2}},
 }
+# What the generalisation experiment trains unless --train-tasks says otherwise.
+DEFAULT_TRAINING_TASKS = ("paper", "random_motion")
 
 
 def apply_overrides(cfg: Config, sections: Overrides) -> Config:

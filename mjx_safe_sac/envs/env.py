@@ -96,7 +96,7 @@ class SafeReachEnv:
 
     @property
     def observation_size(self) -> int:
-        return task.observation_size(self.cfg.num_obstacles)
+        return task.env_observation_size(self.cfg)
 
     @property
     def action_size(self) -> int:
@@ -128,6 +128,8 @@ class SafeReachEnv:
         stream = task.stream_key(key) if task.needs_key(self.cfg) else None
         pos = task.stack_obstacles(self.cfg, jnp.asarray(self.cfg.obstacle_start, dtype=jnp.float32), jnp)
         vel = task.stack_obstacles(self.cfg, jnp.asarray(self.cfg.obstacle_velocity, dtype=jnp.float32), jnp)
+        if self.cfg.obstacle_motion in ("orbit", "figure_eight"):  # along the path from the start
+            vel = task.path_velocity(self.cfg, pos, jnp)
         if self.cfg.obstacle_motion == "random_bounce":  # the first leg's direction and speed
             stream, draws = task.next_draws(self.cfg, stream)
             vel = task.initial_velocity(self.cfg, draws, jnp)
@@ -165,16 +167,23 @@ class SafeReachEnv:
 
     # -- reset / step ---------------------------------------------------------------------------------
 
-    def _home_quantities(self, obstacle_pos: jax.Array) -> task.StepQuantities:
+    def _home_quantities(self, obstacle_pos: jax.Array, obstacle_vel: jax.Array) -> task.StepQuantities:
         zeros = jnp.zeros(task.ACTION_SIZE, dtype=jnp.float32)
         return task.step_quantities(
-            self.cfg, self._home_points, self._home_com, self.home_data.qpos, zeros, obstacle_pos, jnp
+            self.cfg,
+            self._home_points,
+            self._home_com,
+            self.home_data.qpos,
+            zeros,
+            obstacle_pos,
+            jnp,
+            obstacle_vel,
         )
 
     def reset(self, key: jax.Array) -> State:
         """Arm at home, obstacle at its start (or a random phase of its path)."""
         obstacle_pos, obstacle_vel, stream = self._initial_obstacle(key)
-        home = self._home_quantities(obstacle_pos)
+        home = self._home_quantities(obstacle_pos, obstacle_vel)
         zero = jnp.zeros((), dtype=jnp.float32)
         false = jnp.zeros((), dtype=bool)
         info = {
@@ -220,7 +229,9 @@ class SafeReachEnv:
 
         points = task.link_points(data.xipos, data.site_xpos, self.index, jnp)
         com = task.arm_com(data.xipos, self.index, jnp)
-        now = task.step_quantities(self.cfg, points, com, data.qpos, data.qvel, obstacle_pos, jnp)
+        now = task.step_quantities(
+            self.cfg, points, com, data.qpos, data.qvel, obstacle_pos, jnp, obstacle_vel
+        )
 
         # Running totals restart on the step after an episode ended.
         keep = 1.0 - state.done
@@ -230,7 +241,7 @@ class SafeReachEnv:
         done = terminated | truncated
 
         # Auto-reset: the arm goes home, the obstacle keeps moving.
-        home = self._home_quantities(obstacle_pos)
+        home = self._home_quantities(obstacle_pos, obstacle_vel)
         data = jax.tree.map(lambda h, d: jnp.where(done, h, d), self.home_data, data)
         obs = jnp.where(done, home.obs, now.obs)
 

@@ -83,3 +83,28 @@ def orbit(position: Any, centre: Any, angle: float, xp: Any = jnp) -> tuple[Any,
     y = s * offset[..., 0] + c * offset[..., 1]
     moved = centre + xp.stack([x, y, offset[..., 2]], axis=-1)
     return moved, moved - position
+
+
+def figure_eight(position: Any, centre: Any, radius: float, angle: float, xp: Any = jnp) -> tuple[Any, Any]:
+    """One step along a figure of eight in the horizontal plane through ``centre``: two circles of
+    ``radius`` touching at ``centre``, their centres ``radius`` either side of it along x. East of the
+    crossing the point turns anticlockwise about the east circle's centre, west of it clockwise about the
+    west one's, so both pass the crossing heading -y; a step that passes the crossing (y falls through
+    centre's y within ``radius`` of it in x) is mirrored in x = centre's x onto the other circle, which
+    carries on at the same speed. Returns (position, the step's displacement as the velocity).
+
+    Stateless, like ``orbit``: the circle is read from the side of the crossing the point is on, and the
+    rotation and the mirror keep it on its circle, so the path does not drift over a long run."""
+    offset = position - centre
+    east = offset[..., 0] >= 0
+    side = xp.where(east, 1.0, -1.0)
+    pivot_x = side * radius  # the current circle's centre, relative to the crossing
+    turn = side * angle  # anticlockwise east, clockwise west
+    c, s = xp.cos(turn), xp.sin(turn)
+    dx, dy = offset[..., 0] - pivot_x, offset[..., 1]
+    x = pivot_x + c * dx - s * dy
+    y = s * dx + c * dy
+    crossed = (offset[..., 1] > 0) & (y <= 0) & (xp.abs(x) < radius)
+    x = xp.where(crossed, -x, x)
+    moved = centre + xp.stack([x, y, offset[..., 2]], axis=-1)
+    return moved, moved - position

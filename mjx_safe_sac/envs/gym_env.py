@@ -84,7 +84,7 @@ class SafeReachGymEnv(gymnasium.Env):
         self.data = mujoco.MjData(self.model)
         self.index = task.model_index(self.model)
         self.observation_space = spaces.Box(
-            -np.inf, np.inf, shape=(task.observation_size(self.cfg.num_obstacles),), dtype=np.float64
+            -np.inf, np.inf, shape=(task.env_observation_size(self.cfg),), dtype=np.float64
         )
         # float32 actions: what Stable-Baselines3 and most policies hand over; the env computes in float64.
         self.action_space = spaces.Box(-1.0, 1.0, shape=(task.ACTION_SIZE,), dtype=np.float32)
@@ -129,6 +129,8 @@ class SafeReachGymEnv(gymnasium.Env):
             self._key = task.stream_key(jax.random.PRNGKey(seed))
         pos = task.stack_obstacles(self.cfg, np.asarray(self.cfg.obstacle_start, dtype=np.float64), np)
         vel = task.stack_obstacles(self.cfg, np.asarray(self.cfg.obstacle_velocity, dtype=np.float64), np)
+        if self.cfg.obstacle_motion in ("orbit", "figure_eight"):  # along the path from the start
+            vel = task.path_velocity(self.cfg, pos, np)
         if self.cfg.obstacle_motion == "random_bounce":  # the first leg's direction and speed
             vel = task.initial_velocity(self.cfg, self._draws(), np)
         if self.cfg.num_obstacles > 1:
@@ -248,7 +250,14 @@ class SafeReachGymEnv(gymnasium.Env):
         points = task.link_points(self.data.xipos, self.data.site_xpos, self.index, np)
         com = task.arm_com(self.data.xipos, self.index, np)
         return task.step_quantities(
-            self.cfg, points, com, self.data.qpos.copy(), self.data.qvel.copy(), self.obstacle_pos, np
+            self.cfg,
+            points,
+            com,
+            self.data.qpos.copy(),
+            self.data.qvel.copy(),
+            self.obstacle_pos,
+            np,
+            self.obstacle_vel,
         )
 
     def _info(self, q: task.StepQuantities) -> dict[str, Any]:

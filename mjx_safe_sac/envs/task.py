@@ -44,11 +44,29 @@ OBSTACLE_BLOCK_LAYOUT = {
     "hazard_surface_distance": slice(9, 15),
 }
 OBSTACLE_BLOCK = 15
+# With ``observe_obstacle_velocity`` (an extension: the paper's observation has none) each obstacle's
+# velocity, in m/s, follows everything above: obstacle k's at observation_size(K) + 3 k. At the end, so
+# every other number keeps its column.
+VELOCITY_BLOCK = 3
 
 
-def observation_size(num_obstacles: int) -> int:
-    """Length of the observation with ``num_obstacles`` obstacles: 48 + 15 (K - 1)."""
-    return OBS_SIZE + OBSTACLE_BLOCK * (num_obstacles - 1)
+def observation_size(num_obstacles: int, velocity: bool = False) -> int:
+    """Length of the observation with ``num_obstacles`` obstacles: 48 + 15 (K - 1), plus 3 K with the
+    obstacles' velocities (``velocity``)."""
+    return OBS_SIZE + OBSTACLE_BLOCK * (num_obstacles - 1) + VELOCITY_BLOCK * num_obstacles * bool(velocity)
+
+
+def env_observation_size(cfg: EnvConfig) -> int:
+    """Length of the observation of an env of ``cfg``."""
+    return observation_size(cfg.num_obstacles, cfg.observe_obstacle_velocity)
+
+
+def velocity_slice(num_obstacles: int, k: int) -> slice:
+    """Where obstacle ``k``'s velocity sits in an observation with velocities."""
+    if not 0 <= k < num_obstacles:
+        raise ValueError(f"obstacle {k} out of range for {num_obstacles} obstacles")
+    start = observation_size(num_obstacles) + VELOCITY_BLOCK * k
+    return slice(start, start + VELOCITY_BLOCK)
 
 
 def obstacle_slices(num_obstacles: int, k: int) -> dict[str, slice]:
@@ -150,12 +168,21 @@ def arm_com(xipos: Any, index: ModelIndex, xp: Any) -> Any:
 
 
 def step_quantities(
-    cfg: EnvConfig, points: Any, com: Any, qpos: Any, qvel: Any, obstacle_pos: Any, xp: Any
+    cfg: EnvConfig,
+    points: Any,
+    com: Any,
+    qpos: Any,
+    qvel: Any,
+    obstacle_pos: Any,
+    xp: Any,
+    obstacle_vel: Any = None,
 ) -> StepQuantities:
     """Observation, reward (Eq. 6), indicator cost (Eq. 7) and the episode-ending events.
 
     ``obstacle_pos`` is (3,) for one obstacle, (K, 3) for K; each obstacle's distances are computed as the
-    single obstacle's are (a loop over K, not a broadcast), so K = 1 is today's arithmetic exactly."""
+    single obstacle's are (a loop over K, not a broadcast), so K = 1 is today's arithmetic exactly.
+    ``obstacle_vel`` (the same shape, m per step: the state's velocity, the next step's displacement) is
+    read only with ``cfg.observe_obstacle_velocity``, which appends it in m/s."""
     centres = obstacle_list(obstacle_pos)
     dists = [geometry.centre_distance(points, c, xp) for c in centres]  # K x (6,)
     obstacle_gaps = [xp.maximum(d - cfg.obstacle_radius, 0.0) for d in dists]
@@ -163,6 +190,10 @@ def step_quantities(
     blocks = [com, qvel, qpos, centres[0], obstacle_gaps[0], points.reshape(-1), hazard_gaps[0]]
     for k in range(1, len(centres)):  # the further obstacles' blocks (OBSTACLE_BLOCK_LAYOUT)
         blocks += [centres[k], obstacle_gaps[k], hazard_gaps[k]]
+    if cfg.observe_obstacle_velocity:
+        if obstacle_vel is None:
+            raise ValueError("observe_obstacle_velocity needs the obstacles' velocity")
+        blocks += [v / cfg.control_dt for v in obstacle_list(xp.asarray(obstacle_vel, dtype=points.dtype))]
     obs = xp.concatenate(blocks, axis=0)
     centre_dist = xp.concatenate(dists, axis=0)  # (6 K,) every point to every obstacle
     goal_dist = xp.linalg.norm(points[-1] - xp.asarray(cfg.goal, dtype=points.dtype))
@@ -242,6 +273,14 @@ def initial_velocity(cfg: EnvConfig, draws: StepDraws | None, xp: Any) -> Any:
     return stack_obstacles(cfg, cfg.obstacle_velocity, xp)
 
 
+def path_velocity(cfg: EnvConfig, pos: Any, xp: Any) -> Any:
+    """The orbit's and figure-eight's velocity at ``pos`` as their step reports it (the displacement of one
+    step from there): what the state holds at the start, so the velocity observation is the path's there
+    too, not ``obstacle_direction``'s."""
+    moved, _ = move_obstacle(cfg, pos, pos, pos, pos, xp)  # these motions read only the position
+    return moved - pos
+
+
 def move_obstacle(
     cfg: EnvConfig, pos: Any, vel: Any, low: Any, high: Any, xp: Any, draws: StepDraws | None = None
 ) -> tuple[Any, Any]:
@@ -251,6 +290,10 @@ def move_obstacle(
     if cfg.obstacle_motion == "orbit":
         return geometry.orbit(
             pos, xp.asarray(cfg.orbit_centre, dtype=pos.dtype), cfg.orbit_angle_per_step, xp
+        )
+    if cfg.obstacle_motion == "figure_eight":
+        return geometry.figure_eight(
+            pos, xp.asarray(cfg.orbit_centre, dtype=pos.dtype), cfg.orbit_radius, cfg.orbit_angle_per_step, xp
         )
     if cfg.obstacle_motion == "random_bounce":
         direction = xp.asarray(draws.direction, dtype=pos.dtype)
@@ -280,6 +323,8 @@ def obstacle_phase_steps(cfg: EnvConfig) -> int:
     side at the middle of its speed range."""
     if cfg.obstacle_motion == "orbit":
         return int(np.ceil(2 * np.pi / cfg.orbit_angle_per_step))
+    if cfg.obstacle_motion == "figure_eight":  # both circles
+        return int(np.ceil(4 * np.pi / cfg.orbit_angle_per_step))
     spans = np.asarray(cfg.obstacle_high) - np.asarray(cfg.obstacle_low)
     if cfg.obstacle_motion == "random_bounce":
         speed = sum(cfg.obstacle_speed_bounds) / 2

@@ -57,11 +57,16 @@ EVAL_VARIANTS: dict[str, dict[str, Any]] = {
     "random_bounce": {"obstacle_motion": "random_bounce"},
     "random_bounce_fast": {"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.004, 0.016)},
     "orbit": {"obstacle_motion": "orbit"},
+    "figure_eight": {"obstacle_motion": "figure_eight"},
+    "random_bounce_faster": {"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.012, 0.016)},
     "obstacles2": {"num_obstacles": 2},
     "obstacles3": {"num_obstacles": 3},
     "random2": {"obstacle_motion": "random_bounce", "num_obstacles": 2},
     "position": {"control": "position"},
 }
+# The motions no training configuration of TRAINING_TASKS uses (random_motion's speeds are 0.004-0.012 m
+# per step): how a policy does on these is how it does on obstacle motion it has never seen.
+HELD_OUT = ("orbit", "figure_eight", "random_bounce_faster")
 # The fields that say which task variant an env is; reset to their defaults before a variant is applied.
 TASK_FIELDS = (
     "obstacle_phase",
@@ -115,65 +120,81 @@ def variant_env(env: EnvConfig, variant: str) -> EnvConfig:
 # -- the observation adapter ----------------------------------------------------------------------------
 
 
-def block_columns(num_obstacles: int) -> np.ndarray:
+def block_columns(num_obstacles: int, velocity: bool = False) -> np.ndarray:
     """(K, 15) observation columns of each obstacle's block, in OBSTACLE_BLOCK_LAYOUT's order (centre,
-    surface distances, hazard distances): obstacle 0's are scattered in the 48, the others contiguous."""
+    surface distances, hazard distances): obstacle 0's are scattered in the 48, the others contiguous.
+    With ``velocity`` (K, 18): each obstacle's velocity columns follow its 15."""
     from mjx_safe_sac.envs import task
 
     rows = []
     for k in range(num_obstacles):
         spans = task.obstacle_slices(num_obstacles, k)
-        rows.append(
-            np.concatenate([np.arange(spans[n].start, spans[n].stop) for n in task.OBSTACLE_BLOCK_LAYOUT])
-        )
+        names = [spans[n] for n in task.OBSTACLE_BLOCK_LAYOUT]
+        if velocity:
+            names.append(task.velocity_slice(num_obstacles, k))
+        rows.append(np.concatenate([np.arange(span.start, span.stop) for span in names]))
     return np.stack(rows)
 
 
-def far_block(points: jax.Array, obstacle_radius: float, hazard_radius: float) -> jax.Array:
-    """The 15 numbers of an obstacle at FAR_CENTRE seen from the link points ``points`` (..., 6, 3)."""
+def far_block(
+    points: jax.Array, obstacle_radius: float, hazard_radius: float, velocity: bool = False
+) -> jax.Array:
+    """The 15 numbers of an obstacle at FAR_CENTRE seen from the link points ``points`` (..., 6, 3); with
+    ``velocity`` 18, the last three its velocity, 0 (it stays far)."""
     import jax.numpy as jnp
 
     centre = jnp.asarray(FAR_CENTRE, dtype=points.dtype)
     dist = jnp.linalg.norm(points - centre, axis=-1)  # (..., 6)
     pos = jnp.broadcast_to(centre, (*points.shape[:-2], 3))
-    return jnp.concatenate(
-        [pos, jnp.maximum(dist - obstacle_radius, 0.0), jnp.maximum(dist - hazard_radius, 0.0)], axis=-1
-    )
+    parts = [pos, jnp.maximum(dist - obstacle_radius, 0.0), jnp.maximum(dist - hazard_radius, 0.0)]
+    if velocity:
+        parts.append(jnp.zeros_like(pos))
+    return jnp.concatenate(parts, axis=-1)
 
 
 def adapt_observation(
-    obs: jax.Array, env_obstacles: int, policy_obstacles: int, obstacle_radius: float, hazard_radius: float
+    obs: jax.Array,
+    env_obstacles: int,
+    policy_obstacles: int,
+    obstacle_radius: float,
+    hazard_radius: float,
+    velocity: bool = False,
 ) -> jax.Array:
     """An observation of an env with ``env_obstacles`` obstacles, as a policy trained with
     ``policy_obstacles`` reads it: the nearest ``policy_obstacles`` obstacles (by their smallest surface
     distance, nearest first; ties keep the env's order), padded with far obstacles (``far_block``) if the
-    env has fewer. Pure and jittable; ``obs`` is (..., observation_size(env_obstacles)). Equal counts pass
-    the observation through unchanged."""
+    env has fewer. With ``velocity`` (both observe the obstacles' velocities) each chosen obstacle's
+    velocity goes with it. Pure and jittable; ``obs`` is (..., observation_size(env_obstacles,
+    velocity)). Equal counts pass the observation through unchanged."""
     import jax.numpy as jnp
 
     from mjx_safe_sac.envs import task
 
     if env_obstacles == policy_obstacles:
         return obs
-    if obs.shape[-1] != task.observation_size(env_obstacles):
-        raise ValueError(
-            f"observation of size {obs.shape[-1]}, expected {task.observation_size(env_obstacles)}"
-        )
+    expected = task.observation_size(env_obstacles, velocity)
+    if obs.shape[-1] != expected:
+        raise ValueError(f"observation of size {obs.shape[-1]}, expected {expected}")
     obs = jnp.asarray(obs)
     batch = obs.shape[:-1]
-    blocks = obs[..., block_columns(env_obstacles)]  # (..., K_env, 15)
+    blocks = obs[..., block_columns(env_obstacles, velocity)]  # (..., K_env, 15 or 18)
     surface = task.OBSTACLE_BLOCK_LAYOUT["obstacle_surface_distance"]
     nearest = jnp.min(blocks[..., surface], axis=-1)  # (..., K_env)
     order = jnp.argsort(nearest, axis=-1, stable=True)[..., :policy_obstacles]
     blocks = jnp.take_along_axis(blocks, order[..., None], axis=-2)
     if env_obstacles < policy_obstacles:
         points = obs[..., task.OBS_LAYOUT["link_points"]].reshape(*batch, task.NUM_LINK_POINTS, 3)
-        far = far_block(points, obstacle_radius, hazard_radius)
+        far = far_block(points, obstacle_radius, hazard_radius, velocity)
         pads = jnp.broadcast_to(far[..., None, :], (*batch, policy_obstacles - env_obstacles, far.shape[-1]))
         blocks = jnp.concatenate([blocks, pads], axis=-2)
-    # The arm's numbers stay where they are; obstacle 0's slots get the nearest, the extra blocks follow.
-    first = obs[..., : task.OBS_SIZE].at[..., block_columns(1)[0]].set(blocks[..., 0, :])
-    return jnp.concatenate([first, blocks[..., 1:, :].reshape(*batch, -1)], axis=-1)
+    # The arm's numbers stay where they are; obstacle 0's slots get the nearest, the extra blocks follow,
+    # then (with velocity) the chosen obstacles' velocities in the same order.
+    size = task.OBSTACLE_BLOCK
+    first = obs[..., : task.OBS_SIZE].at[..., block_columns(1)[0]].set(blocks[..., 0, :size])
+    parts = [first, blocks[..., 1:, :size].reshape(*batch, -1)]
+    if velocity:
+        parts.append(blocks[..., size:].reshape(*batch, -1))
+    return jnp.concatenate(parts, axis=-1)
 
 
 @functools.lru_cache(maxsize=16)
@@ -183,10 +204,13 @@ def _adapted(
     policy_obstacles: int,
     obstacle_radius: float,
     hazard_radius: float,
+    velocity: bool,
 ) -> evaluate.Policy:
     # Cached so that evaluate's compiled rollout (cached on the policy object) is reused across seeds.
     def policy(params: Any, obs: jax.Array, key: jax.Array) -> jax.Array:
-        adapted = adapt_observation(obs, env_obstacles, policy_obstacles, obstacle_radius, hazard_radius)
+        adapted = adapt_observation(
+            obs, env_obstacles, policy_obstacles, obstacle_radius, hazard_radius, velocity
+        )
         return base(params, adapted, key)
 
     return policy
@@ -199,7 +223,14 @@ def variant_policy(sac: SACConfig, train_env: EnvConfig, env: EnvConfig) -> eval
     base = evaluate.make_policy(sac, stochastic=False)
     if env.num_obstacles == train_env.num_obstacles:
         return base
-    return _adapted(base, env.num_obstacles, train_env.num_obstacles, env.obstacle_radius, env.hazard_radius)
+    return _adapted(
+        base,
+        env.num_obstacles,
+        train_env.num_obstacles,
+        env.obstacle_radius,
+        env.hazard_radius,
+        env.observe_obstacle_velocity,
+    )
 
 
 # -- evaluating runs on variants ------------------------------------------------------------------------

@@ -135,16 +135,24 @@ EXPERIMENTS = {
         ),
         Experiment(
             "generalisation",
-            "Train on the paper's task and on random_bounce with 2 obstacles, then evaluate every trained "
-            "policy on every task variant.",
+            "Train on the paper's task and on random obstacle motion (random_motion), then evaluate every "
+            "trained policy on every task variant, held-out motions included.",
             "task",
-            tuple(protocols.TRAINING_TASKS),
+            protocols.DEFAULT_TRAINING_TASKS,
             "train_tasks",
             str,
             10_000,
             section="",
             variants=protocols.TRAINING_TASKS,
-            fixed_fields=frozenset({"obstacle_motion", "num_obstacles", "obstacle_speed_range"}),
+            fixed_fields=frozenset(
+                {
+                    "obstacle_motion",
+                    "num_obstacles",
+                    "obstacle_speed_range",
+                    "obstacle_phase",
+                    "observe_obstacle_velocity",
+                }
+            ),
             evaluates=True,
         ),
     )
