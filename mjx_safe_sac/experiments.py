@@ -59,7 +59,7 @@ from mjx_safe_sac.cli_options import (
     config_from_args,
     flag,
 )
-from mjx_safe_sac.config import METHODS, Config, ConfigError, SACConfig
+from mjx_safe_sac.config import METHODS, OBSTACLE_PHASES, Config, ConfigError, SACConfig
 from mjx_safe_sac.evaluation import generalisation
 from mjx_safe_sac.training.experiment_plan import (
     EXPERIMENTS,
@@ -92,10 +92,12 @@ EXPERIMENT_HELP = {
     "tensorboard": "also write TensorBoard scalars in each run directory (off: 1 writer per seed is slow)",
     "quiet": "no progress lines",
     "variants": "the task variants to evaluate every trained run on (default: all: {variants})",
-    "eval_episodes": "episodes per (run, variant) evaluation, deterministic policy (default: 100)",
-    "eval_envs": "batched envs per evaluation (default: 1, as eval.py: with the obstacle's start phase and a "
-    "deterministic policy, batched envs would repeat one another)",
+    "eval_episodes": "episodes per (run, variant) evaluation, deterministic policy (default: 200, as eval.py)",
+    "eval_envs": "batched envs per evaluation (default: 16, as eval.py; with --eval-phase start and a "
+    "deterministic policy, batched envs would repeat one another: use 1)",
     "eval_seed": "the evaluations' seed (resets, random obstacle motion) (default: 0)",
+    "eval_phase": "the obstacle's start in every evaluation env, unless the variant sets it: the paper's start, "
+    "or a random phase of its path per env (default: random)",
     "evaluate_only": "do not train: evaluate the finished runs of --out ROOT (an experiment root), skipping "
     "(run, variant) evaluations already on disk, and rewrite the tables",
     "checkpoint_every": "iterations between checkpoints of a configuration's whole vmapped state, so that "
@@ -185,10 +187,13 @@ def _add_evaluation_options(p: argparse.ArgumentParser) -> None:
         help=EXPERIMENT_HELP["variants"].format(variants=" ".join(names)),
     )
     g.add_argument(
-        "--eval-episodes", type=int, default=100, metavar="N", help=EXPERIMENT_HELP["eval_episodes"]
+        "--eval-episodes", type=int, default=200, metavar="N", help=EXPERIMENT_HELP["eval_episodes"]
     )
-    g.add_argument("--eval-envs", type=int, default=1, metavar="N", help=EXPERIMENT_HELP["eval_envs"])
+    g.add_argument("--eval-envs", type=int, default=16, metavar="N", help=EXPERIMENT_HELP["eval_envs"])
     g.add_argument("--eval-seed", type=int, default=0, metavar="S", help=EXPERIMENT_HELP["eval_seed"])
+    g.add_argument(
+        "--eval-phase", choices=list(OBSTACLE_PHASES), default="random", help=EXPERIMENT_HELP["eval_phase"]
+    )
     g.add_argument("--evaluate-only", action="store_true", help=EXPERIMENT_HELP["evaluate_only"])
 
 
@@ -220,7 +225,14 @@ def evaluate_plan(root: Path, args: argparse.Namespace) -> int:
         fail(f"--out {root}: no finished configuration to evaluate")
     try:
         generalisation.evaluate_experiment(
-            root, runs, variants, args.eval_episodes, args.eval_envs, args.eval_seed, quiet=args.quiet
+            root,
+            runs,
+            variants,
+            args.eval_episodes,
+            args.eval_envs,
+            args.eval_seed,
+            quiet=args.quiet,
+            phase=args.eval_phase,
         )
     except generalisation.GeneralisationError as exc:
         fail(str(exc))

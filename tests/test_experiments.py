@@ -519,14 +519,17 @@ def test_a_finished_seed_leaves_and_a_stop_after_it_resumes_to_the_same_runs(tmp
 
 # -- generalisation -------------------------------------------------------------------------------------
 
-GEN_VARIANTS = ["paper", "obstacles2", "random_bounce"]  # K_train = K_env, 1 -> 2 (nearest), 2 -> 1 (padded)
+# K_train = K_env, 1 -> 2 (nearest), 2 -> 1 (padded); random_motion's velocities go through the adapter too.
+GEN_VARIANTS = ["paper", "obstacles2", "random_bounce"]
 GEN_EVAL = ["--eval-episodes", "3", "--eval-envs", "2"]
+GEN_TASKS = ["paper", "random_motion", "random2"]
 
 
 @pytest.fixture(scope="module")
 def tiny_generalisation(tmp_path_factory):
     root = tmp_path_factory.mktemp("gen") / "generalisation"
-    argv = ["generalisation", "--seeds", "1", *TINY, "--variants", *GEN_VARIANTS, *GEN_EVAL]
+    argv = ["generalisation", "--seeds", "1", *TINY, "--variants", *GEN_VARIANTS, *GEN_EVAL,
+            "--train-tasks", *GEN_TASKS]  # fmt: skip
     assert main([*argv, "--out", str(root), "--quiet"]) == 0
     return root
 
@@ -537,17 +540,34 @@ def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_gener
     root = tiny_generalisation
     record = json.loads((root / EXPERIMENT_FILE).read_text())
     confs = record["configurations"]
-    assert record["status"] == "done" and [c["value"] for c in confs] == ["paper", "random2"]
-    paper_env, random2_env = (
+    assert record["status"] == "done" and [c["value"] for c in confs] == GEN_TASKS
+    paper_env, motion_env, random2_env = (
         Config.from_dict(json.loads((root / c["runs"][0] / "config.json").read_text())).env for c in confs
     )
-    assert (paper_env.num_obstacles, paper_env.obstacle_motion) == (1, "bounce")
+    assert (paper_env.num_obstacles, paper_env.obstacle_motion, paper_env.obstacle_phase) == (
+        1,
+        "bounce",
+        "start",
+    )
+    assert not paper_env.observe_obstacle_velocity
+    assert (motion_env.obstacle_motion, motion_env.obstacle_speed_range, motion_env.obstacle_phase) == (
+        "random_bounce",
+        (0.004, 0.012),
+        "random",
+    )
+    assert motion_env.observe_obstacle_velocity and motion_env.num_obstacles == 1
     assert (random2_env.num_obstacles, random2_env.obstacle_motion) == (2, "random_bounce")
     table = json.loads((root / generalisation.JSON_FILE).read_text())
     assert list(table["variants"]) == GEN_VARIANTS
-    assert table["evaluation"] == {"policy": "deterministic", "episodes": 3, "num_envs": 2, "seed": 0}
-    assert list(table["aggregate"]) == ["paper", "random2"]
-    assert [(r["config"], r["seed"]) for r in table["per_seed"]] == [("paper", 0), ("random2", 0)]
+    assert table["evaluation"] == {
+        "policy": "deterministic",
+        "episodes": 3,
+        "num_envs": 2,
+        "seed": 0,
+        "phase": "random",
+    }
+    assert list(table["aggregate"]) == GEN_TASKS
+    assert [(r["config"], r["seed"]) for r in table["per_seed"]] == [(t, 0) for t in GEN_TASKS]
     for row in table["per_seed"]:
         assert list(row["variants"]) == GEN_VARIANTS
         for figures in row["variants"].values():
@@ -558,9 +578,15 @@ def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_gener
         row = next(r for r in table["per_seed"] if r["config"] == config)
         for v in GEN_VARIANTS:
             for key, stats in agg["variants"][v].items():
-                assert stats["mean"] == stats["min"] == stats["max"] == row["variants"][v][key]
+                assert (
+                    stats["median"]
+                    == stats["mean"]
+                    == stats["min"]
+                    == stats["max"]
+                    == row["variants"][v][key]
+                )
     # Each evaluation's own file says which adapter it used; its episode rows recount its figures.
-    paper_run, random2_run = (root / c["runs"][0] for c in record["configurations"])
+    paper_run, motion_run, random2_run = (root / c["runs"][0] for c in record["configurations"])
     on = lambda run, v: json.loads((run / "generalisation" / f"{v}.json").read_text())  # noqa: E731
     assert on(paper_run, "paper")["adapter"] == "none" and on(random2_run, "obstacles2")["adapter"] == "none"
     adapted = on(paper_run, "obstacles2")
@@ -570,6 +596,7 @@ def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_gener
         "nearest/far-padded",
     )
     assert on(random2_run, "random_bounce")["adapter"] != "none"
+    assert on(motion_run, "obstacles2")["adapter"] == "nearest/far-padded"  # 2 -> 1, velocities with them
     s = on(random2_run, "random_bounce")
     rows = evaluate.read_episodes_csv(random2_run / "generalisation" / "random_bounce.csv")
     assert len(rows) == s["episodes"] == 3
@@ -580,6 +607,7 @@ def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_gener
     for label in ("success %", "collision %", "violation-free %"):
         assert f"**{label}**" in md
     assert md.count("| paper | 1 seeds |") == md.count("| random2 | 0 |") == len(generalisation.METRICS)
+    assert md.count("| random_motion | 0 |") == len(generalisation.METRICS)
 
 
 def test_generalisation_evaluation_resumes_and_runs_alone(tiny_generalisation, capsys):
@@ -595,14 +623,14 @@ def test_generalisation_evaluation_resumes_and_runs_alone(tiny_generalisation, c
     assert main([*argv, *GEN_EVAL]) == 0
     out = capsys.readouterr().out
     assert "paper seed 0 on paper" in out and "(done earlier)" in out
-    assert out.count("(done earlier)") == 2 and "random2 seed 0 on random2" in out
+    assert out.count("(done earlier)") == len(GEN_TASKS) and "random2 seed 0 on random2" in out
     assert (run / "generalisation" / "paper.json").stat().st_mtime_ns == before
     assert list(json.loads((root / generalisation.JSON_FILE).read_text())["variants"]) == ["paper", "random2"]
     # The experiment's own command again, from experiment.json: training is done, so it only evaluates,
     # and everything is on disk.
     assert main(["--resume", str(root)]) == 0
     out = capsys.readouterr().out
-    assert out.count("(done earlier)") == 2 * len(GEN_VARIANTS)
+    assert out.count("(done earlier)") == len(GEN_TASKS) * len(GEN_VARIANTS)
     assert list(json.loads((root / generalisation.JSON_FILE).read_text())["variants"]) == GEN_VARIANTS
     # Other evaluation settings are not reused: the file is redone.
     assert main(["generalisation", "--evaluate-only", "--out", str(root), "--variants", "paper", "--quiet",

@@ -102,3 +102,16 @@ def test_bad_variant_names():
         generalisation.check_variants(["paper", "nope"])
     with pytest.raises(generalisation.GeneralisationError, match="repeated"):
         generalisation.check_variants(["paper", "paper"])
+
+
+def test_the_evaluation_phase_applies_unless_the_variant_sets_it():
+    assert generalisation.variant_env(EnvConfig(), "paper", "random").obstacle_phase == "random"
+    assert generalisation.variant_env(EnvConfig(), "orbit", "start").obstacle_phase == "start"
+    assert generalisation.variant_env(EnvConfig(), "phase_random", "start").obstacle_phase == "random"
+    # A run trained with the velocity observation keeps it on every variant: it is the policy's input.
+    trained = EnvConfig(obstacle_motion="random_bounce", obstacle_phase="random", observe_obstacle_velocity=True)
+    for name in generalisation.EVAL_VARIANTS:
+        assert generalisation.variant_env(trained, name).observe_obstacle_velocity
+    assert set(generalisation.HELD_OUT) <= set(generalisation.EVAL_VARIANTS)
+    faster = generalisation.variant_env(EnvConfig(), "random_bounce_faster")
+    assert faster.obstacle_speed_bounds[0] > 0.012 - 1e-12  # beyond random_motion's 0.004-0.012

@@ -110,10 +110,13 @@ def check_variants(names: Sequence[str]) -> tuple[str, ...]:
     return tuple(names)
 
 
-def variant_env(env: EnvConfig, variant: str) -> EnvConfig:
-    """``env`` (a run's) with the task fields at their defaults, then the variant's values."""
+def variant_env(env: EnvConfig, variant: str, phase: str | None = None) -> EnvConfig:
+    """``env`` (a run's) with the task fields at their defaults (the obstacle's start at ``phase`` if one
+    is given), then the variant's values."""
     defaults = EnvConfig()
     reset = {f: getattr(defaults, f) for f in TASK_FIELDS}
+    if phase is not None:
+        reset["obstacle_phase"] = phase
     return dataclasses.replace(env, **{**reset, **EVAL_VARIANTS[variant]})
 
 
@@ -237,12 +240,18 @@ def variant_policy(sac: SACConfig, train_env: EnvConfig, env: EnvConfig) -> eval
 
 
 def evaluate_variant(
-    run: evaluate.Run, variant: str, episodes: int, num_envs: int, seed: int = 0
+    run: evaluate.Run,
+    variant: str,
+    episodes: int,
+    num_envs: int,
+    seed: int = 0,
+    phase: str = "random",
 ) -> tuple[dict[str, Any], list[dict[str, float]]]:
-    """One run's deterministic policy on one variant: (summary, episode rows)."""
+    """One run's deterministic policy on one variant: (summary, episode rows). ``phase`` is the obstacle's
+    start in every env (``obstacle_phase``), unless the variant sets it."""
     from mjx_safe_sac.evaluation import evaluate
 
-    env = variant_env(run.cfg.env, variant)
+    env = variant_env(run.cfg.env, variant, phase)
     policy = variant_policy(run.cfg.sac, run.cfg.env, env)
     t0 = time.perf_counter()
     result = evaluate.rollout(env, policy, run.params["actor_params"], episodes, num_envs, seed)
@@ -256,7 +265,7 @@ def evaluate_variant(
         "train_obstacles": run.cfg.env.num_obstacles,
         "env_obstacles": env.num_obstacles,
         "adapter": "none" if env.num_obstacles == run.cfg.env.num_obstacles else "nearest/far-padded",
-        **settings(episodes, num_envs, seed),
+        **settings(episodes, num_envs, seed, phase),
         "env_steps": result.env_steps,
         "eval_s": time.perf_counter() - t0,
         **figures,
@@ -265,9 +274,15 @@ def evaluate_variant(
     return summary, result.episodes
 
 
-def settings(episodes: int, num_envs: int, seed: int) -> dict[str, Any]:
+def settings(episodes: int, num_envs: int, seed: int, phase: str = "random") -> dict[str, Any]:
     """What an evaluation file must match to be reused."""
-    return {"policy": "deterministic", "episodes": episodes, "num_envs": num_envs, "seed": seed}
+    return {
+        "policy": "deterministic",
+        "episodes": episodes,
+        "num_envs": num_envs,
+        "seed": seed,
+        "phase": phase,
+    }
 
 
 def result_paths(run_dir: Path, variant: str) -> tuple[Path, Path]:
@@ -323,12 +338,13 @@ def evaluate_experiment(
     num_envs: int,
     seed: int = 0,
     quiet: bool = False,
+    phase: str = "random",
 ) -> dict[str, Any]:
     """Evaluate every run on every variant (skipping those already on disk), then write the table files.
     Variants are the outer loop so that the seeds of a configuration share one compiled rollout."""
     from mjx_safe_sac.evaluation import evaluate
 
-    want = settings(episodes, num_envs, seed)
+    want = settings(episodes, num_envs, seed, phase)
     loaded: dict[Path, evaluate.Run] = {}
     results: dict[tuple[Path, str], dict[str, Any]] = {}
     for variant in variants:
@@ -340,7 +356,7 @@ def evaluate_experiment(
                         loaded[r.path] = evaluate.load_run(r.path)
                     except evaluate.EvalError as exc:
                         raise GeneralisationError(str(exc)) from None
-                summary, rows = evaluate_variant(loaded[r.path], variant, episodes, num_envs, seed)
+                summary, rows = evaluate_variant(loaded[r.path], variant, episodes, num_envs, seed, phase)
                 write_result(r.path, variant, summary, rows)
                 note = f"{summary['eval_s']:.0f} s"
             else:
@@ -386,7 +402,12 @@ def build_table(
         for v in variants:
             values = {k: np.asarray([row["variants"][v][k] for row in rows], dtype=np.float64) for k in keys}
             aggregate[config]["variants"][v] = {
-                k: {"mean": float(x.mean()), "min": float(x.min()), "max": float(x.max())}
+                k: {
+                    "median": float(np.median(x)),
+                    "mean": float(x.mean()),
+                    "min": float(x.min()),
+                    "max": float(x.max()),
+                }
                 for k, x in values.items()
             }
     return {
@@ -408,8 +429,9 @@ def markdown(table: dict[str, Any]) -> str:
     ev = table["evaluation"]
     lines = [
         f"Generalisation: each trained policy ({ev['policy']}) evaluated for {ev['episodes']:,} episodes on "
-        f"{ev['num_envs']} env(s), seed {ev['seed']}, on each task variant. Rows: the training configuration "
-        "(mean [min, max] over seeds), then each seed.",
+        f"{ev['num_envs']} env(s), seed {ev['seed']}, obstacle start phase {ev.get('phase', 'start')!r} (unless the "
+        "variant sets it), on each task variant. Rows: the training configuration (median [min, max] over "
+        "seeds), then each seed.",
         "",
         "Variants: " + "; ".join(f"`{v}` = {_fields(f)}" for v, f in table["variants"].items()) + ".",
     ]
@@ -422,7 +444,7 @@ def markdown(table: dict[str, Any]) -> str:
             for v in variants:
                 s = agg["variants"][v][key]
                 cells.append(
-                    f"{scale * s['mean']:{fmt}} [{scale * s['min']:{fmt}}, {scale * s['max']:{fmt}}]"
+                    f"{scale * s['median']:{fmt}} [{scale * s['min']:{fmt}}, {scale * s['max']:{fmt}}]"
                 )
             lines.append(f"| {config} | {len(agg['seeds'])} seeds | " + " | ".join(cells) + " |")
         for row in table["per_seed"]:
