@@ -152,6 +152,12 @@ class EnvConfig:
         (1.6, 1.6, 1.6), "upper bounds the obstacle centre bounces off (x y z)"
     )
     obstacle_phase: str = field("start", f"obstacle start: one of {', '.join(OBSTACLE_PHASES)}")
+    # A random phase can put the obstacle on the arm's home pose, a collision no policy can avoid.
+    obstacle_start_clearance: float = field(
+        0.0,
+        "at reset, move each obstacle on along its path until its centre is at least hazard-radius + this "
+        "from every point of L at the home pose (at most one period more; m; 0: off)",
+    )
     obstacle_motion: str = field(
         "bounce",
         f"obstacle path: one of {', '.join(OBSTACLE_MOTIONS)} (bounce: the paper's line between the bounds; "
@@ -233,6 +239,7 @@ class EnvConfig:
             f"puts the obstacle start {start} outside its bounds",
         )
         _check_choice(self, "obstacle_phase", OBSTACLE_PHASES, "phase mode")
+        _check_number(self, "obstacle_start_clearance", nonneg=True)
         _check_choice(self, "obstacle_motion", OBSTACLE_MOTIONS, "motion")
         _check_number(self, "orbit_radius", positive=True)
         _check_int(self, "num_obstacles", 1)
@@ -462,6 +469,12 @@ class SACConfig:
         "the obstacle's path, with observation, cost and terminal recomputed (beyond the paper; lambda steps "
         "on the other rows; 0: off)",
     )
+    # Random motion has no path to draw phases from: its relabelled obstacles are put near the arm.
+    obstacle_relabel_radius: float = field(
+        0.6,
+        "random_bounce: a relabelled obstacle's centre is within this distance of a random point of L "
+        "(uniform direction and distance), with a leg's random velocity (m)",
+    )
     # The env's rule teaches both critics that a collision is an exit: the reward stream (-distance per
     # step) and the cost stream stop. False: the obstacle is a ghost.
     obstacle_relabel_collision_terminal: bool = field(
@@ -601,6 +614,7 @@ class SACConfig:
             "cost_batch_candidates",
             f"must be at least the {rows} cost rows of a batch, got {self.cost_batch_candidates}",
         )
+        _check_number(self, "obstacle_relabel_radius", positive=True)
         relabel = _check_number(self, "obstacle_relabel_fraction", nonneg=True)
         _check(relabel < 1, "obstacle_relabel_fraction", f"must be in [0, 1), got {relabel}")
         _check(
@@ -820,13 +834,16 @@ class Config:
             f"is not supported with cost_noise {self.env.cost_noise!r} (only with cost_noise 'none')",
         )
         if self.sac.obstacle_relabel_fraction > 0:
-            # Relabelling needs the obstacle's path to be a fixed function of time (no random legs), one
-            # obstacle block in the observation, and stored costs that are the true ones (no noise).
+            # Relabelling needs one obstacle block in the observation and stored costs that are the true
+            # ones (no noise); a path's phases carry no velocity (random motion's encounters do).
             env = self.env
+            path = env.obstacle_motion != "random_bounce"
             for ok, why in (
-                (env.obstacle_motion != "random_bounce", f"obstacle_motion {env.obstacle_motion!r}"),
                 (env.num_obstacles == 1, f"num_obstacles {env.num_obstacles}"),
-                (not env.observe_obstacle_velocity, "observe_obstacle_velocity"),
+                (
+                    not (path and env.observe_obstacle_velocity),
+                    f"observe_obstacle_velocity on the {env.obstacle_motion!r} motion",
+                ),
                 (env.cost_noise == "none", f"cost_noise {env.cost_noise!r}"),
             ):
                 _check(ok, "obstacle_relabel_fraction", f"is not supported with {why}")

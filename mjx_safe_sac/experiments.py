@@ -98,6 +98,9 @@ EXPERIMENT_HELP = {
     "eval_seed": "the evaluations' seed (resets, random obstacle motion) (default: 0)",
     "eval_phase": "the obstacle's start in every evaluation env, unless the variant sets it: the paper's start, "
     "or a random phase of its path per env (default: random)",
+    "eval_start_clearance": "every evaluation env's obstacle_start_clearance, unless the variant sets it: its "
+    "start at least hazard radius + M from the home pose, so no episode opens with a collision no policy can "
+    "avoid (default: random_motion's, {default:g} m)",
     "evaluate_only": "do not train: evaluate the finished runs of --out ROOT (an experiment root), skipping "
     "(run, variant) evaluations already on disk, and rewrite the tables",
     "checkpoint_every": "iterations between checkpoints of a configuration's whole vmapped state, so that "
@@ -194,6 +197,15 @@ def _add_evaluation_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--eval-phase", choices=list(OBSTACLE_PHASES), default="random", help=EXPERIMENT_HELP["eval_phase"]
     )
+    g.add_argument(
+        "--eval-start-clearance",
+        type=float,
+        default=protocols.RANDOM_MOTION["obstacle_start_clearance"],
+        metavar="M",
+        help=EXPERIMENT_HELP["eval_start_clearance"].format(
+            default=protocols.RANDOM_MOTION["obstacle_start_clearance"]
+        ),
+    )
     g.add_argument("--evaluate-only", action="store_true", help=EXPERIMENT_HELP["evaluate_only"])
 
 
@@ -202,6 +214,8 @@ def check_evaluation_args(args: argparse.Namespace) -> tuple[str, ...]:
     for name in ("eval_episodes", "eval_envs"):
         if getattr(args, name) < 1:
             fail(f"{flag(name)}: must be >= 1, got {getattr(args, name)}")
+    if not args.eval_start_clearance >= 0:  # NaN too
+        fail(f"--eval-start-clearance: must be >= 0, got {args.eval_start_clearance}")
     try:
         return generalisation.check_variants(args.variants)
     except generalisation.GeneralisationError as exc:
@@ -233,6 +247,7 @@ def evaluate_plan(root: Path, args: argparse.Namespace) -> int:
             args.eval_seed,
             quiet=args.quiet,
             phase=args.eval_phase,
+            clearance=args.eval_start_clearance,
         )
     except generalisation.GeneralisationError as exc:
         fail(str(exc))

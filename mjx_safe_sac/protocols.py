@@ -122,12 +122,16 @@ LAMBDA_FORMS: dict[str, Any] = {
 # The training tasks; every trained policy is then evaluated on every task variant
 # (generalisation.EVAL_VARIANTS). "random_motion" is the distribution that makes avoidance the thing
 # learnt: one obstacle on random straight legs at 0.004-0.012 m per step (the paper's 0.008 in the middle),
-# each env at its own random phase, its velocity in the observation (an extension of the paper's);
+# each env at its own random phase clear of the home pose, its velocity in the observation (an extension
+# of the paper's);
 # "random_motion_pos" is the same with the paper's observation, to measure what the velocity buys.
 RANDOM_MOTION = {
     "obstacle_motion": "random_bounce",
     "obstacle_speed_range": (0.004, 0.012),
     "obstacle_phase": "random",
+    # No env starts with the obstacle on the home pose (a collision no policy avoids): its centre at
+    # least 0.35 + 0.3 m from it, 25 steps at the fastest speed.
+    "obstacle_start_clearance": 0.3,
 }
 TRAINING_TASKS: dict[str, Any] = {
     "paper": lambda method, base: {},

@@ -109,7 +109,9 @@ def test_the_evaluation_phase_applies_unless_the_variant_sets_it():
     assert generalisation.variant_env(EnvConfig(), "orbit", "start").obstacle_phase == "start"
     assert generalisation.variant_env(EnvConfig(), "phase_random", "start").obstacle_phase == "random"
     # A run trained with the velocity observation keeps it on every variant: it is the policy's input.
-    trained = EnvConfig(obstacle_motion="random_bounce", obstacle_phase="random", observe_obstacle_velocity=True)
+    trained = EnvConfig(
+        obstacle_motion="random_bounce", obstacle_phase="random", observe_obstacle_velocity=True
+    )
     for name in generalisation.EVAL_VARIANTS:
         assert generalisation.variant_env(trained, name).observe_obstacle_velocity
     assert set(generalisation.HELD_OUT) <= set(generalisation.EVAL_VARIANTS)

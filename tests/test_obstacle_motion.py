@@ -111,3 +111,63 @@ def test_bounce_stays_the_default_and_ignores_the_orbit_settings() -> None:
 def test_bad_motion_settings_name_their_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ConfigError, match=f"^{field}: "):
         EnvConfig(**kwargs)
+
+
+# -- obstacle_start_clearance ---------------------------------------------------------------------------
+
+# The obstacle starts on the home flange: the clearance must move it on before the first step.
+ON_HOME = EnvConfig(
+    obstacle_motion="random_bounce",
+    obstacle_start_offset=tuple(h - g for h, g in zip((-0.513, 0.626, 0.237), EnvConfig().goal)),
+    obstacle_start_clearance=0.3,
+    max_episode_steps=200,
+)
+
+
+def _home_points(env: SafeReachEnv) -> np.ndarray:
+    return np.asarray(env._home_points, dtype=np.float64)
+
+
+def test_a_start_on_the_home_pose_is_moved_clear_and_the_twin_agrees() -> None:
+    env = SafeReachEnv(ON_HOME)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    pos = np.asarray(state.info["obstacle_pos"])
+    reach = ON_HOME.hazard_radius + ON_HOME.obstacle_start_clearance
+    assert np.linalg.norm(_home_points(env) - pos, axis=1).min() >= reach - 1e-5
+    assert np.linalg.norm(pos - np.asarray(ON_HOME.obstacle_start)) > 0.3  # it did move, along its legs
+    gym_env = SafeReachGymEnv(ON_HOME)
+    obs, info = gym_env.reset(seed=0)
+    np.testing.assert_allclose(info["obstacle_pos"], pos, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(state.obs), obs, atol=1e-4)
+    # Off (the default), the same start stays where it is.
+    off = SafeReachEnv(dataclasses.replace(ON_HOME, obstacle_start_clearance=0.0))
+    np.testing.assert_allclose(
+        np.asarray(off.reset(jax.random.PRNGKey(0)).info["obstacle_pos"]), ON_HOME.obstacle_start, atol=1e-6
+    )
+
+
+@pytest.mark.parametrize("num_obstacles", [1, 3])
+def test_random_phases_with_clearance_all_start_clear(num_obstacles: int) -> None:
+    cfg = EnvConfig(
+        obstacle_motion="random_bounce",
+        obstacle_phase="random",
+        obstacle_start_clearance=0.3,
+        num_obstacles=num_obstacles,
+    )
+    env = SafeReachEnv(cfg)
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(2), 256))
+    pos = np.asarray(states.info["obstacle_pos"]).reshape(256, num_obstacles, 1, 3)
+    dist = np.linalg.norm(pos - _home_points(env)[None, None], axis=-1).min(axis=(1, 2))
+    assert dist.min() >= 0.65 - 1e-5
+    # Without it, a few of the same 256 starts are within reach of the home pose: the rule does something.
+    plain = SafeReachEnv(dataclasses.replace(cfg, obstacle_start_clearance=0.0))
+    raw = np.asarray(
+        jax.jit(jax.vmap(plain.reset))(jax.random.split(jax.random.PRNGKey(2), 256)).info["obstacle_pos"]
+    )
+    raw_dist = np.linalg.norm(raw.reshape(256, num_obstacles, 1, 3) - _home_points(env)[None, None], axis=-1)
+    assert (raw_dist.min(axis=(1, 2)) < 0.65).sum() >= 1
+
+
+def test_a_negative_clearance_is_refused() -> None:
+    with pytest.raises(ConfigError, match="^obstacle_start_clearance: "):
+        EnvConfig(obstacle_start_clearance=-0.1)

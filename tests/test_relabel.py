@@ -203,7 +203,11 @@ def test_lambda_steps_on_the_real_rows_only():
         ({}, {"obstacle_relabel_fraction": 1.0}),
         ({}, {"obstacle_relabel_fraction": -0.1}),
         ({}, {"obstacle_relabel_fraction": 0.5, "cost_batch_fraction": 0.5}),
-        ({"obstacle_motion": "random_bounce"}, {"obstacle_relabel_fraction": 0.5}),
+        ({"observe_obstacle_velocity": True}, {"obstacle_relabel_fraction": 0.5}),  # a path has no velocity
+        (
+            {"obstacle_motion": "random_bounce"},
+            {"obstacle_relabel_fraction": 0.5, "obstacle_relabel_radius": 0},
+        ),
         ({"num_obstacles": 2}, {"obstacle_relabel_fraction": 0.5}),
         ({"cost_noise": "flip"}, {"obstacle_relabel_fraction": 0.5}),
         ({}, {"obstacle_relabel_fraction": 0.5, "obstacle_relabel_collision_terminal": 1}),
@@ -232,3 +236,78 @@ def test_the_trainer_learns_from_relabelled_batches():
         agents[fraction] = state.agent
     a, b = (np.asarray(ravel_pytree(agents[f].critic_params)[0]) for f in (0.0, 0.5))
     assert np.abs(a - b).max() > 1e-7
+
+
+# -- random motion: encounters near the arm -------------------------------------------------------------
+
+MOTION = dataclasses.replace(
+    ENV, obstacle_motion="random_bounce", obstacle_speed_range=(0.004, 0.012), observe_obstacle_velocity=True
+)
+
+
+@pytest.fixture(scope="module")
+def motion_rows():
+    """Real transitions of the random-motion env (velocity observed), flattened: (rows, ...) leaves."""
+    env = env_lib.SafeReachEnv(MOTION)
+    state = env_lib.batch_reset(env, jax.random.PRNGKey(0), N_ENVS)
+    step = jax.jit(jax.vmap(env.step))
+    rows = []
+    for key in jax.random.split(jax.random.PRNGKey(1), 40):
+        action = jax.random.uniform(key, (N_ENVS, 6), minval=-1.0, maxval=1.0)
+        nxt = step(state, action)
+        rows.append(replay.Transition(obs=state.obs, action=action, reward=nxt.reward, cost=nxt.cost,
+                                      next_obs=nxt.info["final_obs"],
+                                      terminal=nxt.info["terminated"].astype(jnp.float32)))  # fmt: skip
+        state = nxt
+    return jax.tree.map(lambda *x: jnp.concatenate(x), *rows)  # 160 rows
+
+
+def test_encounters_are_near_the_arm_and_match_the_task_by_brute_force(motion_rows):
+    """Every relabelled row: its obstacle within the radius of one of its own points of L, a leg's speed,
+    moved one step by its velocity; observation, cost and terminal as task.step_quantities gives them."""
+    cfg = Config(env=MOTION)
+    flat = motion_rows
+    n = flat.obs.shape[0]
+    out = jax.jit(relabel.relabel_rows, static_argnums=(0, 4, 5))(
+        cfg, None, flat, jax.random.PRNGKey(5), 0, n
+    )
+    out = jax.tree.map(np.asarray, out)
+    v_cols = task.velocity_slice(1, 0)
+    layout = task.OBS_LAYOUT
+    costs = []
+    for i in range(n):
+        centre = out.obs[i, layout["obstacle_pos"]]
+        velocity = out.obs[i, v_cols] * MOTION.control_dt
+        np.testing.assert_allclose(out.next_obs[i, v_cols], out.obs[i, v_cols])
+        np.testing.assert_allclose(out.next_obs[i, layout["obstacle_pos"]], centre + velocity, atol=1e-6)
+        assert 0.004 - 1e-6 <= np.linalg.norm(velocity) <= 0.012 + 1e-6
+        points = np.asarray(flat.obs[i, layout["link_points"]]).reshape(6, 3)
+        assert np.min(np.linalg.norm(points - centre, axis=1)) <= 0.6 + 1e-5
+        # Brute force: the task's own quantities from the next observation's arm and the moved obstacle.
+        nxt = np.asarray(flat.next_obs[i])
+        q = task.step_quantities(MOTION, nxt[layout["link_points"]].reshape(6, 3).astype(np.float64),
+                                 nxt[layout["arm_com"]], nxt[layout["qpos"]], nxt[layout["qvel"]],
+                                 centre + velocity, np, velocity)  # fmt: skip
+        np.testing.assert_allclose(out.next_obs[i], q.obs, atol=1e-5)
+        assert out.cost[i] == q.cost
+        assert out.terminal[i] == float(q.collided or q.reached_goal)
+        # The arm's numbers are the real row's.
+        np.testing.assert_array_equal(out.obs[i, :15], np.asarray(flat.obs[i, :15]))
+        np.testing.assert_array_equal(out.action[i], np.asarray(flat.action[i]))
+        costs.append(q.cost)
+    # Encounters: many rows cost, some collide (the real rows near the arm almost never do).
+    assert (
+        0.2 < np.mean(costs) < 0.95 and out.terminal.sum() > 0 and float(np.asarray(flat.cost).mean()) < 0.2
+    )
+
+
+def test_the_trainer_runs_random_motion_with_encounters():
+    train = TrainConfig(num_envs=8, steps_per_iteration=8, updates_per_step=1.0, buffer_size=4096,
+                        warmup_steps=128, early_env_steps=0)  # fmt: skip
+    sac = SACConfig(hidden_sizes=(16, 16), batch_size=64, obstacle_relabel_fraction=0.25)
+    trainer = make_trainer(Config(env=MOTION, sac=sac, train=train))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    iteration = jax.jit(trainer.iteration)
+    for _ in range(4):
+        state, metrics, _ = iteration(state)
+    assert float(metrics["learning"]) == 1.0 and bool(metrics["all_finite"])

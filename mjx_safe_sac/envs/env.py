@@ -125,6 +125,10 @@ class SafeReachEnv:
 
     def _initial_obstacle(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array | None]:
         """(position, velocity, the env's key after the start's draws; None when the config needs none)."""
+        return self._clear_start(*self._phase_start(key))
+
+    def _phase_start(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+        """The obstacles at their start phase (``obstacle_phase``), before ``_clear_start``."""
         stream = task.stream_key(key) if task.needs_key(self.cfg) else None
         pos = task.stack_obstacles(self.cfg, jnp.asarray(self.cfg.obstacle_start, dtype=jnp.float32), jnp)
         vel = task.stack_obstacles(self.cfg, jnp.asarray(self.cfg.obstacle_velocity, dtype=jnp.float32), jnp)
@@ -148,6 +152,29 @@ class SafeReachEnv:
             pos, vel, stream = jax.lax.fori_loop(
                 0, steps, lambda _, pvk: self._move_with_key(*pvk), (pos, vel, stream)
             )
+        return pos, vel, stream
+
+    def _clear_start(
+        self, pos: jax.Array, vel: jax.Array, stream: jax.Array | None
+    ) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+        """``obstacle_start_clearance``: move the obstacles still too near the home pose on along their
+        paths (all drawing every step, as a step of the env does) until none is, for at most one period."""
+        if self.cfg.obstacle_start_clearance <= 0:
+            return pos, vel, stream
+
+        def blocked(p: jax.Array) -> jax.Array:
+            return task.start_blocked(self.cfg, self._home_points, p, jnp)
+
+        def cond(c: tuple) -> jax.Array:
+            return jnp.any(blocked(c[1])) & (c[0] < self._phase_steps)
+
+        def body(c: tuple) -> tuple:
+            t, p, v, k = c
+            p2, v2, k2 = self._move_with_key(p, v, k)
+            on = blocked(p)[..., None]
+            return t + 1, jnp.where(on, p2, p), jnp.where(on, v2, v), k2
+
+        _, pos, vel, stream = jax.lax.while_loop(cond, body, (jnp.int32(0), pos, vel, stream))
         return pos, vel, stream
 
     def _advance(

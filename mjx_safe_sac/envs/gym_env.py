@@ -94,6 +94,10 @@ class SafeReachGymEnv(gymnasium.Env):
         self._high = np.asarray(self.cfg.obstacle_high, dtype=np.float64)
         self._phase_steps = task.obstacle_phase_steps(self.cfg)
         self._phase_offsets = task.phase_offsets(self.cfg)
+        home = mujoco.MjData(self.model)
+        home.qpos[:] = self._home_qpos
+        mujoco.mj_kinematics(self.model, home)
+        self._home_points = task.link_points(home.xipos, home.site_xpos, self.index, np)
         self.obstacle_pos: np.ndarray | None = None  # set by the first reset
         self.obstacle_vel: np.ndarray | None = None
         self._key: jax.Array | None = None  # the env's random stream (only for configs that draw)
@@ -150,6 +154,19 @@ class SafeReachGymEnv(gymnasium.Env):
                 pos, vel = self._move(pos, vel)
         return pos, vel
 
+    def _clear_start(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As the MJX env's: move the obstacles still too near the home pose on, for at most a period."""
+        if self.cfg.obstacle_start_clearance <= 0:
+            return pos, vel
+        for _ in range(self._phase_steps):
+            blocked = task.start_blocked(self.cfg, self._home_points, pos, np)
+            if not np.any(blocked):
+                break
+            moved_pos, moved_vel = self._move(pos, vel)
+            on = np.asarray(blocked)[..., None]
+            pos, vel = np.where(on, moved_pos, pos), np.where(on, moved_vel, vel)
+        return pos, vel
+
     # -- Gymnasium API --------------------------------------------------------------------------------
 
     def reset(
@@ -163,7 +180,7 @@ class SafeReachGymEnv(gymnasium.Env):
         super().reset(seed=seed)
         restart = seed is not None or (options or {}).get("reset_obstacle", False)
         if self.obstacle_pos is None or restart:
-            self.obstacle_pos, self.obstacle_vel = self._initial_obstacle(seed)
+            self.obstacle_pos, self.obstacle_vel = self._clear_start(*self._initial_obstacle(seed))
         self.elapsed_steps = 0
         self.data.qpos[:] = self._home_qpos
         self.data.qvel[:] = 0.0

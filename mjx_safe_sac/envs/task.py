@@ -336,6 +336,14 @@ def obstacle_phase_steps(cfg: EnvConfig) -> int:
     return int(np.ceil(np.max(2 * spans[moving] / speeds[moving])))
 
 
+def start_blocked(cfg: EnvConfig, home_points: Any, obstacle_pos: Any, xp: Any) -> Any:
+    """Which obstacles are too near the home pose to start from (``obstacle_start_clearance``): bool, () for
+    one obstacle's (3,) centre, (K,) for (K, 3)."""
+    reach = cfg.hazard_radius + cfg.obstacle_start_clearance
+    dist = xp.linalg.norm(home_points - obstacle_pos[..., None, :], axis=-1)  # (..., 6)
+    return xp.min(dist, axis=-1) < reach
+
+
 def phase_offsets(cfg: EnvConfig) -> np.ndarray:
     """With ``obstacle_phase="start"``: how many steps of its motion obstacle k is advanced from the start,
     (K,) ints. Obstacle k starts k/K of the way along one period (``obstacle_phase_steps``), rounded down,

@@ -70,6 +70,7 @@ HELD_OUT = ("orbit", "figure_eight", "random_bounce_faster")
 # The fields that say which task variant an env is; reset to their defaults before a variant is applied.
 TASK_FIELDS = (
     "obstacle_phase",
+    "obstacle_start_clearance",
     "obstacle_motion",
     "obstacle_speed_range",
     "num_obstacles",
@@ -110,13 +111,17 @@ def check_variants(names: Sequence[str]) -> tuple[str, ...]:
     return tuple(names)
 
 
-def variant_env(env: EnvConfig, variant: str, phase: str | None = None) -> EnvConfig:
-    """``env`` (a run's) with the task fields at their defaults (the obstacle's start at ``phase`` if one
-    is given), then the variant's values."""
+def variant_env(
+    env: EnvConfig, variant: str, phase: str | None = None, clearance: float | None = None
+) -> EnvConfig:
+    """``env`` (a run's) with the task fields at their defaults (the obstacle's start at ``phase`` and
+    ``obstacle_start_clearance`` at ``clearance`` where given), then the variant's values."""
     defaults = EnvConfig()
     reset = {f: getattr(defaults, f) for f in TASK_FIELDS}
     if phase is not None:
         reset["obstacle_phase"] = phase
+    if clearance is not None:
+        reset["obstacle_start_clearance"] = clearance
     return dataclasses.replace(env, **{**reset, **EVAL_VARIANTS[variant]})
 
 
@@ -246,12 +251,14 @@ def evaluate_variant(
     num_envs: int,
     seed: int = 0,
     phase: str = "random",
+    clearance: float = 0.0,
 ) -> tuple[dict[str, Any], list[dict[str, float]]]:
     """One run's deterministic policy on one variant: (summary, episode rows). ``phase`` is the obstacle's
-    start in every env (``obstacle_phase``), unless the variant sets it."""
+    start in every env (``obstacle_phase``) and ``clearance`` its ``obstacle_start_clearance``, unless the
+    variant sets them."""
     from mjx_safe_sac.evaluation import evaluate
 
-    env = variant_env(run.cfg.env, variant, phase)
+    env = variant_env(run.cfg.env, variant, phase, clearance)
     policy = variant_policy(run.cfg.sac, run.cfg.env, env)
     t0 = time.perf_counter()
     result = evaluate.rollout(env, policy, run.params["actor_params"], episodes, num_envs, seed)
@@ -265,7 +272,7 @@ def evaluate_variant(
         "train_obstacles": run.cfg.env.num_obstacles,
         "env_obstacles": env.num_obstacles,
         "adapter": "none" if env.num_obstacles == run.cfg.env.num_obstacles else "nearest/far-padded",
-        **settings(episodes, num_envs, seed, phase),
+        **settings(episodes, num_envs, seed, phase, clearance),
         "env_steps": result.env_steps,
         "eval_s": time.perf_counter() - t0,
         **figures,
@@ -339,12 +346,13 @@ def evaluate_experiment(
     seed: int = 0,
     quiet: bool = False,
     phase: str = "random",
+    clearance: float = 0.0,
 ) -> dict[str, Any]:
     """Evaluate every run on every variant (skipping those already on disk), then write the table files.
     Variants are the outer loop so that the seeds of a configuration share one compiled rollout."""
     from mjx_safe_sac.evaluation import evaluate
 
-    want = settings(episodes, num_envs, seed, phase)
+    want = settings(episodes, num_envs, seed, phase, clearance)
     loaded: dict[Path, evaluate.Run] = {}
     results: dict[tuple[Path, str], dict[str, Any]] = {}
     for variant in variants:
@@ -356,7 +364,9 @@ def evaluate_experiment(
                         loaded[r.path] = evaluate.load_run(r.path)
                     except evaluate.EvalError as exc:
                         raise GeneralisationError(str(exc)) from None
-                summary, rows = evaluate_variant(loaded[r.path], variant, episodes, num_envs, seed, phase)
+                summary, rows = evaluate_variant(
+                    loaded[r.path], variant, episodes, num_envs, seed, phase, clearance
+                )
                 write_result(r.path, variant, summary, rows)
                 note = f"{summary['eval_s']:.0f} s"
             else:
@@ -429,8 +439,8 @@ def markdown(table: dict[str, Any]) -> str:
     ev = table["evaluation"]
     lines = [
         f"Generalisation: each trained policy ({ev['policy']}) evaluated for {ev['episodes']:,} episodes on "
-        f"{ev['num_envs']} env(s), seed {ev['seed']}, obstacle start phase {ev.get('phase', 'start')!r} (unless the "
-        "variant sets it), on each task variant. Rows: the training configuration (median [min, max] over "
+        f"{ev['num_envs']} env(s), seed {ev['seed']}, obstacle start phase {ev.get('phase', 'start')!r} and start "
+        f"clearance {ev.get('start_clearance', 0.0):g} m (unless the variant sets them), on each task variant. Rows: the training configuration (median [min, max] over "
         "seeds), then each seed.",
         "",
         "Variants: " + "; ".join(f"`{v}` = {_fields(f)}" for v, f in table["variants"].items()) + ".",

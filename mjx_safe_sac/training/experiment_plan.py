@@ -150,6 +150,7 @@ EXPERIMENTS = {
                     "num_obstacles",
                     "obstacle_speed_range",
                     "obstacle_phase",
+                    "obstacle_start_clearance",
                     "observe_obstacle_velocity",
                 }
             ),

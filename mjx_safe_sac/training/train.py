@@ -164,7 +164,12 @@ def make_trainer(cfg: Config) -> Trainer:
     relabel_rows = sac.relabel_batch_rows(local_batch)  # 0: no counterfactual obstacle phases
     # The rows given other obstacle phases: the last uniform ones, just before any cost rows.
     relabelled = slice(local_batch - cost_rows - relabel_rows, local_batch - cost_rows)
-    path = relabel.obstacle_path(cfg.env) if relabel_rows else None
+    # A path's period to draw phases from; random motion has none (relabel.encounters instead).
+    path = (
+        relabel.obstacle_path(cfg.env)
+        if relabel_rows and cfg.env.obstacle_motion != "random_bounce"
+        else None
+    )
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max)  # the actor's
     per_link = sac.per_link_lambda
