@@ -152,11 +152,13 @@ class EnvConfig:
         (1.6, 1.6, 1.6), "upper bounds the obstacle centre bounces off (x y z)"
     )
     obstacle_phase: str = field("start", f"obstacle start: one of {', '.join(OBSTACLE_PHASES)}")
-    # A random phase can put the obstacle on the arm's home pose, a collision no policy can avoid.
+    # A random phase, or an obstacle still at the arm when an episode ends there, can put it on the home
+    # pose: the next episode would open with a collision no policy can avoid.
     obstacle_start_clearance: float = field(
         0.0,
-        "at reset, move each obstacle on along its path until its centre is at least hazard-radius + this "
-        "from every point of L at the home pose (at most one period more; m; 0: off)",
+        "at every episode's start (the first reset, and each auto-reset of the arm), move each obstacle on "
+        "along its path until its centre is at least hazard-radius + this from every point of L at the home "
+        "pose (at most one period more; m; 0: off)",
     )
     obstacle_motion: str = field(
         "bounce",

@@ -251,8 +251,12 @@ def evaluate_plan(root: Path, args: argparse.Namespace) -> int:
         )
     except generalisation.GeneralisationError as exc:
         fail(str(exc))
+    from mjx_safe_sac.plots import plot_generalisation
+
+    table = json.loads((root / generalisation.JSON_FILE).read_text())
+    figure = plot_generalisation(table, root / generalisation.FIGURE_FILE)
     if not args.quiet:
-        print(f"done: {root / generalisation.MARKDOWN_FILE}", flush=True)
+        print(f"done: {root / generalisation.MARKDOWN_FILE}, {figure}", flush=True)
     return 0
 
 

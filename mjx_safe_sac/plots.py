@@ -314,6 +314,48 @@ def plot_scaling(
     return _save(fig, out / "scaling.png")
 
 
+def plot_generalisation(table: dict[str, Any], out_path: Path) -> Path:
+    """generalisation.png from a generalisation.json table: goal reached and collisions, % of episodes, per
+    evaluation variant (held-out ones marked), one bar per training configuration at its median over
+    seeds, every seed a dot."""
+    from mjx_safe_sac.evaluation.generalisation import HELD_OUT
+
+    plt = _pyplot()
+    variants = list(table["variants"])
+    configs = list(table["aggregate"])
+    fig, axes = plt.subplots(2, 1, figsize=(max(8.0, 1.1 * len(variants) + 2), 8.5), sharex=True)
+    width = 0.8 / max(len(configs), 1)
+    x = np.arange(len(variants))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, key, label in zip(axes, ("success_rate", "collision_rate"), ("goal reached %", "collision %")):
+        for i, config in enumerate(configs):
+            pos = x - 0.4 + width * (i + 0.5)
+            seeds = np.array(
+                [
+                    [100 * r["variants"][v][key] for v in variants]
+                    for r in table["per_seed"]
+                    if r["config"] == config
+                ]
+            )
+            colour = colours[i % len(colours)]
+            ax.bar(pos, np.median(seeds, axis=0), width * 0.9, color=colour, alpha=0.6, label=config)
+            for dots in seeds:
+                ax.plot(pos, dots, "o", color=colour, ms=4, mec="black", mew=0.5)
+        ax.set_ylabel(label)
+        ax.set_ylim(0, 105)
+    axes[0].legend(
+        loc="upper left", bbox_to_anchor=(1.01, 1.0), title="trained on\n(bars: median,\ndots: seeds)"
+    )
+    axes[1].set_xticks(
+        x, [f"{v}\n(held out)" if v in HELD_OUT else v for v in variants], rotation=30, ha="right"
+    )
+    ev = table["evaluation"]
+    axes[0].set_title(
+        f"Deterministic policy, {ev['episodes']} episodes per variant, phase {ev.get('phase', 'start')}"
+    )
+    return _save(fig, Path(out_path))
+
+
 def make_figures(
     groups: Sequence[Group],
     n: int,

@@ -60,8 +60,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 README_MAX_LINES = 250
 SETUP_LINES = (
-    'pip install -e . && python train.py          # install, then train scalarized SAC on the defaults',
-    'pip install -e ".[test]" && python -m pytest -q -n 2 --dist loadfile tests   # the test extra, then the tests',
+    'pip install -c constraints.txt -e . && python train.py     # install, then train scalarized SAC on the defaults',
+    'pip install -c constraints.txt -e ".[test]" && python -m pytest -q -n 2 --dist loadfile tests   # the tests',
 )  # fmt: skip
 BLOCK_TIMEOUT_S = 150
 

@@ -601,6 +601,7 @@ def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_gener
     rows = evaluate.read_episodes_csv(random2_run / "generalisation" / "random_bounce.csv")
     assert len(rows) == s["episodes"] == 3
     assert s["collision_rate"] == np.mean([r["collided"] for r in rows])
+    assert (root / generalisation.FIGURE_FILE).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (root / generalisation.MARKDOWN_FILE).read_text()
     header = "| trained on | seed | " + " | ".join(GEN_VARIANTS) + " |"
     assert md.count(header) == len(generalisation.METRICS)

@@ -171,3 +171,36 @@ def test_random_phases_with_clearance_all_start_clear(num_obstacles: int) -> Non
 def test_a_negative_clearance_is_refused() -> None:
     with pytest.raises(ConfigError, match="^obstacle_start_clearance: "):
         EnvConfig(obstacle_start_clearance=-0.1)
+
+
+def test_every_episode_opens_clear_of_the_obstacle_and_the_twin_agrees() -> None:
+    """The obstacle sweeps through the home pose (+x at 0.02 m/step) and episodes last 5 steps, so some
+    end with it near home: each is moved on before the next episode opens, in MJX and in the twin."""
+    start = (-0.513 - 0.9, 0.626, 0.237)
+    cfg = EnvConfig(
+        obstacle_speed=0.02,
+        obstacle_start_offset=tuple(s - g for s, g in zip(start, EnvConfig().goal)),
+        obstacle_start_clearance=0.1,
+        max_episode_steps=5,
+    )
+    env = SafeReachEnv(cfg)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    actions = np.random.default_rng(0).uniform(-1, 1, (200, 6)).astype(np.float32)
+    states = mjx_trajectory(env, state, actions)
+    home = _home_points(env)
+    reach = cfg.hazard_radius + cfg.obstacle_start_clearance
+    done = np.asarray(states.done) > 0
+    pos = np.asarray(states.info["obstacle_pos"])
+    near = np.linalg.norm(pos[:, None] - home[None], axis=-1).min(axis=1)
+    assert np.all(near[done] >= reach - 1e-5)  # every episode opens clear
+    # The sweep did pass the arm: mid-episode it came within reach, so the rule had work to do.
+    assert near[~done].min() < reach
+    gym_env = SafeReachGymEnv(cfg)
+    gym_env.reset(seed=0)
+    for t, action in enumerate(actions):
+        obs, reward, terminated, truncated, info = gym_env.step(action)
+        np.testing.assert_allclose(np.asarray(states.info["final_obs"][t]), obs, atol=1e-4)
+        if terminated or truncated:
+            obs, info = gym_env.reset()
+            np.testing.assert_allclose(np.asarray(states.obs[t]), obs, atol=1e-4)
+        np.testing.assert_allclose(pos[t], info["obstacle_pos"], atol=1e-4)

@@ -155,10 +155,11 @@ class SafeReachEnv:
         return pos, vel, stream
 
     def _clear_start(
-        self, pos: jax.Array, vel: jax.Array, stream: jax.Array | None
+        self, pos: jax.Array, vel: jax.Array, stream: jax.Array | None, active: jax.Array | bool = True
     ) -> tuple[jax.Array, jax.Array, jax.Array | None]:
-        """``obstacle_start_clearance``: move the obstacles still too near the home pose on along their
-        paths (all drawing every step, as a step of the env does) until none is, for at most one period."""
+        """``obstacle_start_clearance``: where ``active`` (an episode starts), move the obstacles still too
+        near the home pose on along their paths (all drawing every step, as a step of the env does) until
+        none is, for at most one period."""
         if self.cfg.obstacle_start_clearance <= 0:
             return pos, vel, stream
 
@@ -166,7 +167,7 @@ class SafeReachEnv:
             return task.start_blocked(self.cfg, self._home_points, p, jnp)
 
         def cond(c: tuple) -> jax.Array:
-            return jnp.any(blocked(c[1])) & (c[0] < self._phase_steps)
+            return active & jnp.any(blocked(c[1])) & (c[0] < self._phase_steps)
 
         def body(c: tuple) -> tuple:
             t, p, v, k = c
@@ -267,7 +268,11 @@ class SafeReachEnv:
         truncated = (length >= self.cfg.max_episode_steps) & ~terminated
         done = terminated | truncated
 
-        # Auto-reset: the arm goes home, the obstacle keeps moving.
+        # Auto-reset: the arm goes home, the obstacle keeps moving (moved on past the home pose first, with
+        # obstacle_start_clearance, so the next episode does not open inside it; this step's numbers above
+        # saw it where it was).
+        if self.cfg.obstacle_start_clearance > 0:
+            obstacle_pos, obstacle_vel, key = self._clear_start(obstacle_pos, obstacle_vel, key, done)
         home = self._home_quantities(obstacle_pos, obstacle_vel)
         data = jax.tree.map(lambda h, d: jnp.where(done, h, d), self.home_data, data)
         obs = jnp.where(done, home.obs, now.obs)

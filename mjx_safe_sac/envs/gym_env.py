@@ -155,7 +155,8 @@ class SafeReachGymEnv(gymnasium.Env):
         return pos, vel
 
     def _clear_start(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """As the MJX env's: move the obstacles still too near the home pose on, for at most a period."""
+        """As the MJX env's: move the obstacles still too near the home pose on, for at most a period (at the
+        first reset and at every later episode's start)."""
         if self.cfg.obstacle_start_clearance <= 0:
             return pos, vel
         for _ in range(self._phase_steps):
@@ -181,6 +182,8 @@ class SafeReachGymEnv(gymnasium.Env):
         restart = seed is not None or (options or {}).get("reset_obstacle", False)
         if self.obstacle_pos is None or restart:
             self.obstacle_pos, self.obstacle_vel = self._clear_start(*self._initial_obstacle(seed))
+        else:  # a later episode: as the MJX env's auto-reset, never opening inside the obstacle
+            self.obstacle_pos, self.obstacle_vel = self._clear_start(self.obstacle_pos, self.obstacle_vel)
         self.elapsed_steps = 0
         self.data.qpos[:] = self._home_qpos
         self.data.qvel[:] = 0.0

@@ -93,6 +93,7 @@ METRICS = (
 RESULT_DIR = "generalisation"  # in each run directory
 JSON_FILE = "generalisation.json"  # in the experiment root
 MARKDOWN_FILE = "generalisation.md"
+FIGURE_FILE = "generalisation.png"  # written by experiments.py (plots.plot_generalisation)
 
 
 class GeneralisationError(ValueError):
