@@ -33,7 +33,7 @@ V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
 EXPERIMENTS=(default_run compare time_to_safe paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
-    evidence_compare levers safe_scaling multipliers per_link generalisation peers)
+    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers)
 
 usage() {
     sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
@@ -257,11 +257,25 @@ exp_per_link() {  # one lambda for the arm against one per point of L
     plots "$ROOT/per_link" --episodes 10000 --out "$FIGURES/per_link"
 }
 
+exp_generalisation_motion() {  # random_motion at the defaults and with encounters, every variant
+    for form in defaults encounters; do
+        local extra=()
+        [[ $form == encounters ]] && extra=(--obstacle-relabel-fraction 0.25)
+        experiment "$ROOT/generalisation_motion_$form" generalisation --seeds 2 --train-tasks random_motion \
+            --total-steps 500000 "${extra[@]}"
+        run mkdir -p "$FIGURES/generalisation_motion/$form"
+        run cp "$ROOT/generalisation_motion_$form/experiment.json" "$ROOT/generalisation_motion_$form/generalisation".* \
+            "$FIGURES/generalisation_motion/$form/"
+    done
+}
+
 # -- Measured on the 0.3 defaults (= 0.4's at 64 envs; entropy in action units) -------------------------
 
-exp_generalisation() {  # train on two tasks, evaluate every final policy on 9 task variants
+exp_generalisation() {  # train on two tasks, evaluate every final policy on 9 task variants, as it ran
     experiment "$ROOT/generalisation" generalisation --seeds 4 --episodes 10000 --total-steps 2000000 \
-        --checkpoint-every 500 "${V04[@]}"
+        --checkpoint-every 500 "${V04[@]}" --train-tasks paper random2 --eval-phase start \
+        --eval-start-clearance 0 --eval-episodes 100 --eval-envs 1 \
+        --variants paper phase_random random_bounce random_bounce_fast orbit obstacles2 obstacles3 random2 position
     run mkdir -p "$FIGURES/generalisation"
     run cp "$ROOT/generalisation/experiment.json" "$ROOT/generalisation/generalisation.json" \
         "$ROOT/generalisation/generalisation.md" "$FIGURES/generalisation/"

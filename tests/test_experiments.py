@@ -565,6 +565,7 @@ def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_gener
         "num_envs": 2,
         "seed": 0,
         "phase": "random",
+        "start_clearance": 0.3,
     }
     assert list(table["aggregate"]) == GEN_TASKS
     assert [(r["config"], r["seed"]) for r in table["per_seed"]] == [(t, 0) for t in GEN_TASKS]

@@ -282,7 +282,9 @@ def evaluate_variant(
     return summary, result.episodes
 
 
-def settings(episodes: int, num_envs: int, seed: int, phase: str = "random") -> dict[str, Any]:
+def settings(
+    episodes: int, num_envs: int, seed: int, phase: str = "random", clearance: float = 0.0
+) -> dict[str, Any]:
     """What an evaluation file must match to be reused."""
     return {
         "policy": "deterministic",
@@ -290,6 +292,7 @@ def settings(episodes: int, num_envs: int, seed: int, phase: str = "random") -> 
         "num_envs": num_envs,
         "seed": seed,
         "phase": phase,
+        "start_clearance": clearance,
     }
 
 
