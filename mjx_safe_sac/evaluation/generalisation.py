@@ -437,15 +437,15 @@ def build_table(
 
 
 def markdown(table: dict[str, Any]) -> str:
-    """One markdown table per figure: rows = training configuration (mean [min, max] over seeds), then
+    """One markdown table per figure: rows = training configuration (median [min, max] over seeds), then
     each seed; columns = the evaluation variants."""
     variants = list(table["variants"])
     ev = table["evaluation"]
     lines = [
         f"Generalisation: each trained policy ({ev['policy']}) evaluated for {ev['episodes']:,} episodes on "
-        f"{ev['num_envs']} env(s), seed {ev['seed']}, obstacle start phase {ev.get('phase', 'start')!r} and start "
-        f"clearance {ev.get('start_clearance', 0.0):g} m (unless the variant sets them), on each task variant. Rows: the training configuration (median [min, max] over "
-        "seeds), then each seed.",
+        f"{ev['num_envs']} env(s), seed {ev['seed']}, obstacle start phase {ev.get('phase', 'start')!r} and "
+        f"start clearance {ev.get('start_clearance', 0.0):g} m (unless the variant sets them), on each task "
+        "variant. Rows: the training configuration (median [min, max] over seeds), then each seed.",
         "",
         "Variants: " + "; ".join(f"`{v}` = {_fields(f)}" for v, f in table["variants"].items()) + ".",
     ]
