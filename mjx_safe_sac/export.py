@@ -6,8 +6,8 @@ Both hold the deterministic policy eval.py measures, ``action = tanh(mean(obs))`
 layers (ReLU between them), the first half of its last layer's outputs, tanh. ``obs`` is the env's
 48-number observation (docs/task.md), ``action`` the 6 joint increments in [-1, 1]. The ONNX graph is
 built from the actor's arrays with ``onnx.helper`` (MatMul, Add, Relu, Slice, Tanh; a dynamic batch axis);
-jax2onnx, which would trace the JAX function instead, is not in the package index this project installs
-from. ``policy.npz`` holds ``w0, b0, w1, b1, ...`` for ``numpy_policy`` (30 lines, no dependency but numpy).
+jax2onnx, which would trace the JAX function instead, cannot be installed beside this package: jax2onnx
+0.17.1 requires orbax-checkpoint < 0.11.37 and the package needs 0.12. ``policy.npz`` holds ``w0, b0, w1, b1, ...`` for ``numpy_policy`` (30 lines, no dependency but numpy).
 """
 
 from __future__ import annotations
