@@ -257,16 +257,14 @@ exp_per_link() {  # one lambda for the arm against one per point of L
     plots "$ROOT/per_link" --episodes 10000 --out "$FIGURES/per_link"
 }
 
-exp_generalisation_motion() {  # random_motion at the defaults and with encounters, every variant
-    for form in defaults encounters; do
-        local extra=()
-        [[ $form == encounters ]] && extra=(--obstacle-relabel-fraction 0.25)
-        experiment "$ROOT/generalisation_motion_$form" generalisation --seeds 2 --train-tasks random_motion \
-            --total-steps 500000 "${extra[@]}"
-        run mkdir -p "$FIGURES/generalisation_motion/$form"
-        run cp "$ROOT/generalisation_motion_$form/experiment.json" "$ROOT/generalisation_motion_$form/generalisation".* \
-            "$FIGURES/generalisation_motion/$form/"
-    done
+exp_generalisation_motion() {  # random_motion at the defaults, 4 seeds, every variant; competence per seed
+    experiment "$ROOT/generalisation_motion" generalisation --seeds 4 --train-tasks random_motion \
+        --episodes 10000 --total-steps 1500000
+    run mkdir -p "$FIGURES/generalisation_motion/defaults"
+    run cp "$ROOT/generalisation_motion/experiment.json" "$ROOT/generalisation_motion/generalisation".* \
+        "$FIGURES/generalisation_motion/defaults/"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_motion" \
+        --out "$FIGURES/generalisation_motion/defaults"
 }
 
 # -- Measured on the 0.3 defaults (= 0.4's at 64 envs; entropy in action units) -------------------------
