@@ -194,8 +194,20 @@ def run_ours(seed: int, steps: int, work: Path) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------------------
 # ONE EVALUATION FOR BOTH
 # ---------------------------------------------------------------------------------------------------------
+def mlp_policy(params: Any, obs: Any, key: Any) -> Any:
+    """tanh of the mean of an MLP given as [(W, b), ...] (ReLU between layers; mean = the first half of the
+    last layer's outputs): our actor's deterministic action, and OmniSafe's ``gaussian_sac`` actor's."""
+    import jax.numpy as jnp
+
+    x = obs
+    for i, (w, b) in enumerate(params):
+        x = x @ w + b
+        x = jnp.maximum(x, 0.0) if i < len(params) - 1 else x
+    return jnp.tanh(x[..., : x.shape[-1] // 2])
+
+
 def evaluate(actor: Any, mlp: bool) -> dict[str, Any]:
-    """eval.py's default evaluation of a deterministic policy: our flax actor, or an MLP's (W, b) list."""
+    """eval.py's default evaluation of a deterministic policy: our run, or an MLP's (W, b) list."""
     import jax.numpy as jnp
 
     from mjx_safe_sac.config import EnvConfig
@@ -203,15 +215,7 @@ def evaluate(actor: Any, mlp: bool) -> dict[str, Any]:
 
     env_cfg = EnvConfig(obstacle_phase=ev.DEFAULT_OBSTACLE_PHASE)
     if mlp:
-
-        def policy(params: Any, obs: Any, key: Any) -> Any:
-            x = obs
-            for i, (w, b) in enumerate(params):
-                x = x @ w + b
-                x = jnp.maximum(x, 0.0) if i < len(params) - 1 else x
-            return jnp.tanh(x[..., : x.shape[-1] // 2])
-
-        params = [(jnp.asarray(w), jnp.asarray(b)) for w, b in actor]
+        policy, params = mlp_policy, [(jnp.asarray(w), jnp.asarray(b)) for w, b in actor]
     else:
         policy, params = ev.make_policy(actor.cfg.sac, stochastic=False), actor.params["actor_params"]
     result = ev.rollout(env_cfg, policy, params, ev.DEFAULT_EPISODES, ev.DEFAULT_NUM_ENVS, seed=0)
