@@ -27,7 +27,9 @@ def test_the_mlp_forward_pass_is_our_deterministic_policy():
     actor = make_networks(task.ACTION_SIZE, (32, 16)).actor
     params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))
     obs = jax.random.normal(jax.random.PRNGKey(1), (1000, obs_size))
-    layers = jax.tree_util.tree_leaves(params["params"], is_leaf=lambda x: isinstance(x, dict) and "kernel" in x)
+    layers = jax.tree_util.tree_leaves(
+        params["params"], is_leaf=lambda x: isinstance(x, dict) and "kernel" in x
+    )
     weights = [(layer["kernel"], layer["bias"]) for layer in layers]
     assert [w.shape for w, _ in weights] == [(obs_size, 32), (32, 16), (16, 2 * task.ACTION_SIZE)]
     ours = deterministic_action(actor, params, obs)
