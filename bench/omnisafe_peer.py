@@ -173,7 +173,7 @@ def run_ours(seed: int, steps: int, work: Path) -> dict[str, Any]:
 
     import mjx_safe_sac
     from mjx_safe_sac.config import Config
-    from mjx_safe_sac.evaluation.evaluate import read_episodes
+    from mjx_safe_sac.training.metrics import read_episodes
 
     base = Config()
     cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, seed=seed, total_steps=steps))

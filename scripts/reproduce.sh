@@ -33,7 +33,7 @@ V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
 EXPERIMENTS=(default_run compare time_to_safe paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
-    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers)
+    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers omnisafe_peer)
 
 usage() {
     sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
@@ -283,6 +283,13 @@ exp_peers() {  # Brax and Stable-Baselines3 beside ours (pip install -e ".[bench
     run mkdir -p "$FIGURES/peers"
     run "$PY" bench/peers.py --json "$FIGURES/peers/peers.json"
     run "$PY" bench/peers_learning.py --json "$FIGURES/peers/learning.json"
+}
+
+exp_omnisafe_peer() {  # OmniSafe's SACLag beside ours, 3 seeds at 50,000 env steps; OMNISAFE_PYTHON: a venv with
+    # OmniSafe installed as docs/api.md says (without safety-gymnasium)
+    run mkdir -p "$FIGURES/omnisafe_peer"
+    run "${OMNISAFE_PYTHON:-$PY}" bench/omnisafe_peer.py --steps 50000 --seeds 0 1 2 \
+        --json "$FIGURES/omnisafe_peer/omnisafe_peer.json"
 }
 
 # -- Command line -------------------------------------------------------------------------------------------
