@@ -173,16 +173,17 @@ def run_ours(seed: int, steps: int, work: Path) -> dict[str, Any]:
 
     import mjx_safe_sac
     from mjx_safe_sac.config import Config
-    from mjx_safe_sac.training.metrics import read_episodes
+    from mjx_safe_sac.training.metrics import read_episodes, read_metrics
 
     base = Config()
     cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, seed=seed, total_steps=steps))
     start = time.perf_counter()
     run = mjx_safe_sac.train(cfg, out=work / f"ours-seed{seed}", tensorboard=False, quiet=True)
     train_s = time.perf_counter() - start
-    episodes = read_episodes(run.path)
+    episodes, last = read_episodes(run.path), read_metrics(run.path)[-1]
     training = {
-        "env_steps": int(run.env_steps) if run.env_steps is not None else steps,
+        "env_steps": int(last["env_steps"]),  # whole iterations of 1,024: a little over --steps
+        "updates": int(last["updates"]),
         "episodes": len(episodes),
         "collisions": sum(int(r["collided"] > 0) for r in episodes),
         "violation_steps": int(sum(r["episode_violations"] for r in episodes)),
