@@ -36,8 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -226,26 +224,19 @@ def evaluate(actor: Any, mlp: bool) -> dict[str, Any]:
 
 
 def where() -> dict[str, Any]:
-    def version(name: str) -> str | None:
-        try:
-            from importlib.metadata import version as v
+    """competence's record of machine, load and code, with the versions both sides ran on."""
+    from importlib.metadata import PackageNotFoundError, version
 
-            return v(name)
-        except Exception:
+    from mjx_safe_sac.evaluation.competence import measured_where
+
+    def installed(name: str) -> str | None:
+        try:
+            return version(name)
+        except PackageNotFoundError:
             return None
 
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=False
-    ).stdout.strip()
-    return {
-        "machine": platform.platform(),
-        "cpus": os.cpu_count(),
-        "load_avg_at_start": os.getloadavg(),
-        "code": commit or None,
-        "versions": {
-            n: version(n) for n in ("omnisafe", "torch", "jax", "mujoco", "mujoco-mjx", "gymnasium")
-        },
-    }
+    names = ("omnisafe", "torch", "jax", "mujoco", "mujoco-mjx", "gymnasium")
+    return {**measured_where(), "versions": {n: installed(n) for n in names}}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -338,7 +338,8 @@ def plot_generalisation(table: dict[str, Any], out_path: Path) -> Path:
                 ]
             )
             colour = colours[i % len(colours)]
-            ax.bar(pos, np.median(seeds, axis=0), width * 0.9, color=colour, alpha=0.6, label=config)
+            median = [100 * table["aggregate"][config]["variants"][v][key]["median"] for v in variants]
+            ax.bar(pos, median, width * 0.9, color=colour, alpha=0.6, label=config)
             for dots in seeds:
                 ax.plot(pos, dots, "o", color=colour, ms=4, mec="black", mew=0.5)
         ax.set_ylabel(label)
