@@ -32,7 +32,7 @@ V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's s
 V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
-EXPERIMENTS=(default_run compare time_to_safe paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
+EXPERIMENTS=(default_run compare time_to_safe schedules paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
     evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers omnisafe_peer)
 
 usage() {
@@ -111,6 +111,24 @@ exp_time_to_safe() {  # wall-clock to a safe, competent policy (the defaults aga
             --out "$FIGURES/time_to_safe/$schedule"
         run cp "$ROOT/time_to_safe/$schedule/experiment.json" "$FIGURES/time_to_safe/$schedule/"
     done
+}
+
+exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early phase and faster critics,
+    # then the faster critics' default run (train.py seed 0) and its evaluation
+    local schedule
+    experiment "$ROOT/schedules/defaults" compare --methods scalarized --seeds 5
+    experiment "$ROOT/schedules/early153600" compare --methods scalarized --seeds 5 --early-env-steps 153600
+    experiment "$ROOT/schedules/critic3e-4_actor1e-4" compare --methods scalarized --seeds 5 \
+        --learning-rate 3e-4 --actor-learning-rate 1e-4
+    for schedule in defaults early153600 critic3e-4_actor1e-4; do
+        run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/schedules/$schedule" \
+            --out "$FIGURES/schedules/$schedule"
+        run cp "$ROOT/schedules/$schedule/experiment.json" "$FIGURES/schedules/$schedule/"
+    done
+    run "$PY" train.py --learning-rate 3e-4 --actor-learning-rate 1e-4 --out "$ROOT/schedules/default_run_c3a1"
+    run "$PY" eval.py "$ROOT/schedules/default_run_c3a1"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/schedules/default_run_c3a1" \
+        --out "$FIGURES/schedules/critic3e-4_actor1e-4/default_run"
 }
 
 # -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------
