@@ -113,14 +113,15 @@ exp_time_to_safe() {  # wall-clock to a safe, competent policy (the defaults aga
     done
 }
 
-exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early phase and faster critics,
-    # then the faster critics' default run (train.py seed 0) and its evaluation
+exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early phase and faster critics, the
+    # defaults to the default run's length, then the faster critics' default run (train.py seed 0)
     local schedule
     experiment "$ROOT/schedules/defaults" compare --methods scalarized --seeds 5
     experiment "$ROOT/schedules/early153600" compare --methods scalarized --seeds 5 --early-env-steps 153600
     experiment "$ROOT/schedules/critic3e-4_actor1e-4" compare --methods scalarized --seeds 5 \
         --learning-rate 3e-4 --actor-learning-rate 1e-4
-    for schedule in defaults early153600 critic3e-4_actor1e-4; do
+    experiment "$ROOT/schedules/defaults_3m" compare --methods scalarized --seeds 5 --total-steps 3000320
+    for schedule in defaults early153600 critic3e-4_actor1e-4 defaults_3m; do
         run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/schedules/$schedule" \
             --out "$FIGURES/schedules/$schedule"
         run cp "$ROOT/schedules/$schedule/experiment.json" "$FIGURES/schedules/$schedule/"
