@@ -3,9 +3,9 @@
     python scripts/goal_pose_clearance.py RUN [--seed 0]
 
 Runs RUN's deterministic policy in the MuJoCo-C twin on RUN's own task until an episode ends at the goal,
-takes the arm's points of L there, and sweeps each path past them: 720 positions per circle, a horizontal
-circle of ``orbit_radius`` about ``orbit_centre`` for the orbit, two such circles either side of it along x,
-touching there, for the figure of eight (docs/task.md). Prints, per path, the smallest distance from the
+takes the arm's points of L there, and sweeps each path past them: one period of the obstacle's motion
+under the generalisation evaluation's ``orbit`` and ``figure_eight`` variants, stepped by the env's own
+motion (``relabel.obstacle_path``). Prints, per path, the smallest distance from the
 obstacle's centre to a point of L (a collision is < ``obstacle_radius``) and the share of the path along
 which every point is outside H: the window in which an arm can arrive at the goal without a violation.
 """
@@ -20,14 +20,15 @@ import numpy as np
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac.api import load_policy
+from mjx_safe_sac.config import EnvConfig
 from mjx_safe_sac.envs import task
 from mjx_safe_sac.envs.gym_env import SafeReachGymEnv
 from mjx_safe_sac.evaluation.evaluate import read_config
+from mjx_safe_sac.evaluation.generalisation import variant_env
+from mjx_safe_sac.training.relabel import obstacle_path
 
-POSITIONS = 720
 
-
-def goal_points(run: Path, seed: int) -> tuple[np.ndarray, object]:
+def goal_points(run: Path, seed: int) -> tuple[np.ndarray, EnvConfig]:
     """The points of L when an episode of RUN's policy first ends at the goal (within 20 episodes)."""
     cfg = read_config(run).env
     policy = load_policy(run)
@@ -42,13 +43,9 @@ def goal_points(run: Path, seed: int) -> tuple[np.ndarray, object]:
     raise SystemExit(f"{run}: the policy reached no goal in 20 episodes")
 
 
-def paths(cfg: object) -> dict[str, np.ndarray]:
-    centre = np.asarray(cfg.orbit_centre)  # the orbit's centre, where the figure of eight's circles touch
-    r = cfg.orbit_radius
-    th = np.linspace(0.0, 2.0 * np.pi, POSITIONS, endpoint=False)
-    circle = np.stack([r * np.cos(th), r * np.sin(th), np.zeros_like(th)], axis=1)
-    east, west = circle + [r, 0.0, 0.0], circle - [r, 0.0, 0.0]
-    return {"orbit": centre + circle, "figure_eight": centre + np.concatenate([east, west])}
+def paths(cfg: EnvConfig) -> dict[str, np.ndarray]:
+    """Each variant's obstacle centre over one period of its motion, as the evaluation runs it."""
+    return {name: np.asarray(obstacle_path(variant_env(cfg, name))) for name in ("orbit", "figure_eight")}
 
 
 def main(argv: list[str] | None = None) -> int:
