@@ -408,6 +408,11 @@ class SACConfig:
     pid_delay: int = field(10, "pid rule: lambda steps the derivative looks back")
     pid_smoothing: float = field(0.95, "pid rule: EMA weight of the P and D terms' inputs, in [0, 1)")
     pid_lambda_max: float = field(1000.0, "pid rule: lambda's cap")
+    # With kp = kd = 0 the rule is projected gradient ascent on lambda, and a start here is a safe start as
+    # lambda_init is for the gradient rule (docs/results/multiplier_integral).
+    pid_integral_init: float = field(
+        0.0, "pid rule: the integral's (and so lambda's) starting value, >= 0 (0: lambda starts at 0)"
+    )
     augmented_penalty: float = field(
         1.0, "augmented rule: starting penalty c (lambda += c (cost rate - d) per lambda step)"
     )
@@ -549,6 +554,7 @@ class SACConfig:
         smoothing = _check_number(self, "pid_smoothing")
         _check(0 <= smoothing < 1, "pid_smoothing", f"must be in [0, 1), got {smoothing}")
         _check_number(self, "pid_lambda_max", positive=True)
+        _check_number(self, "pid_integral_init", nonneg=True)
         _check_number(self, "augmented_penalty", positive=True)
         growth = _check_number(self, "augmented_penalty_growth")
         _check(growth >= 1, "augmented_penalty_growth", f"must be >= 1, got {growth}")

@@ -21,9 +21,9 @@ PID = SACConfig(multiplier="pid", pid_kp=2.0, pid_ki=0.5, pid_kd=3.0, pid_delay=
                 pid_lambda_max=1.0, cost_limit=0.1)  # fmt: skip
 
 
-def by_hand(rates: list[float], clock_scale: float = 1.0) -> list[float]:
-    """The PID equations of penalizers.py, step by step in plain Python."""
-    integral = e_p = j_d = 0.0
+def by_hand(rates: list[float], clock_scale: float = 1.0, integral: float = 0.0) -> list[float]:
+    """The PID equations of penalizers.py, step by step in plain Python, from ``integral``."""
+    e_p = j_d = 0.0
     history = [0.0, 0.0]  # pid_delay = 2
     out = []
     for j in rates:
@@ -50,6 +50,22 @@ def test_pid_steps_match_a_hand_computation() -> None:
     assert float(state.integral) >= 0.0
 
 
+def test_a_started_integral_starts_lambda_there_and_steps_from_it() -> None:
+    # pid_integral_init = 0.7: lambda is 0.7 before any step (init_agent) and the steps are the hand
+    # computation's from an integral of 0.7; zero cost then winds lambda down to its clip at 0.
+    cfg = dataclasses.replace(PID, pid_integral_init=0.7)
+    agent = init_agent(dataclasses.replace(cfg, hidden_sizes=(8,)), 48, 6, jax.random.PRNGKey(0))
+    assert float(agent.lagrange_multiplier) == pytest.approx(0.7)
+    rates = [0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    state, got = penalizers.pid_init(cfg), []
+    for j in rates:
+        lam, state = penalizers.pid_step(cfg, state, jnp.asarray(j, jnp.float32))
+        got.append(float(lam))
+    np.testing.assert_allclose(got, by_hand(rates, integral=0.7), rtol=1e-6, atol=1e-6)
+    assert got[-1] == 0.0 and 0.0 <= float(state.integral) < 0.7
+    assert by_hand(rates) != by_hand(rates, integral=0.7)  # the start is seen in the steps
+
+
 def _batch(cost: float) -> Transition:
     n, k = 64, jax.random.split(jax.random.PRNGKey(0), 4)
     return Transition(
@@ -69,7 +85,7 @@ def test_the_gradient_rule_is_the_default() -> None:
     ("kwargs", "field"),
     [({"multiplier": "newton"}, "multiplier"), ({"pid_delay": 0}, "pid_delay"),
      ({"pid_smoothing": 1.0}, "pid_smoothing"), ({"pid_ki": -1.0}, "pid_ki"),
-     ({"pid_lambda_max": 0.0}, "pid_lambda_max"), ({"augmented_penalty": 0.0}, "augmented_penalty"),
+     ({"pid_lambda_max": 0.0}, "pid_lambda_max"), ({"pid_integral_init": -1.0}, "pid_integral_init"), ({"augmented_penalty": 0.0}, "augmented_penalty"),
      ({"augmented_penalty_growth": 0.5}, "augmented_penalty_growth"),
      ({"augmented_penalty_max": -1.0}, "augmented_penalty_max")],
 )  # fmt: skip

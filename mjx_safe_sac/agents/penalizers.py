@@ -15,8 +15,9 @@
       D      = max(0, J_d - J_d[delay steps ago])        only a rising cost pushes lambda up
       lambda = clip(k_p e_p + I + k_d D, 0, lambda_max)
 
-  lambda starts at 0 and never rewards cost. The gains are in these units (a cost rate in [0, 1] against
-  d = 0.001, and lambda weighting Q_c, a discounted cost of up to 1 / (1 - gamma) = 100); they are untuned.
+  lambda starts at ``pid_integral_init`` (0 by default), the integral's start, and never rewards cost. The
+  gains are in these units (a cost rate in [0, 1] against d = 0.001, and lambda weighting Q_c, a discounted
+  cost of up to 1 / (1 - gamma) = 100); they are untuned.
 - ``augmented``: the augmented Lagrangian (method of multipliers; Nocedal & Wright 2006, eq. 17.65, the form
   lasgroup/safe-learning's penalizers use) for the constraint ``J <= d``. Its penalised objective adds
   ``psi(g) = -lambda g + c g^2 / 2`` for ``g = d - J`` while ``lambda - c g > 0``, else ``-lambda^2 / (2c)``;
@@ -58,13 +59,16 @@ class PIDState(struct.PyTreeNode):
 
 
 def pid_init(cfg: SACConfig, shape: tuple[int, ...] = ()) -> PIDState:
-    """The PID state for a lambda of ``shape`` (SACConfig.cost_shape)."""
+    """The PID state for a lambda of ``shape`` (SACConfig.cost_shape): the integral at
+    ``pid_integral_init``, the smoothed error and cost and their history at 0."""
     zero = jnp.zeros(shape, jnp.float32)
-    return PIDState(zero, zero, zero, jnp.zeros((cfg.pid_delay, *shape), jnp.float32))
+    integral = jnp.full(shape, cfg.pid_integral_init, jnp.float32)
+    return PIDState(integral, zero, zero, jnp.zeros((cfg.pid_delay, *shape), jnp.float32))
 
 
 def pid_initial_multiplier(cfg: SACConfig, shape: tuple[int, ...] = ()) -> jax.Array:
-    return jnp.zeros(shape, jnp.float32)
+    """lambda before the first step: the integral's start, clipped as every step clips it."""
+    return jnp.clip(jnp.full(shape, cfg.pid_integral_init, jnp.float32), 0.0, cfg.pid_lambda_max)
 
 
 def pid_step(
