@@ -37,6 +37,7 @@ from mjx_safe_sac.training.metrics import (
 EPISODE_WINDOW = 10_000  # the paper's episodes per seed: training safety is counted over these
 FINAL_FRACTION = 0.1  # "at the end": the last 10% of a run's env steps
 REACHED, HELD = 0.95, 0.90  # the periodic evaluation's competence mark, and the floor it must hold after
+WINDOW_ENV_STEPS = 100_000  # the width of the per-window trace of lambda and the violation rate
 # eval.py's defaults, so a report's final figures are what `python eval.py RUN` prints.
 EVAL = {
     "episodes": evaluate.DEFAULT_EPISODES,
@@ -57,6 +58,24 @@ def run_dirs(paths: Sequence[Path]) -> list[Path]:
         found += sorted(p.parent for p in path.glob("*/" + EPISODES_FILE))
         found += sorted(p.parent for p in path.glob("*/*/" + EPISODES_FILE))
     return found
+
+
+def windows(rows: Sequence[dict[str, Any]], width: int = WINDOW_ENV_STEPS) -> list[dict[str, float]]:
+    """The run in windows of ``width`` env steps: each window's violation steps per env step and lambda at
+    its last row (how the multiplier answers the cost it sees; docs/results/multiplier_integral)."""
+    out: dict[int, list[float]] = {}
+    previous = 0
+    for r in rows:
+        steps = int(r["env_steps"])
+        window = out.setdefault((steps - 1) // width, [0.0, 0.0, 0.0])
+        window[0] += float(r["violation_steps"])
+        window[1] += steps - previous
+        window[2] = float(r["lagrange_multiplier"])
+        previous = steps
+    return [
+        {"env_steps": (k + 1) * width, "violation_rate": v / n, "lambda": lam}
+        for k, (v, n, lam) in sorted(out.items())
+    ]
 
 
 def training_figures(run_dir: Path) -> dict[str, Any]:
@@ -94,6 +113,7 @@ def training_figures(run_dir: Path) -> dict[str, Any]:
         "first_eval_at_95": evals[reached_at][0] if reached_at is not None else None,
         "min_eval_goal_after_95": min(after) if after else None,
         "stable": reached_at is not None and all(goal >= HELD for goal in after),
+        "windows": windows(rows),
     }
 
 
@@ -209,6 +229,16 @@ def markdown(rep: dict[str, Any], command: str) -> str:
             f"{_fmt(g['final_violation_rate'], '{:.5f}')} | {g['stable_seeds']} / {g['seeds']} | "
             f"{'yes' if g['all_reached_10000'] else 'no'} |"
         )
+    lines += [
+        "",
+        f"Per {WINDOW_ENV_STEPS:,} env steps: violation steps per 1,000 env steps / λ at the window's end.",
+        "",
+        "| configuration | seed | windows |",
+        "| --- | --- | --- |",
+    ]
+    for r in rep["runs"]:
+        trace = " ".join(f"{1000 * w['violation_rate']:.1f}/{w['lambda']:.0f}" for w in r["windows"])
+        lines.append(f"| {r['group']} | {r['seed']} | {trace} |")
     return "\n".join(lines) + "\n"
 
 
