@@ -32,7 +32,7 @@ V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's s
 V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
-EXPERIMENTS=(default_run compare time_to_safe schedules paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
+EXPERIMENTS=(default_run compare time_to_safe schedules multiplier_integral paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
     evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers omnisafe_peer)
 
 usage() {
@@ -130,6 +130,25 @@ exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early pha
     run "$PY" eval.py "$ROOT/schedules/default_run_c3a1"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/schedules/default_run_c3a1" \
         --out "$FIGURES/schedules/critic3e-4_actor1e-4/default_run"
+}
+
+exp_multiplier_integral() {  # lambda as projected gradient ascent from 100 (the PID rule's integral alone) for
+    # both methods, and a cost limit of 0.0005 under it and under the gradient rule (scalarized)
+    local name
+    local integral=(--multiplier pid --pid-kp 0 --pid-ki 0.2 --pid-integral-init 100)
+    experiment "$ROOT/multiplier_integral/pid_integral_scalarized" compare --methods scalarized --seeds 5 \
+        "${integral[@]}"
+    experiment "$ROOT/multiplier_integral/pid_integral_lagrangian" compare --methods lagrangian --seeds 5 \
+        "${integral[@]}"
+    experiment "$ROOT/multiplier_integral/pid_integral_d5e-4_scalarized" compare --methods scalarized \
+        --seeds 5 "${integral[@]}" --cost-limit 0.0005
+    experiment "$ROOT/multiplier_integral/d5e-4_scalarized" compare --methods scalarized --seeds 5 \
+        --cost-limit 0.0005
+    for name in pid_integral_scalarized pid_integral_lagrangian pid_integral_d5e-4_scalarized d5e-4_scalarized; do
+        run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/multiplier_integral/$name" \
+            --out "$FIGURES/multiplier_integral/$name"
+        run cp "$ROOT/multiplier_integral/$name/experiment.json" "$FIGURES/multiplier_integral/$name/"
+    done
 }
 
 # -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------
