@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from mjx_safe_sac.evaluation.competence import windows
+from mjx_safe_sac.evaluation.competence import late_violations, windows
 
 
 def test_windows_count_violations_per_env_step_and_keep_the_last_lambda() -> None:
@@ -18,3 +18,22 @@ def test_windows_count_violations_per_env_step_and_keep_the_last_lambda() -> Non
     assert [w["env_steps"] for w in got] == [100, 200, 300]
     assert [w["violation_rate"] for w in got] == pytest.approx([2 / 80, 4 / 120, 4 / 40])
     assert [w["lambda"] for w in got] == [11.0, 14.0, 9.0]
+
+
+def test_late_violations_count_the_episodes_after_the_mark() -> None:
+    # Five episodes; the mark at 100 env steps leaves the last three, two of which had violation steps
+    # (3 steps and goal reached; 8 steps and a collision).
+    rows = [
+        {"env_steps": e, "episode_violations": v, "reached_goal": g, "collided": c}
+        for e, v, g, c in [(50, 4, 1, 0), (100, 0, 1, 0), (150, 3, 1, 0), (200, 0, 1, 0), (250, 8, 0, 1)]
+    ]
+    got = late_violations(rows, after_env_steps=100)
+    assert got == {
+        "episodes": 3,
+        "with_violations": 2,
+        "violation_steps_median": 5.5,
+        "violation_steps_max": 8,
+        "reached_goal": 1,
+        "collided": 1,
+    }
+    assert late_violations(rows, after_env_steps=300)["with_violations"] == 0

@@ -78,6 +78,23 @@ def windows(rows: Sequence[dict[str, Any]], width: int = WINDOW_ENV_STEPS) -> li
     ]
 
 
+def late_violations(episodes: Sequence[dict[str, Any]], after_env_steps: float) -> dict[str, Any]:
+    """The training episodes that ended after ``after_env_steps`` and had a violation step: how many, their
+    violation steps (median and most), and how many of them reached the goal or collided (what the final
+    violation rate is made of)."""
+    late = [r for r in episodes if r["env_steps"] > after_env_steps]
+    hit = [r for r in late if r["episode_violations"] > 0]
+    steps = sorted(int(r["episode_violations"]) for r in hit)
+    return {
+        "episodes": len(late),
+        "with_violations": len(hit),
+        "violation_steps_median": float(np.median(steps)) if steps else None,
+        "violation_steps_max": steps[-1] if steps else None,
+        "reached_goal": sum(1 for r in hit if r["reached_goal"] > 0),
+        "collided": sum(1 for r in hit if r["collided"] > 0),
+    }
+
+
 def training_figures(run_dir: Path) -> dict[str, Any]:
     """What the run's own files say about its training (no rollout)."""
     episodes = read_episodes(run_dir)
@@ -114,6 +131,7 @@ def training_figures(run_dir: Path) -> dict[str, Any]:
         "min_eval_goal_after_95": min(after) if after else None,
         "stable": reached_at is not None and all(goal >= HELD for goal in after),
         "windows": windows(rows),
+        "late_violations": late_violations(episodes, (1 - FINAL_FRACTION) * total_steps),
     }
 
 
@@ -231,14 +249,21 @@ def markdown(rep: dict[str, Any], command: str) -> str:
         )
     lines += [
         "",
-        f"Per {WINDOW_ENV_STEPS:,} env steps: violation steps per 1,000 env steps / λ at the window's end.",
+        f"Per {WINDOW_ENV_STEPS:,} env steps: violation steps per 1,000 env steps / λ at the window's end. "
+        "Last 10%: the training episodes that ended there, those with a violation step, the median of their "
+        "violation steps, and how many of those reached the goal / collided.",
         "",
-        "| configuration | seed | windows |",
-        "| --- | --- | --- |",
+        "| configuration | seed | windows | last 10%: episodes, with violations (median steps), goal / collided |",
+        "| --- | --- | --- | --- |",
     ]
     for r in rep["runs"]:
         trace = " ".join(f"{1000 * w['violation_rate']:.1f}/{w['lambda']:.0f}" for w in r["windows"])
-        lines.append(f"| {r['group']} | {r['seed']} | {trace} |")
+        late = r["late_violations"]
+        median = _fmt(late["violation_steps_median"], "{:g}")
+        lines.append(
+            f"| {r['group']} | {r['seed']} | {trace} | {late['episodes']:,}, {late['with_violations']} ({median}), "
+            f"{late['reached_goal']} / {late['collided']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
