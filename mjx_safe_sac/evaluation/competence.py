@@ -7,7 +7,9 @@
   - counts its training from its own files: collisions and violation steps over the first 10,000 episodes
     (``episodes.csv``), the violation steps per env step over the last 10% of its env steps and the final
     lambda (``metrics.jsonl``), and from the evaluations during training whether competence held once
-    reached (the first evaluation at >= 95% goal reached, and the lowest goal rate after it).
+    reached (the first evaluation at >= 95% goal reached, and the lowest goal rate after it); beside them
+    the violation rate and lambda per 100,000 env steps, and the late training episodes with a violation
+    step (what the final violation rate is made of).
 It writes ``DIR/competence.json`` (every figure, and where it was measured) and ``DIR/summary.md`` (one
 row per seed, and the median per configuration).
 """
