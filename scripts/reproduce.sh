@@ -91,9 +91,18 @@ exp_compare() {  # both methods, 5 seeds, on the 0.7 defaults
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/compare" --out "$FIGURES/compare"
 }
 
+competence_reports() {  # DIR NAME...: each experiment ROOT/DIR/NAME's competence report and experiment.json
+    # into FIGURES/DIR/NAME
+    local dir=$1 name
+    shift
+    for name in "$@"; do
+        run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/$dir/$name" --out "$FIGURES/$dir/$name"
+        run cp "$ROOT/$dir/$name/experiment.json" "$FIGURES/$dir/$name/"
+    done
+}
+
 exp_time_to_safe() {  # wall-clock to a safe, competent policy (the defaults against two faster schedules),
     # then those schedules with the experiments' 5 seeds; the record's v0.7 side is this checkout at 0.7.0
-    local schedule
     run mkdir -p "$FIGURES/time_to_safe"
     run "$PY" bench/time_to_safe.py --seeds 3 --variant defaults= \
         --variant "lr3e-4_early16=--learning-rate 3e-4 --early-env-steps-per-update 16" \
@@ -106,26 +115,17 @@ exp_time_to_safe() {  # wall-clock to a safe, competent policy (the defaults aga
         --eval-every 50000
     experiment "$ROOT/time_to_safe/lr3e-4_early16" compare --seeds 5 --learning-rate 3e-4 \
         --early-env-steps-per-update 16 --total-steps 1000000
-    for schedule in lr1e-4_early16 critic3e-4_actor1e-4_early16 lr3e-4_early16; do
-        run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/time_to_safe/$schedule" \
-            --out "$FIGURES/time_to_safe/$schedule"
-        run cp "$ROOT/time_to_safe/$schedule/experiment.json" "$FIGURES/time_to_safe/$schedule/"
-    done
+    competence_reports time_to_safe lr1e-4_early16 critic3e-4_actor1e-4_early16 lr3e-4_early16
 }
 
 exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early phase and faster critics, the
     # defaults to the default run's length, then the faster critics' default run (train.py seed 0)
-    local schedule
     experiment "$ROOT/schedules/defaults" compare --methods scalarized --seeds 5
     experiment "$ROOT/schedules/early153600" compare --methods scalarized --seeds 5 --early-env-steps 153600
     experiment "$ROOT/schedules/critic3e-4_actor1e-4" compare --methods scalarized --seeds 5 \
         --learning-rate 3e-4 --actor-learning-rate 1e-4
     experiment "$ROOT/schedules/defaults_3m" compare --methods scalarized --seeds 5 --total-steps 3000320
-    for schedule in defaults early153600 critic3e-4_actor1e-4 defaults_3m; do
-        run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/schedules/$schedule" \
-            --out "$FIGURES/schedules/$schedule"
-        run cp "$ROOT/schedules/$schedule/experiment.json" "$FIGURES/schedules/$schedule/"
-    done
+    competence_reports schedules defaults early153600 critic3e-4_actor1e-4 defaults_3m
     run "$PY" train.py --learning-rate 3e-4 --actor-learning-rate 1e-4 --out "$ROOT/schedules/default_run_c3a1"
     run "$PY" eval.py "$ROOT/schedules/default_run_c3a1"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/schedules/default_run_c3a1" \
@@ -134,7 +134,6 @@ exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early pha
 
 exp_multiplier_integral() {  # lambda as projected gradient ascent from 100 (the PID rule's integral alone) for
     # both methods, and a cost limit of 0.0005 under it and under the gradient rule (scalarized)
-    local name
     local integral=(--multiplier pid --pid-kp 0 --pid-ki 0.2 --pid-integral-init 100)
     experiment "$ROOT/multiplier_integral/pid_integral_scalarized" compare --methods scalarized --seeds 5 \
         "${integral[@]}"
@@ -144,11 +143,8 @@ exp_multiplier_integral() {  # lambda as projected gradient ascent from 100 (the
         --seeds 5 "${integral[@]}" --cost-limit 0.0005
     experiment "$ROOT/multiplier_integral/d5e-4_scalarized" compare --methods scalarized --seeds 5 \
         --cost-limit 0.0005
-    for name in pid_integral_scalarized pid_integral_lagrangian pid_integral_d5e-4_scalarized d5e-4_scalarized; do
-        run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/multiplier_integral/$name" \
-            --out "$FIGURES/multiplier_integral/$name"
-        run cp "$ROOT/multiplier_integral/$name/experiment.json" "$FIGURES/multiplier_integral/$name/"
-    done
+    competence_reports multiplier_integral pid_integral_scalarized pid_integral_lagrangian \
+        pid_integral_d5e-4_scalarized d5e-4_scalarized
 }
 
 # -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------

@@ -67,8 +67,8 @@ def pid_init(cfg: SACConfig, shape: tuple[int, ...] = ()) -> PIDState:
 
 
 def pid_initial_multiplier(cfg: SACConfig, shape: tuple[int, ...] = ()) -> jax.Array:
-    """lambda before the first step: the integral's start, clipped as every step clips it."""
-    return jnp.clip(jnp.full(shape, cfg.pid_integral_init, jnp.float32), 0.0, cfg.pid_lambda_max)
+    """lambda before the first step: pid_init's integral, clipped as every step clips lambda."""
+    return jnp.clip(pid_init(cfg, shape).integral, 0.0, cfg.pid_lambda_max)
 
 
 def pid_step(
