@@ -329,6 +329,7 @@ METHODS = ("scalarized", "lagrangian")
 # What lambda steps on: "cost", the sampled c - d (the published code); "qc", Q_c(s, a) - d (the
 # paper's text).
 LAMBDA_SIGNALS = ("cost", "qc")
+SCALARIZED_PENALTIES = ("hazard", "all")
 # "env_steps": lambda's learning rate is per env step of the one-env original (see
 # Config.lambda_learning_rate_per_step); "update": per lambda step, whatever the env count (before 0.2).
 LAMBDA_CLOCKS = ("env_steps", "update")
@@ -388,6 +389,14 @@ class SACConfig:
     )
     lambda_term_scale: float = field(
         1.0, "scale of the lambda term in the actor loss (the original LM code used 10)"
+    )
+    # Eq. 10 puts lambda Q_c only on the rows whose transition entered H; "all" adds it to the safe rows
+    # too, so an action that heads for H pays before it gets there (beyond the paper; docs/scalarized.md).
+    scalarized_penalty: str = field(
+        "hazard",
+        f"scalarized only: the rows whose actor loss carries lambda Q_c, one of "
+        f"{', '.join(SCALARIZED_PENALTIES)}. hazard: those with c = 1 (paper Eq. 10); all: every row, the "
+        "reward term still dropped where c = 1",
     )
     lambda_min: float | None = field(
         0.0,
@@ -528,6 +537,7 @@ class SACConfig:
     def validate(self) -> None:
         _check_choice(self, "method", METHODS, "method")
         _check_choice(self, "lambda_signal", LAMBDA_SIGNALS, "signal")
+        _check_choice(self, "scalarized_penalty", SCALARIZED_PENALTIES, "penalty")
         _check_choice(self, "lambda_clock", LAMBDA_CLOCKS, "clock")
         _check_choice(self, "entropy_units", ENTROPY_UNITS, "units")
         _check_choice(self, "multiplier", MULTIPLIER_RULES, "rule")

@@ -135,14 +135,19 @@ def actor_loss(cfg, agent, batch, key) -> float:
     return float(loss)
 
 
-@pytest.mark.parametrize("method", ["scalarized", "lagrangian"])
-def test_actor_loss_matches_numpy(setup, method):
+@pytest.mark.parametrize(
+    "method, penalty", [("scalarized", "hazard"), ("scalarized", "all"), ("lagrangian", "hazard")]
+)
+def test_actor_loss_matches_numpy(setup, method, penalty):
     agent, batch, nb = setup
-    cfg = dataclasses.replace(CFG, method=method)
+    assert 0 < nb.cost.mean() < 1  # both kinds of row, so the two penalties give different losses
+    cfg = dataclasses.replace(CFG, method=method, scalarized_penalty=penalty)
     key = jax.random.PRNGKey(7)
     loss = actor_loss(cfg, agent, batch, key)
     reward_term, cost_term = actor_terms(agent, nb, key)
-    if method == "scalarized":
+    if method == "scalarized" and penalty == "all":  # lambda Q_c on every row, the reward term off in H
+        expected = np.mean((1 - nb.cost) * reward_term + cost_term)
+    elif method == "scalarized":
         expected = np.mean((1 - nb.cost) * reward_term + nb.cost * cost_term)
     else:
         expected = np.mean(reward_term + cost_term)

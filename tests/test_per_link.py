@@ -216,14 +216,17 @@ def test_equal_links_give_the_scalar_actor_loss(setup, method: str) -> None:
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("method", ["scalarized", "lagrangian"])
+@pytest.mark.parametrize(
+    "method, penalty", [("scalarized", "hazard"), ("scalarized", "all"), ("lagrangian", "hazard")]
+)
 @pytest.mark.parametrize("bound", [True, False])
-def test_the_per_link_actor_loss_by_hand(setup, method: str, bound: bool) -> None:
+def test_the_per_link_actor_loss_by_hand(setup, method: str, penalty: str, bound: bool) -> None:
     """Different c_i and lambda_i: the module docstring's forms, composed here from the networks, with each
-    head's Q_c clipped to [0, 1/(1-gamma)] under the cost-critic bound (the default) and unclipped without."""
+    head's Q_c clipped to [0, 1/(1-gamma)] under the cost-critic bound (the default) and unclipped without.
+    Under scalarized_penalty "all" every head's term is on every row."""
     agent, batch, link_cost = setup
     key = jax.random.PRNGKey(9)
-    cfg = dataclasses.replace(PER_LINK, method=method, cost_critic_bound=bound)
+    cfg = dataclasses.replace(PER_LINK, method=method, cost_critic_bound=bound, scalarized_penalty=penalty)
     per = init_agent(cfg, OBS, ACT, jax.random.PRNGKey(3))
     lam = jnp.linspace(-2.0, 3.0, K)
     b = batch._replace(cost=link_cost)
@@ -240,7 +243,8 @@ def test_the_per_link_actor_loss_by_hand(setup, method: str, bound: bool) -> Non
     reward_term = cfg.alpha * np.asarray(log_prob) - q
     c, lam = np.asarray(link_cost), np.asarray(lam)
     if method == "scalarized":
-        expected = np.mean((1 - c.max(-1)) * reward_term + (c * lam * qc).sum(-1))
+        weights = 1.0 if penalty == "all" else c
+        expected = np.mean((1 - c.max(-1)) * reward_term + (weights * lam * qc).sum(-1))
     else:
         expected = np.mean(reward_term + (lam * qc).sum(-1))
     np.testing.assert_allclose(float(loss), expected, rtol=1e-5, atol=1e-5)

@@ -8,7 +8,9 @@ Targets (SPEC section 2), with a' ~ pi(s') and l = log pi + o the log-density th
 Actor objective:
     lagrangian:  E[alpha l(a|s) - min_i Q_r,i(s, a) + lambda Q_c(s, a)]
     scalarized:  E[(1 - c)(alpha l(a|s) - min_i Q_r,i(s, a)) + c lambda Q_c(s, a)]   (paper Eq. 10)
-    where c is the cost stored with the sampled transition.
+    where c is the cost stored with the sampled transition. With ``scalarized_penalty="all"`` the cost term
+    is on every row: E[(1 - c)(alpha l - min_i Q_r,i) + lambda Q_c], LM's objective without the reward term
+    inside H.
 Temperature (``alpha_auto`` only): minimise E[alpha (-log pi - H_target)] over log alpha, with log pi in
 action units, so alpha falls while the policy's entropy is above H_target and rises below it.
 Lambda objective (Eq. 11 with the code's signal): minimise -softplus_beta(lambda) * sum_batch(c - d)
@@ -206,14 +208,17 @@ def make_losses(
             qc = jnp.clip(qc, 0.0, qc_max)
         reward_term = alpha * (log_prob + log_prob_offset) - q
         cost_term = cfg.lambda_term_scale * multiplier * qc  # (B,), or (B, 6) per link
+        every_row = cfg.scalarized_penalty == "all"
         if cfg.per_link_lambda:  # the module docstring's per-link forms
             if cfg.method == "scalarized":
                 in_hazard = jnp.max(batch.cost, axis=-1)  # the scalar cost: any point of L inside H
-                per_sample = (1.0 - in_hazard) * reward_term + jnp.sum(batch.cost * cost_term, axis=-1)
+                weights = 1.0 if every_row else batch.cost
+                per_sample = (1.0 - in_hazard) * reward_term + jnp.sum(weights * cost_term, axis=-1)
             else:
                 per_sample = reward_term + jnp.sum(cost_term, axis=-1)
         elif cfg.method == "scalarized":
-            per_sample = (1.0 - batch.cost) * reward_term + batch.cost * cost_term
+            weights = 1.0 if every_row else batch.cost
+            per_sample = (1.0 - batch.cost) * reward_term + weights * cost_term
         else:
             per_sample = reward_term + cost_term
         loss = jnp.mean(per_sample)
