@@ -391,7 +391,7 @@ class SACConfig:
         1.0, "scale of the lambda term in the actor loss (the original LM code used 10)"
     )
     # Eq. 10 puts lambda Q_c only on the rows whose transition entered H; "all" adds it to the safe rows
-    # too, so an action that heads for H pays before it gets there (beyond the paper; docs/scalarized.md).
+    # too, so an action that heads for H pays before it gets there (beyond the paper; docs/learner.md).
     scalarized_penalty: str = field(
         "hazard",
         f"scalarized only: the rows whose actor loss carries lambda Q_c, one of "

@@ -40,6 +40,7 @@ def test_paper_protocol_per_method_and_flags_win() -> None:
         assert (cfg.sac.lambda_init, cfg.sac.lambda_min, cfg.train.early_env_steps) == (-10.0, None, 0)
         assert (cfg.env.goal_tolerance, cfg.env.goal_shell_radius) == (0.03, 0.08)
         assert cfg.sac.cost_critic_bound is False  # the original's cost critic was unclipped (default: true)
+        assert cfg.sac.scalarized_penalty == "hazard"  # Eq. 10 as written, whatever the default
     assert (scalarized.env.max_episode_steps, scalarized.sac.lambda_term_scale) == (3000, 1.0)
     assert (lagrangian.env.max_episode_steps, lagrangian.sac.lambda_term_scale) == (5000, 10.0)
     # A flag given on the command line wins over the protocol; the default protocol is the defaults.
