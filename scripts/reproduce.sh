@@ -32,7 +32,7 @@ V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's s
 V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
-EXPERIMENTS=(default_run compare time_to_safe schedules multiplier_integral paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
+EXPERIMENTS=(default_run compare time_to_safe schedules multiplier_integral scalarized_penalty paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
     evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers omnisafe_peer)
 
 usage() {
@@ -145,6 +145,14 @@ exp_multiplier_integral() {  # lambda as projected gradient ascent from 100 (the
         --cost-limit 0.0005
     competence_reports multiplier_integral pid_integral_scalarized pid_integral_lagrangian \
         pid_integral_d5e-4_scalarized d5e-4_scalarized
+}
+
+exp_scalarized_penalty() {  # lambda Q_c on every row of the scalarized actor loss, beside LM's defaults on the
+    # same machine (the scalarized defaults' 5 seeds: schedules/defaults)
+    experiment "$ROOT/scalarized_penalty/all_scalarized" compare --methods scalarized --seeds 5 \
+        --scalarized-penalty all
+    experiment "$ROOT/scalarized_penalty/defaults_lagrangian" compare --methods lagrangian --seeds 5
+    competence_reports scalarized_penalty all_scalarized defaults_lagrangian
 }
 
 # -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------
