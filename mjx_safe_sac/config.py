@@ -387,6 +387,13 @@ class SACConfig:
     lambda_signal: str = field(
         "cost", f"multiplier signal: one of {', '.join(LAMBDA_SIGNALS)} (sampled c - d, or Q_c - d)"
     )
+    # The replay holds the last 300,000 env steps, so a uniform batch's cost rate is that of policies up to
+    # 300k env steps old: lambda goes on rising after the policy is safe and falls long after it is not.
+    lambda_window: int = field(
+        0,
+        "lambda steps on a batch drawn from the last N transitions written to the replay (the newest "
+        "policy's cost rate) instead of the whole replay; 0: the whole replay (the paper)",
+    )
     lambda_term_scale: float = field(
         1.0, "scale of the lambda term in the actor loss (the original LM code used 10)"
     )
@@ -621,6 +628,7 @@ class SACConfig:
         fraction = _check_number(self, "cost_batch_fraction", nonneg=True)
         _check(fraction < 1, "cost_batch_fraction", f"must be in [0, 1), got {fraction}")
         _check_int(self, "cost_batch_candidates", 1)
+        _check_int(self, "lambda_window", 0)
         rows = self.cost_batch_rows(self.batch_size)
         _check(
             rows < self.batch_size,

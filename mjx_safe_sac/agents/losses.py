@@ -281,7 +281,8 @@ def make_update(
 ) -> Callable[[AgentState, Transition, jax.Array], tuple]:
     """One update: critic step, cost-critic step, soft target update, actor step, a temperature step
     (``alpha_auto`` only), and a lambda step on every ``lambda_update_every``-th update. Returns
-    ``update(agent, batch, key) -> (agent, metrics)``. ``log_prob_offset``, ``target_entropy``: see
+    ``update(agent, batch, key, lambda_batch=None) -> (agent, metrics)``; lambda steps on ``lambda_batch``
+    where one is given, else on ``batch``'s uniform rows. ``log_prob_offset``, ``target_entropy``: see
     make_losses.
 
     ``lambda_clock_scale``: the env steps one lambda step stands for (``Config.lambda_clock_scale``; the
@@ -304,7 +305,9 @@ def make_update(
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state
 
-    def update(agent: AgentState, batch: Transition, key: jax.Array) -> tuple[AgentState, dict]:
+    def update(
+        agent: AgentState, batch: Transition, key: jax.Array, lambda_batch: Transition | None = None
+    ) -> tuple[AgentState, dict]:
         k_critic, k_cost, k_actor = jax.random.split(key, 3)
         alpha = temperature(cfg, agent)
 
@@ -340,8 +343,10 @@ def make_update(
         # Lambda sees the real uniform rows only: a cost-balanced batch's last rows are drawn for their cost
         # (replay.sample_cost_balanced), and relabelled rows hold phases the policy never met (relabel.py);
         # either would skew the cost rate lambda steps on.
-        uniform_rows = cfg.lambda_batch_rows(batch.reward.shape[0])
-        lambda_batch = jax.tree.map(lambda x: x[:uniform_rows], batch)
+        # A separate lambda_batch (the newest transitions, SACConfig.lambda_window) replaces them.
+        if lambda_batch is None:
+            uniform_rows = cfg.lambda_batch_rows(batch.reward.shape[0])
+            lambda_batch = jax.tree.map(lambda x: x[:uniform_rows], batch)
         if cfg.multiplier in ("pid", "augmented"):  # no gradient: the loss is reported only
             _, lambda_metrics = losses["lambda"](agent.lagrange_multiplier, cost_params, lambda_batch)
             signal = (

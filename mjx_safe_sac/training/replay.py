@@ -64,6 +64,15 @@ def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
     return jax.tree.map(lambda store: store[idx], buffer.data)
 
 
+def sample_recent(buffer: ReplayBuffer, key: jax.Array, batch_size: int, window: int) -> Transition:
+    """Uniform sample (with replacement) over the last ``window`` transitions written (all of them while
+    fewer are filled). Needs size > 0."""
+    span = jnp.maximum(jnp.minimum(buffer.size, window), 1)
+    back = jax.random.randint(key, (batch_size,), 0, span)  # 0: the newest transition
+    idx = (buffer.cursor - 1 - back) % buffer.capacity
+    return jax.tree.map(lambda store: store[idx], buffer.data)
+
+
 def sample_cost_balanced(
     buffer: ReplayBuffer, key: jax.Array, batch_size: int, cost_rows: int, candidates: int
 ) -> Transition:

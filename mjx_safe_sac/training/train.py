@@ -162,6 +162,8 @@ def make_trainer(cfg: Config) -> Trainer:
     local_batch = sac.batch_size // n_devices
     cost_rows = sac.cost_batch_rows(local_batch)  # 0: uniform batches
     relabel_rows = sac.relabel_batch_rows(local_batch)  # 0: no counterfactual obstacle phases
+    # Each device's shard holds its own envs' transitions, so its share of the window is the newest of those.
+    lambda_window = -(-sac.lambda_window // n_devices)  # 0: lambda steps on the batch's uniform rows
     # The rows given other obstacle phases: the last uniform ones, just before any cost rows.
     relabelled = slice(local_batch - cost_rows - relabel_rows, local_batch - cost_rows)
     # A path's period to draw phases from; random motion has none (relabel.encounters instead).
@@ -240,7 +242,13 @@ def make_trainer(cfg: Config) -> Trainer:
                 batch = replay.sample(buffer, k_sample, local_batch)
             if relabel_rows:
                 batch = relabel.relabel_rows(cfg, path, batch, k_relabel, relabelled.start, relabelled.stop)
-            return update(agent, batch, k_update)
+            if not lambda_window:
+                return update(agent, batch, k_update)
+            k_update, k_lambda = jax.random.split(k_update)  # split only then: runs without it draw as before
+            lambda_batch = replay.sample_recent(
+                buffer, k_lambda, sac.lambda_batch_rows(local_batch), lambda_window
+            )
+            return update(agent, batch, k_update, lambda_batch)
 
         return jax.lax.scan(one_update, agent, jax.random.split(key, n_updates))
 
