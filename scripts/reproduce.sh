@@ -147,12 +147,16 @@ exp_multiplier_integral() {  # lambda as projected gradient ascent from 100 (the
         pid_integral_d5e-4_scalarized d5e-4_scalarized
 }
 
-exp_scalarized_penalty() {  # lambda Q_c on every row of the scalarized actor loss, beside LM's defaults on the
-    # same machine (the scalarized defaults' 5 seeds: schedules/defaults)
+exp_scalarized_penalty() {  # lambda Q_c on every row of the scalarized actor loss, LM's defaults on the same
+    # machine (the scalarized defaults' 5 seeds: schedules/defaults), and lambda on the newest transitions
     experiment "$ROOT/scalarized_penalty/all_scalarized" compare --methods scalarized --seeds 5 \
         --scalarized-penalty all
     experiment "$ROOT/scalarized_penalty/defaults_lagrangian" compare --methods lagrangian --seeds 5
-    competence_reports scalarized_penalty all_scalarized defaults_lagrangian
+    experiment "$ROOT/scalarized_penalty/window_scalarized" compare --methods scalarized --seeds 5 \
+        --lambda-window 16384
+    experiment "$ROOT/scalarized_penalty/window_lagrangian" compare --methods lagrangian --seeds 5 \
+        --lambda-window 16384
+    competence_reports scalarized_penalty all_scalarized defaults_lagrangian window_scalarized window_lagrangian
 }
 
 # -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------
