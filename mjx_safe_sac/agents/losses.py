@@ -208,17 +208,16 @@ def make_losses(
             qc = jnp.clip(qc, 0.0, qc_max)
         reward_term = alpha * (log_prob + log_prob_offset) - q
         cost_term = cfg.lambda_term_scale * multiplier * qc  # (B,), or (B, 6) per link
-        every_row = cfg.scalarized_penalty == "all"
+        # The scalarized rows that carry the cost term: those inside H (Eq. 10), or every row.
+        penalised = 1.0 if cfg.scalarized_penalty == "all" else batch.cost
         if cfg.per_link_lambda:  # the module docstring's per-link forms
             if cfg.method == "scalarized":
                 in_hazard = jnp.max(batch.cost, axis=-1)  # the scalar cost: any point of L inside H
-                weights = 1.0 if every_row else batch.cost
-                per_sample = (1.0 - in_hazard) * reward_term + jnp.sum(weights * cost_term, axis=-1)
+                per_sample = (1.0 - in_hazard) * reward_term + jnp.sum(penalised * cost_term, axis=-1)
             else:
                 per_sample = reward_term + jnp.sum(cost_term, axis=-1)
         elif cfg.method == "scalarized":
-            weights = 1.0 if every_row else batch.cost
-            per_sample = (1.0 - batch.cost) * reward_term + weights * cost_term
+            per_sample = (1.0 - batch.cost) * reward_term + penalised * cost_term
         else:
             per_sample = reward_term + cost_term
         loss = jnp.mean(per_sample)
