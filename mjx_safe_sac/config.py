@@ -206,6 +206,12 @@ class EnvConfig:
         "0: reached within goal-tolerance of the goal; > 0: within goal-tolerance of a sphere of this radius "
         "around it (the original: 0.08 with tolerance 0.03) (m)",
     )
+    # Beyond the paper (Eq. 6 is -distance only): the critic near the goal is biased by units and cannot
+    # tell an action that arrives from one that waits a step (docs/results/goal_bonus), so the mean action
+    # may settle just outside the tolerance. A bonus on arrival makes each step of delay cost B (1 - gamma).
+    goal_bonus: float = field(
+        0.0, "reward added on the step that reaches the goal (0: the paper's reward, -distance only)"
+    )
     home_qpos: tuple[float, ...] = field(HOME_QPOS, "home joint angles (6)")
     max_episode_steps: int = field(3000, "time limit (a truncation, not a terminal)")
 
@@ -268,6 +274,7 @@ class EnvConfig:
         _check_vector(self, "goal", 3)
         _check_number(self, "goal_tolerance", positive=True)
         _check_number(self, "goal_shell_radius", nonneg=True)
+        _check_number(self, "goal_bonus", nonneg=True)
         _check_vector(self, "home_qpos", 6)
         _check_int(self, "max_episode_steps", 1)
 

@@ -42,6 +42,7 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             # EE within 0.03 m of the nearest vertex of a radius-0.08 m sphere mesh around the target
             "goal_tolerance": 0.03,
             "goal_shell_radius": 0.08,
+            "goal_bonus": 0.0,  # Eq. 6: the reward is -distance only
             "max_episode_steps": 5000 if lagrangian else 3000,
         },
         # No random warm-up (learning starts at batch_size (256) transitions) and no early phase.

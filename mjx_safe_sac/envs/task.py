@@ -199,12 +199,16 @@ def step_quantities(
     goal_dist = xp.linalg.norm(points[-1] - xp.asarray(cfg.goal, dtype=points.dtype))
     # Within goal_tolerance of the goal (shell radius 0), or of a sphere around it (the original's mesh).
     goal_gap = xp.abs(goal_dist - cfg.goal_shell_radius)
+    reached = goal_gap < cfg.goal_tolerance
+    reward = -goal_dist
+    if cfg.goal_bonus:  # off by default: the paper's arithmetic exactly
+        reward = reward + xp.asarray(cfg.goal_bonus, dtype=points.dtype) * reached
     return StepQuantities(
         obs=obs,
-        reward=-goal_dist,
+        reward=reward,
         cost=xp.any(centre_dist < cfg.hazard_radius).astype(points.dtype),
         collided=xp.any(centre_dist < cfg.obstacle_radius),
-        reached_goal=goal_gap < cfg.goal_tolerance,
+        reached_goal=reached,
     )
 
 
