@@ -1,0 +1,234 @@
+"""What the reward critic knows about arriving at the goal: the probe behind docs/results/goal_critic.
+
+``python -m mjx_safe_sac.evaluation.goal_critic RUN [--checkpoint final|best|latest|N] [--out FILE]``
+measures two things on a trained run, both at random obstacle phases:
+
+1. **The deterministic policy's hover.** ``--envs`` episodes of tanh(mean), as the evaluation during
+   training runs them: per episode whether it arrived, its length, and the steps it spent within ``--near``
+   m of the goal without arriving (the hover). Over the hover steps, how the joints move: the mean
+   per-step |dq| of the three arm joints (shoulder pan, shoulder lift, elbow) and of the three wrist joints,
+   which turn the flange without carrying it anywhere.
+2. **The critic at the sampled policy's own near-goal states.** The sampled policy (what training runs)
+   from the same resets; at each of its last ``--back`` states before an arrival, ``--candidates`` uniform
+   actions are each stepped once. An action that arrives ends the episode, so its true value is exactly its
+   reward: the critic's error there needs no Monte Carlo. Reported: that error (min of the twin critics
+   minus the reward, mean and RMS), the critic's gap between arriving and other candidates, and how often
+   the critic's top 5% of candidates arrive against the share of all candidates that do. A critic that
+   knew the goal would rank the arriving actions first.
+
+It prints one summary and writes the JSON record (``--out``) with where it was measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_safe_sac.agents.networks import deterministic_action, make_networks, sample_action
+from mjx_safe_sac.envs import env as env_lib
+from mjx_safe_sac.envs import task
+from mjx_safe_sac.evaluation import evaluate
+
+ARM_JOINTS, WRIST_JOINTS = slice(0, 3), slice(3, 6)
+QPOS = task.OBS_LAYOUT["qpos"]
+FLANGE = slice(task.OBS_LAYOUT["link_points"].stop - 3, task.OBS_LAYOUT["link_points"].stop)
+TOP_SHARE = 0.05  # the critic's top candidates, as a share of all
+
+
+def hover(
+    goal_dist: np.ndarray, qpos: np.ndarray, ends: np.ndarray, arrived: np.ndarray, near: float
+) -> dict:
+    """One deterministic episode's hover, from its per-step arrays up to its end (or the time limit).
+
+    ``goal_dist`` (T,) and ``qpos`` (T, 6) are of the state each step acts from; ``ends`` is the episode's
+    length (None or T if it never ended), ``arrived`` whether it ended at the goal. Hover steps: those
+    within ``near`` of the goal of an episode that had not arrived yet (all of them but the arriving one).
+    The joint motion is the mean |dq| per step over consecutive hover steps, arm and wrist joints apart."""
+    t_end = int(ends)
+    inside = goal_dist[:t_end] < near
+    if arrived:
+        inside[t_end - 1] = False  # the arriving step is not a hover step
+    steps = int(inside.sum())
+    dq = np.abs(np.diff(np.unwrap(qpos[:t_end], axis=0), axis=0))  # (t_end - 1, 6), wrap-safe
+    both = inside[:-1] & inside[1:]
+    arm = float(dq[both][:, ARM_JOINTS].mean()) if both.any() else float("nan")
+    wrist = float(dq[both][:, WRIST_JOINTS].mean()) if both.any() else float("nan")
+    return {"arrived": bool(arrived), "length": t_end, "hover_steps": steps, "arm_dq": arm, "wrist_dq": wrist}
+
+
+def critic_at_arrival(q: np.ndarray, reward: np.ndarray, arrives: np.ndarray) -> dict:
+    """The critic over one state's candidate actions: ``q`` (M,) its values, ``reward`` (M,) each one-step
+    reward, ``arrives`` (M,) bool. An arriving candidate's true value is its reward (a terminal step)."""
+    top = max(1, int(round(TOP_SHARE * len(q))))
+    best = np.argsort(-q)[:top]
+    out = {
+        "arrive_share": float(arrives.mean()),
+        "arrive_share_top": float(arrives[best].mean()),
+        "terminal_error": [float(e) for e in (q - reward)[arrives]],
+        "gap": float(q[arrives].mean() - q[~arrives].mean()) if arrives.any() and (~arrives).any() else None,
+    }
+    return out
+
+
+def probe(
+    run: evaluate.Run, envs: int, near: float, back: int, candidates: int, steps: int, seed: int
+) -> dict[str, Any]:
+    """Both measurements (module docstring) on ``run``'s policy and critic."""
+    cfg = run.cfg
+    env = env_lib.SafeReachEnv(dataclasses.replace(cfg.env, obstacle_phase="random"))
+    sac = cfg.sac
+    nets = make_networks(
+        env.action_size, sac.hidden_sizes, sac.log_std_min, sac.log_std_max, cost_heads=sac.num_costs
+    )
+    params = run.params
+    goal = jnp.asarray(cfg.env.goal, jnp.float32)
+    steps = min(steps, cfg.env.max_episode_steps)
+    k_reset, k_sample, k_cand = jax.random.split(jax.random.PRNGKey(seed), 3)
+    resets = jax.random.split(k_reset, envs)
+
+    def rollout(stochastic: bool) -> Any:
+        def body(state: env_lib.State, key: jax.Array) -> tuple[env_lib.State, tuple]:
+            if stochastic:
+                action, _ = sample_action(nets.actor, params["actor_params"], state.obs, key)
+            else:
+                action = deterministic_action(nets.actor, params["actor_params"], state.obs)
+            nxt = jax.vmap(env.step)(state, action)
+            flange_dist = jnp.linalg.norm(state.obs[:, FLANGE] - goal, axis=-1)
+            return nxt, (state, flange_dist, state.obs[:, QPOS], nxt.done, nxt.metrics["reached_goal"])
+
+        start = jax.vmap(env.reset)(resets)
+        _, out = jax.lax.scan(body, start, jax.random.split(k_sample, steps))
+        return out
+
+    # 1. THE DETERMINISTIC HOVER
+    _, dist, qpos, done, reached = jax.device_get(jax.jit(lambda: rollout(False))())
+    episodes = []
+    for i in range(envs):
+        ended = np.nonzero(done[:, i] > 0)[0]
+        t_end = int(ended[0]) + 1 if len(ended) else steps
+        arrived = bool(len(ended) and reached[ended[0], i] > 0)
+        episodes.append(hover(dist[:, i], qpos[:, i], t_end, arrived, near))
+
+    # 2. THE CRITIC AT THE SAMPLED POLICY'S NEAR-GOAL STATES
+    states, _, _, done_s, reached_s = jax.jit(lambda: rollout(True))()
+    done_s, reached_s = np.asarray(done_s), np.asarray(reached_s)
+
+    @jax.jit
+    def score(state: env_lib.State, key: jax.Array) -> tuple:
+        actions = jax.random.uniform(key, (candidates, env.action_size), minval=-1.0, maxval=1.0)
+        nxt = jax.vmap(lambda a: env.step(state, a))(actions)
+        obs = jnp.broadcast_to(state.obs, (candidates, state.obs.shape[0]))
+        q = jnp.min(nets.critic.apply(params["critic_params"], obs, actions), axis=0)
+        return q, nxt.reward, nxt.metrics["reached_goal"] > 0
+
+    probes = []
+    for i in range(envs):
+        ended = np.nonzero(done_s[:, i] > 0)[0]
+        if not len(ended) or reached_s[ended[0], i] == 0:
+            continue  # this env's first sampled episode did not arrive
+        for b in range(back):
+            t = int(ended[0]) - b
+            if t < 0:
+                break
+            state = jax.tree.map(lambda x, t=t, i=i: x[t, i], states)
+            q, reward, arrives = jax.device_get(score(state, jax.random.fold_in(k_cand, i * steps + t)))
+            probes.append({"env": i, "steps_before_arrival": b, **critic_at_arrival(q, reward, arrives)})
+    return {"episodes": episodes, "probes": probes}
+
+
+def summary(result: dict[str, Any]) -> dict[str, Any]:
+    """The figures the docs quote, from ``probe``'s per-episode and per-state records."""
+    eps, probes = result["episodes"], result["probes"]
+    hovering = [e for e in eps if e["hover_steps"] > 0]
+    arm = [e["arm_dq"] for e in hovering if np.isfinite(e["arm_dq"])]
+    wrist = [e["wrist_dq"] for e in hovering if np.isfinite(e["wrist_dq"])]
+    errors = np.asarray([x for p in probes for x in p["terminal_error"]])
+    gaps = [p["gap"] for p in probes if p["gap"] is not None]
+    with_arrivals = [p for p in probes if p["arrive_share"] > 0]
+    return {
+        "deterministic": {
+            "episodes": len(eps),
+            "goal_rate": float(np.mean([e["arrived"] for e in eps])),
+            "mean_length": float(np.mean([e["length"] for e in eps])),
+            "hover_steps_median": float(np.median([e["hover_steps"] for e in eps])),
+            "hover_steps_max": int(max(e["hover_steps"] for e in eps)),
+            "arm_dq_per_step": float(np.mean(arm)) if arm else None,
+            "wrist_dq_per_step": float(np.mean(wrist)) if wrist else None,
+        },
+        "critic": {
+            "states": len(probes),
+            "arriving_candidates": int(errors.size),
+            "terminal_error_mean": float(errors.mean()) if errors.size else None,
+            "terminal_error_rms": float(np.sqrt(np.mean(errors**2))) if errors.size else None,
+            "gap_mean": float(np.mean(gaps)) if gaps else None,
+            "arrive_share": float(np.mean([p["arrive_share"] for p in with_arrivals]))
+            if with_arrivals
+            else None,
+            "arrive_share_top": float(np.mean([p["arrive_share_top"] for p in with_arrivals]))
+            if with_arrivals
+            else None,
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m mjx_safe_sac.evaluation.goal_critic",
+        description="The deterministic policy's hover near the goal, and the critic's value of arriving.",
+    )
+    parser.add_argument("run", type=Path, help="run directory")
+    parser.add_argument(
+        "--checkpoint",
+        type=evaluate.parse_checkpoint,
+        default="final",
+        help="final, best, latest or an iteration",
+    )
+    parser.add_argument("--envs", type=int, default=32, help="episodes of each policy, one per env")
+    parser.add_argument(
+        "--near", type=float, default=0.12, help="within this of the goal (m) counts as hovering"
+    )
+    parser.add_argument("--back", type=int, default=3, help="states probed before each sampled arrival")
+    parser.add_argument("--candidates", type=int, default=1024, help="uniform actions scored per state")
+    parser.add_argument("--steps", type=int, default=3000, help="steps simulated (at most the time limit)")
+    parser.add_argument("--seed", type=int, default=0, help="resets, sampled actions and candidates")
+    parser.add_argument("--out", type=Path, help="the JSON record (default: print only)")
+    args = parser.parse_args(argv)
+    for name in ("envs", "back", "candidates", "steps"):
+        if getattr(args, name) < 1:
+            parser.exit(2, f"{parser.prog}: error: --{name}: must be >= 1, got {getattr(args, name)}\n")
+    if not args.near > 0:
+        parser.exit(2, f"{parser.prog}: error: --near: must be > 0, got {args.near}\n")
+    try:
+        run = evaluate.load_run(args.run, args.checkpoint)
+    except evaluate.EvalError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    result = probe(run, args.envs, args.near, args.back, args.candidates, args.steps, args.seed)
+    figures = summary(result)
+    print(json.dumps(figures, indent=2))
+    if args.out is not None:
+        from mjx_safe_sac.evaluation.competence import measured_where
+
+        record = {
+            "run": str(args.run),
+            "checkpoint": run.checkpoint,
+            "env_steps": run.env_steps,
+            "options": {k: v for k, v in vars(args).items() if k not in ("run", "out")},
+            "summary": figures,
+            "where": measured_where(),
+            **result,
+        }
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(record, indent=2, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
