@@ -112,25 +112,29 @@ def test_terminal_error_is_the_critic_minus_the_arriving_reward(bonus: float) ->
 
 
 def test_cli_refuses_bad_input_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    with pytest.raises(SystemExit) as exc:
-        goal_critic.main([str(tmp_path / "missing")])
-    assert exc.value.code == 2 and "no such run directory" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        goal_critic.main([str(tmp_path), "--envs", "0"])
-    assert exc.value.code == 2 and "--envs: must be >= 1" in capsys.readouterr().err
+    for argv, message in (
+        ([str(tmp_path / "missing")], "no such run directory"),
+        ([str(tmp_path), "--envs", "0"], "--envs: must be >= 1"),
+        ([str(tmp_path)], "no run directory (config.json and episodes.csv)"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            goal_critic.main(argv)
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and message in err and err.count("\n") == 1
 
 
-def test_cli_writes_its_record(tmp_path: Path) -> None:
+def test_cli_writes_its_record_and_table(tmp_path: Path) -> None:
     run = hand_run(goal_offset=0.04, q_value=0.0, log_std=-3.0)
-    out = tmp_path / "run"
-    out.mkdir()
+    out = tmp_path / "root" / "seed0"
+    out.mkdir(parents=True)
     (out / "config.json").write_text(json.dumps(run.cfg.to_dict()))
+    (out / "episodes.csv").write_text("")
     agent = init_agent(run.cfg.sac, 48, 6, jax.random.PRNGKey(0))
     agent = agent.replace(actor_params=run.params["actor_params"], critic_params=run.params["critic_params"])
     checkpoint.save_params(out / checkpoint.PARAMS_FILE, agent)
-    record = tmp_path / "gc.json"
+    report = tmp_path / "report"
     argv = [
-        str(out),
+        str(out.parent),
         "--envs",
         "2",
         "--steps",
@@ -140,9 +144,12 @@ def test_cli_writes_its_record(tmp_path: Path) -> None:
         "--back",
         "1",
         "--out",
-        str(record),
+        str(report),
     ]
     assert goal_critic.main(argv) == 0
-    got = json.loads(record.read_text())
-    assert got["summary"]["deterministic"]["goal_rate"] == 1.0 and len(got["episodes"]) == 2
-    assert got["where"]["cpu_count"] and got["options"]["candidates"] == 32
+    got = json.loads((report / "goal_critic.json").read_text())
+    (record,) = got["runs"]
+    assert record["run"] == str(out) and record["summary"]["deterministic"]["goal_rate"] == 1.0
+    assert len(record["episodes"]) == 2 and got["where"]["cpu_count"] and got["options"]["candidates"] == 32
+    assert "--candidates 32" in got["command"] and "--near" not in got["command"]
+    assert f"| {out} | 1.000 |" in (report / "summary.md").read_text()

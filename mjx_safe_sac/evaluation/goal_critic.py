@@ -1,7 +1,8 @@
 """What the reward critic knows about arriving at the goal: the probe behind docs/results/goal_critic.
 
-``python -m mjx_safe_sac.evaluation.goal_critic RUN [--checkpoint final|best|latest|N] [--out FILE]``
-measures two things on a trained run, both at random obstacle phases:
+``python -m mjx_safe_sac.evaluation.goal_critic RUN_OR_ROOT ... [--checkpoint final|best|latest|N] --out DIR``
+measures two things on each trained run given (or found under an experiment root), both at random
+obstacle phases:
 
 1. **The deterministic policy's hover.** ``--envs`` episodes of tanh(mean), as the evaluation during
    training runs them: per episode whether it arrived, its length, and the steps it spent within ``--near``
@@ -16,7 +17,8 @@ measures two things on a trained run, both at random obstacle phases:
    the critic's top 5% of candidates arrive against the share of all candidates that do. A critic that
    knew the goal would rank the arriving actions first.
 
-It prints one summary and writes the JSON record (``--out``) with where it was measured.
+It prints a table, one row per run, and with ``--out`` writes ``DIR/goal_critic.json`` (every figure, per
+episode and per probed state, and where it was measured) and ``DIR/summary.md`` (the table).
 """
 
 from __future__ import annotations
@@ -179,12 +181,48 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def markdown(records: list[dict[str, Any]], command: str) -> str:
+    """One row per run: the deterministic hover beside what the critic knows of arriving."""
+    lines = [
+        "# The deterministic hover and the critic's value of arriving",
+        "",
+        f"Regenerate: `{command}`",
+        "",
+        "Deterministic: one episode per env at random obstacle phases; hover steps: within the `near` distance "
+        "of the goal before arriving; |dq|: mean per step over hover steps, arm joints (pan, lift, elbow) and "
+        "wrist joints. Critic: at the sampled policy's last states before it arrives, uniform candidate "
+        "actions stepped once; an arriving one's true value is its reward, so the error is the critic's "
+        "value minus it; top 5%: the share of the critic's best-valued candidates that arrive, beside the "
+        "share of all candidates that do.",
+        "",
+        "| run | goal reached | length | hover steps (median, max) | arm / wrist dq | critic error on "
+        "arriving (mean, RMS) | Q(arrive) - Q(other) | arriving: top 5% / all |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in records:
+        d, c = r["summary"]["deterministic"], r["summary"]["critic"]
+        lines.append(
+            f"| {r['run']} | {d['goal_rate']:.3f} | {d['mean_length']:.0f} | {d['hover_steps_median']:.0f}, "
+            f"{d['hover_steps_max']} | {_fmt(d['arm_dq_per_step'])} / {_fmt(d['wrist_dq_per_step'])} | "
+            f"{_fmt(c['terminal_error_mean'], '{:.2f}')}, {_fmt(c['terminal_error_rms'], '{:.2f}')} | "
+            f"{_fmt(c['gap_mean'], '{:.2f}')} | {_fmt(c['arrive_share_top'], '{:.2f}')} / "
+            f"{_fmt(c['arrive_share'], '{:.2f}')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(value: float | None, spec: str = "{:.4f}") -> str:
+    return "-" if value is None else spec.format(value)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from mjx_safe_sac.evaluation.competence import measured_where, run_dirs
+
     parser = argparse.ArgumentParser(
         prog="python -m mjx_safe_sac.evaluation.goal_critic",
         description="The deterministic policy's hover near the goal, and the critic's value of arriving.",
     )
-    parser.add_argument("run", type=Path, help="run directory")
+    parser.add_argument("paths", nargs="+", type=Path, help="run directories or experiment roots")
     parser.add_argument(
         "--checkpoint",
         type=evaluate.parse_checkpoint,
@@ -199,34 +237,44 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--candidates", type=int, default=1024, help="uniform actions scored per state")
     parser.add_argument("--steps", type=int, default=3000, help="steps simulated (at most the time limit)")
     parser.add_argument("--seed", type=int, default=0, help="resets, sampled actions and candidates")
-    parser.add_argument("--out", type=Path, help="the JSON record (default: print only)")
+    parser.add_argument(
+        "--out", type=Path, help="where goal_critic.json and summary.md go (default: print only)"
+    )
     args = parser.parse_args(argv)
     for name in ("envs", "back", "candidates", "steps"):
         if getattr(args, name) < 1:
             parser.exit(2, f"{parser.prog}: error: --{name}: must be >= 1, got {getattr(args, name)}\n")
     if not args.near > 0:
         parser.exit(2, f"{parser.prog}: error: --near: must be > 0, got {args.near}\n")
+    missing = [p for p in args.paths if not p.exists()]
+    if missing:
+        parser.exit(2, f"{parser.prog}: error: {missing[0]}: no such run directory or experiment root\n")
+    runs = run_dirs(args.paths)
+    if not runs:
+        parser.exit(
+            2,
+            f"{parser.prog}: error: no run directory (config.json and episodes.csv) under {args.paths[0]}\n",
+        )
     try:
-        run = evaluate.load_run(args.run, args.checkpoint)
+        loaded = [evaluate.load_run(path, args.checkpoint) for path in runs]  # every error before any work
     except evaluate.EvalError as exc:
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
-    result = probe(run, args.envs, args.near, args.back, args.candidates, args.steps, args.seed)
-    figures = summary(result)
-    print(json.dumps(figures, indent=2))
+    options = {k: v for k, v in vars(args).items() if k not in ("paths", "out")}
+    records = []
+    for path, run in zip(runs, loaded):
+        result = probe(run, args.envs, args.near, args.back, args.candidates, args.steps, args.seed)
+        record = {"run": str(path), "checkpoint": run.checkpoint, "summary": summary(result), **result}
+        print(f"{path}: {json.dumps(record['summary'])}", flush=True)
+        records.append(record)
+    command = "python -m mjx_safe_sac.evaluation.goal_critic " + " ".join(str(p) for p in args.paths)
+    command += "".join(f" --{k} {v}" for k, v in options.items() if v != parser.get_default(k))
     if args.out is not None:
-        from mjx_safe_sac.evaluation.competence import measured_where
-
-        record = {
-            "run": str(args.run),
-            "checkpoint": run.checkpoint,
-            "env_steps": run.env_steps,
-            "options": {k: v for k, v in vars(args).items() if k not in ("run", "out")},
-            "summary": figures,
-            "where": measured_where(),
-            **result,
-        }
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(record, indent=2, default=str) + "\n")
+        command += f" --out {args.out}"
+        args.out.mkdir(parents=True, exist_ok=True)
+        report = {"command": command, "options": options, "where": measured_where(), "runs": records}
+        (args.out / "goal_critic.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+        (args.out / "summary.md").write_text(markdown(records, command))
+    print(markdown(records, command))
     return 0
 
 
