@@ -129,6 +129,8 @@ def test_cli_writes_its_record_and_table(tmp_path: Path) -> None:
     out.mkdir(parents=True)
     (out / "config.json").write_text(json.dumps(run.cfg.to_dict()))
     (out / "episodes.csv").write_text("")
+    (out / "eval").mkdir()  # eval.py's output in a run: an episodes.csv, and no run
+    (out / "eval" / "episodes.csv").write_text("")
     agent = init_agent(run.cfg.sac, 48, 6, jax.random.PRNGKey(0))
     agent = agent.replace(actor_params=run.params["actor_params"], critic_params=run.params["critic_params"])
     checkpoint.save_params(out / checkpoint.PARAMS_FILE, agent)

@@ -50,15 +50,20 @@ EVAL = {
 
 
 def run_dirs(paths: Sequence[Path]) -> list[Path]:
-    """The run directories among ``paths``, and those one or two levels under them (an experiment root
-    holds CONFIG/seedS), in sorted order."""
+    """The run directories (config.json and episodes.csv) among ``paths``, and those one or two levels
+    under them (an experiment root holds CONFIG/seedS), in sorted order. A run's own ``eval/`` (eval.py
+    writes an episodes.csv there) is not a run."""
+
+    def is_run(path: Path) -> bool:
+        return (path / CONFIG_FILE).is_file() and (path / EPISODES_FILE).is_file()
+
     found: list[Path] = []
     for path in paths:
-        if (path / CONFIG_FILE).is_file() and (path / EPISODES_FILE).is_file():
+        if is_run(path):
             found.append(path)
             continue
-        found += sorted(p.parent for p in path.glob("*/" + EPISODES_FILE))
-        found += sorted(p.parent for p in path.glob("*/*/" + EPISODES_FILE))
+        below = [p.parent for p in (*path.glob("*/" + EPISODES_FILE), *path.glob("*/*/" + EPISODES_FILE))]
+        found += sorted(p for p in below if is_run(p))
     return found
 
 
