@@ -725,6 +725,13 @@ class TrainConfig:
     eval_batch: int = field(
         32, "envs of each evaluation during training, one episode each at a random obstacle phase"
     )
+    # A dip is gone by the next evaluation; its policy, kept, can be studied after the fact
+    # (eval.py --checkpoint eval:N, python -m mjx_safe_sac.evaluation.goal_critic).
+    keep_eval_policies: bool = field(
+        False,
+        "keep the policy and critics of every evaluation during training in RUN/evals/ENV_STEPS/"
+        "params.msgpack (about 1 MB each at the default networks)",
+    )
 
     def __post_init__(self) -> None:
         self.validate()
@@ -979,6 +986,7 @@ RESUMABLE_FIELDS = (
     "keep_checkpoints",
     "eval_every",
     "eval_batch",
+    "keep_eval_policies",
 )
 # Fields that set the shapes of the saved training state (the rest change what training computes).
 # (control too: position control adds the servos, so mjx.Data carries their ctrl and forces.)

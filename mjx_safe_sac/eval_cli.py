@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="final",
         metavar="WHICH",
         help="the policy to evaluate: final (params.msgpack, written when training ends), best (the best "
-        "evaluation during training, RUN/best), latest (the newest whole-state checkpoint: a stopped run too) "
+        "evaluation during training, RUN/best), latest (the newest whole-state checkpoint: a stopped run too), "
+        "eval:ENV_STEPS (the policy of that evaluation during training, kept by --keep-eval-policies) "
         "or a checkpoint's iteration; results other than final's go to RUN/eval/checkpoint_WHICH (default: "
         "final)",
     )

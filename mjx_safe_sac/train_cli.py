@@ -513,6 +513,8 @@ class _OneRun(Hooks):
         evaluation = jax.device_get(self._evaluate(state.agent.actor_params, key))
         if self._main_process and self.run_dir is not None:  # the best evaluated policy so far, kept
             periodic_eval.keep_best(self.run_dir, state.agent, env_steps, evaluation)
+            if self.cfg.train.keep_eval_policies:
+                periodic_eval.keep_policy(self.run_dir, state.agent, env_steps)
         return evaluation
 
     def on_early_phase_end(self, env_steps: int) -> None:

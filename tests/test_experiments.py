@@ -17,7 +17,7 @@ from mjx_safe_sac import plots, protocols, tables
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig
 from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.experiments import build_parser, main, plan_from_args
-from mjx_safe_sac.training import checkpoint
+from mjx_safe_sac.training import checkpoint, periodic_eval
 from mjx_safe_sac.training.experiment_plan import EXPERIMENTS, PlanError, episodes_step_bound, parse_seeds
 from mjx_safe_sac.training.experiment_runner import cpu_info
 from mjx_safe_sac.training.metrics import EXPERIMENT_FILE, read_episodes, read_metrics
@@ -85,6 +85,28 @@ def single_run(cfg: Config) -> tuple[list[dict], list[dict], object]:
         rows.append(metrics)
         episodes += completed_episodes(eps, before, cfg.train.num_envs)
     return rows, episodes, state.agent
+
+
+def test_each_seed_keeps_its_evaluated_policies(tmp_path):
+    root = tmp_path / "kept"
+    argv = ["compare", "--methods", "scalarized", "--seeds", "2", *TINY, "--eval-every", "512",
+            "--eval-batch", "2", "--keep-eval-policies", "true", "--out", str(root), "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    for seed in (0, 1):
+        run = root / "scalarized" / f"seed{seed}"
+        evaluated = [r["env_steps"] for r in read_metrics(run) if "eval/goal_rate" in r]
+        kept = sorted(int(p.name) for p in (run / "evals").iterdir())
+        assert kept == evaluated and len(kept) >= 2
+        # Each kept policy is its own seed's slice of the vmapped state: evaluated again alone, it scores
+        # what the run logged for that seed at that evaluation.
+        cfg = Config.from_dict(json.loads((run / "config.json").read_text()))
+        evaluate_one = jax.jit(periodic_eval.make_evaluate(cfg))
+        logged = {r["env_steps"]: r for r in read_metrics(run) if "eval/goal_rate" in r}
+        for steps in kept:
+            params = checkpoint.load_params(run / "evals" / str(steps) / "params.msgpack", cfg.sac, 48, 6)
+            got = evaluate_one(params["actor_params"], periodic_eval.eval_key(seed, steps))
+            for k in ("eval/goal_rate", "eval/episode_length", "eval/episode_return"):
+                assert float(got[k]) == pytest.approx(logged[steps][k], rel=1e-4, abs=1e-4), (seed, steps, k)
 
 
 def test_vmapped_seeds_match_single_runs(tiny_compare):

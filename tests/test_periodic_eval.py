@@ -69,10 +69,26 @@ def test_figures_match_a_step_by_step_reference() -> None:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The tiny run with an evaluation every 512 env steps, and the same run with evaluation off."""
+    """The tiny run with an evaluation every 512 env steps (each one's policy kept), and the same run with
+    evaluation off."""
     root = tmp_path_factory.mktemp("periodic")
     on, off = root / "on", root / "off"
-    assert main([*TINY, "--eval-every", "512", "--eval-batch", "4", "--out", str(on)]) == 0
+    assert (
+        main(
+            [
+                *TINY,
+                "--eval-every",
+                "512",
+                "--eval-batch",
+                "4",
+                "--keep-eval-policies",
+                "true",
+                "--out",
+                str(on),
+            ]
+        )
+        == 0
+    )
     assert main([*TINY, "--eval-every", "0", "--out", str(off)]) == 0
     return on, off
 
@@ -102,6 +118,27 @@ def test_evaluations_are_logged_where_due(runs) -> None:
             assert r["eval/wall_time"] > 0
     cfg = json.loads((on / "config.json").read_text())
     assert cfg["train"]["eval_every"] == 512 and cfg["train"]["eval_batch"] == 4
+
+
+def test_each_evaluated_policy_is_kept_and_loads(runs) -> None:
+    from mjx_safe_sac.evaluation import evaluate
+
+    on, off = runs
+    kept = sorted(int(p.name) for p in (on / periodic_eval.EVALS_DIR).iterdir())
+    assert kept == [512, 1024, 1536, 2048] and not (off / periodic_eval.EVALS_DIR).exists()
+    # The last evaluation is of the final policy; an earlier one is of an earlier policy.
+    last, first = (on / periodic_eval.EVALS_DIR / str(n) / "params.msgpack" for n in (2048, 512))
+    assert last.read_bytes() == (on / "params.msgpack").read_bytes()
+    assert first.read_bytes() != last.read_bytes()
+    run = evaluate.load_run(on, evaluate.parse_checkpoint("eval:512"))
+    assert run.env_steps == 512 and run.checkpoint == "eval:512"
+    assert evaluate.eval_dir(on, run.checkpoint).name == "checkpoint_eval512"
+    with pytest.raises(evaluate.EvalError, match="no kept policy .kept: 512, 1024, 1536, 2048"):
+        evaluate.load_run(on, "eval:100")
+    with pytest.raises(evaluate.EvalError, match="--keep-eval-policies"):
+        evaluate.load_run(off, "eval:512")
+    with pytest.raises(ValueError, match="eval:ENV_STEPS"):
+        evaluate.parse_checkpoint("eval:x")
 
 
 def test_progress_line_shows_the_evaluation(tmp_path, capfd) -> None:

@@ -98,18 +98,25 @@ class Run:
 # Where a run's policy comes from: its final parameters, or a whole-state checkpoint (the newest, or one
 # by iteration), so a run that was stopped before the end can be evaluated too.
 CHECKPOINT_CHOICES = ("final", "latest", "best")
+EVAL_PREFIX = "eval:"  # eval:ENV_STEPS, the policy of the evaluation after ENV_STEPS env steps
 
 
 def parse_checkpoint(text: str) -> str | int:
-    """``final``, ``latest``, ``best`` or an iteration number (a checkpoint's directory name)."""
+    """``final``, ``latest``, ``best``, ``eval:ENV_STEPS`` (a policy kept by ``--keep-eval-policies``) or
+    an iteration number (a checkpoint's directory name)."""
     if text in CHECKPOINT_CHOICES:
         return text
+    if text.startswith(EVAL_PREFIX):
+        steps = text[len(EVAL_PREFIX) :]
+        if not steps.isdigit():
+            raise ValueError(f"expected eval:ENV_STEPS (a number), got {text!r}")
+        return f"{EVAL_PREFIX}{int(steps)}"
     try:
         step = int(text)
     except ValueError:
         step = -1
     if step < 0:
-        raise ValueError(f"expected final, latest, best or an iteration number, got {text!r}")
+        raise ValueError(f"expected final, latest, best, eval:ENV_STEPS or an iteration number, got {text!r}")
     return step
 
 
@@ -164,7 +171,23 @@ def load_run(run_dir: str | Path, which: str | int = "final") -> Run:
                 "training, --eval-every)"
             )
         env_steps = int(best["env_steps"])
-    if which in ("final", "best"):
+    if isinstance(which, str) and which.startswith(EVAL_PREFIX):
+        env_steps = int(which[len(EVAL_PREFIX) :])
+        params_path = run_dir / periodic_eval.EVALS_DIR / str(env_steps) / checkpoint.PARAMS_FILE
+        if not params_path.is_file():
+            kept = sorted(
+                int(p.name) for p in (run_dir / periodic_eval.EVALS_DIR).glob("*") if p.name.isdigit()
+            )
+            raise EvalError(
+                f"{params_path.parent}: no kept policy ("
+                + (
+                    f"kept: {', '.join(map(str, kept))}"
+                    if kept
+                    else "training keeps them with --keep-eval-policies"
+                )
+                + ")"
+            )
+    if which in ("final", "best") or (isinstance(which, str) and which.startswith(EVAL_PREFIX)):
         try:
             params = checkpoint.load_params(params_path, cfg.sac, env.observation_size, env.action_size)
         except checkpoint.CheckpointError as exc:
@@ -434,7 +457,7 @@ def eval_dir(run_dir: Path, which: str | int = "final") -> Path:
     """Where an evaluation's files go: ``RUN_DIR/eval`` for the final policy, ``RUN_DIR/eval/checkpoint_N``
     for checkpoint N's, so one never replaces the other's."""
     out = Path(run_dir) / EVAL_DIR
-    return out if which == "final" else out / f"checkpoint_{which}"
+    return out if which == "final" else out / f"checkpoint_{str(which).replace(':', '')}"
 
 
 def write_outputs(

@@ -486,6 +486,11 @@ class _SeedGroup(Hooks):
 
         keys = jnp.stack([periodic_eval.eval_key(self.group.seeds[i], env_steps) for i in self.active])
         evaluated = jax.device_get(self._evaluate(self.active_seeds(state.agent.actor_params), keys))
+        if self.group.config.train.keep_eval_policies:  # each training seed's, in its own run directory
+            agents = jax.device_get(self.active_seeds(state.agent))
+            for j in self._training:
+                one = jax.tree.map(lambda x, j=j: x[j], agents)
+                periodic_eval.keep_policy(self.dirs[self.active[j]], one, env_steps)
         return {k: np.asarray(v)[self._training] for k, v in evaluated.items()}
 
     def on_early_phase_end(self, env_steps: int) -> None:

@@ -85,6 +85,23 @@ def make_evaluate(cfg: Config) -> Evaluate:
     return evaluate
 
 
+# -- every evaluated policy (keep_eval_policies) -----------------------------------------------------------
+
+EVALS_DIR = "evals"  # RUN_DIR/evals/ENV_STEPS/params.msgpack
+
+
+def keep_policy(run_dir: Any, agent: Any, env_steps: int) -> None:
+    """Write the agent's policy parameters (and critics, as the final params.msgpack) to
+    ``RUN_DIR/evals/ENV_STEPS``, atomically."""
+    from pathlib import Path
+
+    from mjx_safe_sac.training import checkpoint
+
+    folder = Path(run_dir) / EVALS_DIR / str(int(env_steps))
+    folder.mkdir(parents=True, exist_ok=True)
+    checkpoint.save_params(folder / checkpoint.PARAMS_FILE, agent)
+
+
 # -- the best evaluated policy -------------------------------------------------------------------------
 
 # RUN_DIR/best holds the parameters of the best evaluation so far (params.msgpack, as the final ones) and
