@@ -32,7 +32,7 @@ V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's s
 V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
-EXPERIMENTS=(default_run compare time_to_safe schedules multiplier_integral scalarized_penalty paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
+EXPERIMENTS=(default_run compare time_to_safe schedules multiplier_integral scalarized_penalty goal_critic paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
     evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers omnisafe_peer)
 
 usage() {
@@ -157,6 +157,22 @@ exp_scalarized_penalty() {  # lambda Q_c on every row of the scalarized actor lo
     experiment "$ROOT/scalarized_penalty/window_lagrangian" compare --methods lagrangian --seeds 5 \
         --lambda-window 16384
     competence_reports scalarized_penalty all_scalarized defaults_lagrangian window_scalarized window_lagrangian
+}
+
+exp_goal_critic() {  # what stalls the deterministic policy: the critic's value of arriving on the final
+    # policies of both methods' defaults (schedules/defaults, scalarized_penalty/defaults_lagrangian), on the
+    # kept policies of one train.py run, and a bonus on arrival
+    local gc=("$PY" -m mjx_safe_sac.evaluation.goal_critic) snap=$ROOT/goal_critic/snapshots_seed1
+    run "${gc[@]}" "$ROOT/schedules/defaults" "$ROOT/scalarized_penalty/defaults_lagrangian" \
+        --out "$FIGURES/goal_critic/defaults"
+    if [[ ! -e $snap ]]; then
+        run "$PY" train.py --seed 1 --total-steps 1500000 --eval-every 50000 --keep-eval-policies true --out "$snap"
+    fi
+    run "${gc[@]}" "$snap" --checkpoint eval:300032 --out "$FIGURES/goal_critic/snapshot_300032"
+    run "${gc[@]}" "$snap" --checkpoint eval:1050624 --out "$FIGURES/goal_critic/snapshot_1050624"
+    experiment "$ROOT/goal_critic/bonus50_scalarized" compare --methods scalarized --seeds 5 --goal-bonus 50
+    competence_reports goal_critic bonus50_scalarized
+    run "${gc[@]}" "$ROOT/goal_critic/bonus50_scalarized" --out "$FIGURES/goal_critic/bonus50_scalarized/critic"
 }
 
 # -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------

@@ -66,7 +66,8 @@ def test_critic_at_arrival_ranks_against_the_share_that_arrives() -> None:
     arrives[[0, 10]] = True  # the two best (q = 5) arrive
     got = goal_critic.critic_at_arrival(q, reward, arrives)
     assert got["arrive_share"] == 0.1 and got["arrive_share_top"] == 1.0  # top 5% of 20: one candidate
-    assert got["terminal_error"] == pytest.approx([5.02, 5.02])
+    assert got["arriving"] == 2 and got["terminal_error_mean"] == pytest.approx(5.02)
+    assert got["terminal_error_rms"] == pytest.approx(5.02)
     assert got["gap"] == pytest.approx(5.0 - np.mean([4, 3, 2, 1, 0, -1, -2, -3, -4]))
 
 
@@ -104,11 +105,18 @@ def test_terminal_error_is_the_critic_minus_the_arriving_reward(bonus: float) ->
     assert all(e["arrived"] and e["length"] == 1 for e in result["episodes"])
     probes = result["probes"]
     assert len(probes) == 2 and all(0.0 < p["arrive_share"] < 1.0 for p in probes)
-    errors = np.concatenate([p["terminal_error"] for p in probes])
-    assert np.all(errors >= 1.5 - bonus) and np.all(errors < 1.5 - bonus + 0.05)
+    for p in probes:  # every arriving candidate's error in [1.5 - bonus, 1.5 - bonus + 0.05)
+        assert 1.5 - bonus <= p["terminal_error_mean"] < 1.5 - bonus + 0.05
+        ends = sorted(abs(e) for e in (1.5 - bonus, 1.5 - bonus + 0.05))  # RMS: between the |error|s
+        assert ends[0] - 1e-6 <= p["terminal_error_rms"] <= ends[1] + 1e-6
     assert all(p["gap"] == pytest.approx(0.0) for p in probes)  # a constant critic tells nothing apart
     figures = goal_critic.summary(result)
     assert figures["deterministic"]["goal_rate"] == 1.0 and figures["critic"]["states"] == 2
+    pooled = [p["terminal_error_mean"] * p["arriving"] for p in probes]  # pooled over both states
+    assert figures["critic"]["terminal_error_mean"] == pytest.approx(
+        sum(pooled) / sum(p["arriving"] for p in probes)
+    )
+    assert figures["critic"]["arriving_candidates"] == sum(p["arriving"] for p in probes)
 
 
 def test_cli_refuses_bad_input_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -70,11 +70,14 @@ def critic_at_arrival(q: np.ndarray, reward: np.ndarray, arrives: np.ndarray) ->
     """The critic over one state's candidate actions: ``q`` (M,) its values, ``reward`` (M,) each one-step
     reward, ``arrives`` (M,) bool. An arriving candidate's true value is its reward (a terminal step)."""
     top = max(1, int(round(TOP_SHARE * len(q))))
+    errors = (q - reward)[arrives]
     best = np.argsort(-q)[:top]
     out = {
         "arrive_share": float(arrives.mean()),
         "arrive_share_top": float(arrives[best].mean()),
-        "terminal_error": [float(e) for e in (q - reward)[arrives]],
+        "arriving": int(arrives.sum()),
+        "terminal_error_mean": float(errors.mean()) if errors.size else None,
+        "terminal_error_rms": float(np.sqrt(np.mean(errors**2))) if errors.size else None,
         "gap": float(q[arrives].mean() - q[~arrives].mean()) if arrives.any() and (~arrives).any() else None,
     }
     return out
@@ -152,7 +155,14 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
     hovering = [e for e in eps if e["hover_steps"] > 0]
     arm = [e["arm_dq"] for e in hovering if np.isfinite(e["arm_dq"])]
     wrist = [e["wrist_dq"] for e in hovering if np.isfinite(e["wrist_dq"])]
-    errors = np.asarray([x for p in probes for x in p["terminal_error"]])
+    arriving = [p for p in probes if p["arriving"]]
+    count = sum(p["arriving"] for p in arriving)  # the errors pooled over every arriving candidate
+    error_mean = sum(p["arriving"] * p["terminal_error_mean"] for p in arriving) / count if count else None
+    error_rms = (
+        float(np.sqrt(sum(p["arriving"] * p["terminal_error_rms"] ** 2 for p in arriving) / count))
+        if count
+        else None
+    )
     gaps = [p["gap"] for p in probes if p["gap"] is not None]
     with_arrivals = [p for p in probes if p["arrive_share"] > 0]
     return {
@@ -167,9 +177,9 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
         },
         "critic": {
             "states": len(probes),
-            "arriving_candidates": int(errors.size),
-            "terminal_error_mean": float(errors.mean()) if errors.size else None,
-            "terminal_error_rms": float(np.sqrt(np.mean(errors**2))) if errors.size else None,
+            "arriving_candidates": count,
+            "terminal_error_mean": error_mean,
+            "terminal_error_rms": error_rms,
             "gap_mean": float(np.mean(gaps)) if gaps else None,
             "arrive_share": float(np.mean([p["arrive_share"] for p in with_arrivals]))
             if with_arrivals
