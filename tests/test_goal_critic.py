@@ -53,7 +53,9 @@ def test_hover_counts_the_steps_near_the_goal_before_arriving() -> None:
     qpos = np.zeros((5, 6))
     qpos[:, 0] = [0.0, 0.1, 0.1, 0.1, 0.1]  # the pan joint moves once, before the hover
     qpos[:, 5] = [0.0, 0.0, 0.3, 0.6, 0.6]  # wrist 3 turns 0.3 per step while hovering
-    got = goal_critic.hover(dist, qpos, ends=5, arrived=True, near=0.12)
+    gap, std = np.array([0.5, 0.4, 0.3, 0.2, 0.05]), np.array([1.0, 0.2, 0.4, 0.6, 9.0])
+    got = goal_critic.hover(dist, qpos, ends=5, arrived=True, near=0.12, hazard_gap=gap, std=std)
+    assert got["hazard_gap_at_end"] == 0.05 and got["hover_std"] == pytest.approx(0.4)  # steps 2-4
     assert got["hover_steps"] == 3 and got["arrived"] and got["length"] == 5
     # consecutive hover steps: 1->2, 2->3: arm |dq| 0, wrist |dq| (0.3 / 3, 0.3 / 3) per step
     assert got["arm_dq"] == pytest.approx(0.0) and got["wrist_dq"] == pytest.approx(0.1)

@@ -41,19 +41,30 @@ from mjx_safe_sac.evaluation import evaluate
 
 ARM_JOINTS, WRIST_JOINTS = slice(0, 3), slice(3, 6)
 QPOS = task.OBS_LAYOUT["qpos"]
+HAZARD_GAP = task.OBS_LAYOUT["hazard_surface_distance"]
 FLANGE = slice(task.OBS_LAYOUT["link_points"].stop - 3, task.OBS_LAYOUT["link_points"].stop)
 TOP_SHARE = 0.05  # the critic's top candidates, as a share of all
+LONG_HOVER = 100  # hover steps that make an episode a long hover (a competent one arrives in 50-100 steps)
+SAMPLED_STEPS = 1000  # the sampled policy's first episodes: a competent one arrives within a few hundred
 
 
 def hover(
-    goal_dist: np.ndarray, qpos: np.ndarray, ends: np.ndarray, arrived: np.ndarray, near: float
+    goal_dist: np.ndarray,
+    qpos: np.ndarray,
+    ends: int,
+    arrived: bool,
+    near: float,
+    hazard_gap: np.ndarray | None = None,
+    std: np.ndarray | None = None,
 ) -> dict:
     """One deterministic episode's hover, from its per-step arrays up to its end (or the time limit).
 
     ``goal_dist`` (T,) and ``qpos`` (T, 6) are of the state each step acts from; ``ends`` is the episode's
-    length (None or T if it never ended), ``arrived`` whether it ended at the goal. Hover steps: those
-    within ``near`` of the goal of an episode that had not arrived yet (all of them but the arriving one).
-    The joint motion is the mean |dq| per step over consecutive hover steps, arm and wrist joints apart."""
+    length (T if it never ended), ``arrived`` whether it ended at the goal. Hover steps: those within
+    ``near`` of the goal of an episode that had not arrived yet (all of them but the arriving one). The
+    joint motion is the mean |dq| per step over consecutive hover steps, arm and wrist joints apart.
+    ``hazard_gap`` (T,), the arm's least distance to H, gives its value at the episode's last step;
+    ``std`` (T,), the policy's mean spread before the tanh, its mean over the hover steps."""
     t_end = int(ends)
     inside = goal_dist[:t_end] < near
     if arrived:
@@ -63,7 +74,12 @@ def hover(
     both = inside[:-1] & inside[1:]
     arm = float(dq[both][:, ARM_JOINTS].mean()) if both.any() else float("nan")
     wrist = float(dq[both][:, WRIST_JOINTS].mean()) if both.any() else float("nan")
-    return {"arrived": bool(arrived), "length": t_end, "hover_steps": steps, "arm_dq": arm, "wrist_dq": wrist}
+    out = {"arrived": bool(arrived), "length": t_end, "hover_steps": steps, "arm_dq": arm, "wrist_dq": wrist}
+    if hazard_gap is not None:
+        out["hazard_gap_at_end"] = float(hazard_gap[t_end - 1])
+    if std is not None:
+        out["hover_std"] = float(np.asarray(std)[:t_end][inside].mean()) if steps else float("nan")
+    return out
 
 
 def critic_at_arrival(q: np.ndarray, reward: np.ndarray, arrives: np.ndarray) -> dict:
@@ -99,32 +115,45 @@ def probe(
     k_reset, k_sample, k_cand = jax.random.split(jax.random.PRNGKey(seed), 3)
     resets = jax.random.split(k_reset, envs)
 
-    def rollout(stochastic: bool) -> Any:
-        def body(state: env_lib.State, key: jax.Array) -> tuple[env_lib.State, tuple]:
+    def rollout(stochastic: bool, length: int) -> Any:
+        def body(state: env_lib.State, key: jax.Array) -> tuple[env_lib.State, dict]:
+            _, log_std = nets.actor.apply(params["actor_params"], state.obs)
             if stochastic:
                 action, _ = sample_action(nets.actor, params["actor_params"], state.obs, key)
             else:
                 action = deterministic_action(nets.actor, params["actor_params"], state.obs)
             nxt = jax.vmap(env.step)(state, action)
-            flange_dist = jnp.linalg.norm(state.obs[:, FLANGE] - goal, axis=-1)
-            return nxt, (state, flange_dist, state.obs[:, QPOS], nxt.done, nxt.metrics["reached_goal"])
+            out = {
+                "dist": jnp.linalg.norm(state.obs[:, FLANGE] - goal, axis=-1),
+                "qpos": state.obs[:, QPOS],
+                "hazard_gap": jnp.min(state.obs[:, HAZARD_GAP], axis=-1),
+                "std": jnp.mean(jnp.exp(log_std), axis=-1),
+                "done": nxt.done,
+                "reached": nxt.metrics["reached_goal"],
+            }
+            if stochastic:  # the states to probe from (the deterministic rollout need not keep them)
+                out["state"] = state
+            return nxt, out
 
         start = jax.vmap(env.reset)(resets)
-        _, out = jax.lax.scan(body, start, jax.random.split(k_sample, steps))
+        _, out = jax.lax.scan(body, start, jax.random.split(k_sample, length))
         return out
 
     # 1. THE DETERMINISTIC HOVER
-    _, dist, qpos, done, reached = jax.device_get(jax.jit(lambda: rollout(False))())
+    det = jax.device_get(jax.jit(lambda: rollout(False, steps))())
     episodes = []
     for i in range(envs):
-        ended = np.nonzero(done[:, i] > 0)[0]
+        ended = np.nonzero(det["done"][:, i] > 0)[0]
         t_end = int(ended[0]) + 1 if len(ended) else steps
-        arrived = bool(len(ended) and reached[ended[0], i] > 0)
-        episodes.append(hover(dist[:, i], qpos[:, i], t_end, arrived, near))
+        arrived = bool(len(ended) and det["reached"][ended[0], i] > 0)
+        per_step = [det[k][:, i] for k in ("dist", "qpos")]
+        episodes.append(hover(*per_step, t_end, arrived, near, det["hazard_gap"][:, i], det["std"][:, i]))
 
-    # 2. THE CRITIC AT THE SAMPLED POLICY'S NEAR-GOAL STATES
-    states, _, _, done_s, reached_s = jax.jit(lambda: rollout(True))()
-    done_s, reached_s = np.asarray(done_s), np.asarray(reached_s)
+    # 2. THE CRITIC AT THE SAMPLED POLICY'S NEAR-GOAL STATES (each env's first sampled episode, if it
+    # arrives within SAMPLED_STEPS)
+    sampled = jax.jit(lambda: rollout(True, min(steps, SAMPLED_STEPS)))()
+    states = sampled["state"]
+    done_s, reached_s = np.asarray(sampled["done"]), np.asarray(sampled["reached"])
 
     @jax.jit
     def score(state: env_lib.State, key: jax.Array) -> tuple:
@@ -153,6 +182,7 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
     """The figures the docs quote, from ``probe``'s per-episode and per-state records."""
     eps, probes = result["episodes"], result["probes"]
     hovering = [e for e in eps if e["hover_steps"] > 0]
+    long_ones = [e for e in eps if e["hover_steps"] >= LONG_HOVER]
     arm = [e["arm_dq"] for e in hovering if np.isfinite(e["arm_dq"])]
     wrist = [e["wrist_dq"] for e in hovering if np.isfinite(e["wrist_dq"])]
     arriving = [p for p in probes if p["arriving"]]
@@ -174,6 +204,12 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
             "hover_steps_max": int(max(e["hover_steps"] for e in eps)),
             "arm_dq_per_step": float(np.mean(arm)) if arm else None,
             "wrist_dq_per_step": float(np.mean(wrist)) if wrist else None,
+            "hover_std": _mean([e.get("hover_std") for e in hovering]),
+            # where the obstacle was when the long hovers ended, beside the others' (the arm's least
+            # distance to H at the episode's last step)
+            "long_hovers": len(long_ones),
+            "hazard_gap_at_end_long": _mean([e.get("hazard_gap_at_end") for e in long_ones]),
+            "hazard_gap_at_end_other": _mean([e.get("hazard_gap_at_end") for e in eps if e not in long_ones]),
         },
         "critic": {
             "states": len(probes),
@@ -200,25 +236,34 @@ def markdown(records: list[dict[str, Any]], command: str) -> str:
         "",
         "Deterministic: one episode per env at random obstacle phases; hover steps: within the `near` distance "
         "of the goal before arriving; |dq|: mean per step over hover steps, arm joints (pan, lift, elbow) and "
-        "wrist joints. Critic: at the sampled policy's last states before it arrives, uniform candidate "
+        "wrist joints; std: the policy's spread before the tanh, over hover steps; H gap at end: the arm's least "
+        "distance to H at the last step of the episodes that hovered that long, and of the others. Critic: at the sampled policy's last states before it arrives, uniform candidate "
         "actions stepped once; an arriving one's true value is its reward, so the error is the critic's "
         "value minus it; top 5%: the share of the critic's best-valued candidates that arrive, beside the "
         "share of all candidates that do.",
         "",
-        "| run | goal reached | length | hover steps (median, max) | arm / wrist dq | critic error on "
-        "arriving (mean, RMS) | Q(arrive) - Q(other) | arriving: top 5% / all |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| run | goal reached | length | hover steps (median, max) | arm / wrist dq | std hovering | "
+        f"hovers >= {LONG_HOVER}: H gap at end (others') | critic error on arriving (mean, RMS) | "
+        "Q(arrive) - Q(other) | arriving: top 5% / all |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in records:
         d, c = r["summary"]["deterministic"], r["summary"]["critic"]
         lines.append(
             f"| {r['run']} | {d['goal_rate']:.3f} | {d['mean_length']:.0f} | {d['hover_steps_median']:.0f}, "
             f"{d['hover_steps_max']} | {_fmt(d['arm_dq_per_step'])} / {_fmt(d['wrist_dq_per_step'])} | "
+            f"{_fmt(d['hover_std'], '{:.2f}')} | {d['long_hovers']}: {_fmt(d['hazard_gap_at_end_long'], '{:.3f}')} "
+            f"({_fmt(d['hazard_gap_at_end_other'], '{:.3f}')}) | "
             f"{_fmt(c['terminal_error_mean'], '{:.2f}')}, {_fmt(c['terminal_error_rms'], '{:.2f}')} | "
             f"{_fmt(c['gap_mean'], '{:.2f}')} | {_fmt(c['arrive_share_top'], '{:.2f}')} / "
             f"{_fmt(c['arrive_share'], '{:.2f}')} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _mean(values: list[float | None]) -> float | None:
+    kept = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(kept)) if kept else None
 
 
 def _fmt(value: float | None, spec: str = "{:.4f}") -> str:
