@@ -156,7 +156,10 @@ exp_scalarized_penalty() {  # lambda Q_c on every row of the scalarized actor lo
         --lambda-window 16384
     experiment "$ROOT/scalarized_penalty/window_lagrangian" compare --methods lagrangian --seeds 5 \
         --lambda-window 16384
-    competence_reports scalarized_penalty all_scalarized defaults_lagrangian window_scalarized window_lagrangian
+    experiment "$ROOT/scalarized_penalty/all_window_scalarized" compare --methods scalarized --seeds 5 \
+        --scalarized-penalty all --lambda-window 16384
+    competence_reports scalarized_penalty all_scalarized defaults_lagrangian window_scalarized window_lagrangian \
+        all_window_scalarized
 }
 
 exp_goal_critic() {  # what stalls the deterministic policy: the critic's value of arriving on the final
