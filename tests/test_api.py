@@ -96,7 +96,7 @@ def test_a_killed_run_evaluates_from_the_command_line(killed):
     "which, message",
     [
         ("123456", "no checkpoint 123456 (kept: "),
-        ("newest", "expected final, latest, best or an iteration"),
+        ("newest", "expected final, latest, best, eval:ENV_STEPS or an iteration"),
         ("best", "no best policy"),  # a run without evaluations during training
     ],
 )
