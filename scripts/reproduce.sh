@@ -174,8 +174,10 @@ exp_goal_critic() {  # what stalls the deterministic policy: the critic's value 
     run "${gc[@]}" "$snap" --checkpoint eval:300032 --out "$FIGURES/goal_critic/snapshot_300032"
     run "${gc[@]}" "$snap" --checkpoint eval:1050624 --out "$FIGURES/goal_critic/snapshot_1050624"
     experiment "$ROOT/goal_critic/bonus50_scalarized" compare --methods scalarized --seeds 5 --goal-bonus 50
-    competence_reports goal_critic bonus50_scalarized
+    experiment "$ROOT/goal_critic/bonus50_lagrangian" compare --methods lagrangian --seeds 5 --goal-bonus 50
+    competence_reports goal_critic bonus50_scalarized bonus50_lagrangian
     run "${gc[@]}" "$ROOT/goal_critic/bonus50_scalarized" --out "$FIGURES/goal_critic/bonus50_scalarized/critic"
+    run "${gc[@]}" "$ROOT/goal_critic/bonus50_lagrangian" --out "$FIGURES/goal_critic/bonus50_lagrangian/critic"
 }
 
 # -- Under --protocol paper (it sets joint entropy units itself: unaffected by 0.7) -----------------------
