@@ -173,6 +173,7 @@ exp_goal_critic() {  # what stalls the deterministic policy: the critic's value 
     fi
     run "${gc[@]}" "$snap" --checkpoint eval:300032 --out "$FIGURES/goal_critic/snapshot_300032"
     run "${gc[@]}" "$snap" --checkpoint eval:1050624 --out "$FIGURES/goal_critic/snapshot_1050624"
+    run "${gc[@]}" "$ROOT/schedules/critic3e-4_actor1e-4" --out "$FIGURES/goal_critic/critic3e-4_actor1e-4"
     experiment "$ROOT/goal_critic/bonus50_scalarized" compare --methods scalarized --seeds 5 --goal-bonus 50
     experiment "$ROOT/goal_critic/bonus50_lagrangian" compare --methods lagrangian --seeds 5 --goal-bonus 50
     competence_reports goal_critic bonus50_scalarized bonus50_lagrangian
