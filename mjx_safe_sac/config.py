@@ -206,9 +206,10 @@ class EnvConfig:
         "0: reached within goal-tolerance of the goal; > 0: within goal-tolerance of a sphere of this radius "
         "around it (the original: 0.08 with tolerance 0.03) (m)",
     )
-    # Beyond the paper (Eq. 6 is -distance only): the critic near the goal is biased by units and cannot
-    # tell an action that arrives from one that waits a step (docs/results/goal_bonus), so the mean action
-    # may settle just outside the tolerance. A bonus on arrival makes each step of delay cost B (1 - gamma).
+    # Beyond the paper (Eq. 6 is -distance only). Near the goal the critic cannot tell an action that
+    # arrives from one that waits a step, so the mean action may wait there; a bonus on arrival makes each
+    # step of delay cost B (1 - gamma) more. B = 50 did not stop the waits and cost scalarized safety, so
+    # it is off (docs/results/goal_critic).
     goal_bonus: float = field(
         0.0, "reward added on the step that reaches the goal (0: the paper's reward, -distance only)"
     )

@@ -23,13 +23,13 @@ from mjx_safe_sac.evaluation.evaluate import (
     RolloutResult,
     Run,
     auto_stride,
+    checkpoint_arg,
     eval_dir,
     evaluate_run,
     format_summary,
     format_table,
     load_run,
     one_line,
-    parse_checkpoint,
     render_still,
     render_video,
     write_outputs,
@@ -135,14 +135,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--quiet", action="store_true", help="print only the summary or table")
     return parser
-
-
-def checkpoint_arg(text: str) -> str | int:
-    """``--checkpoint``'s argparse type (eval.py's and mjx-safe-sac-export's): ``parse_checkpoint``."""
-    try:
-        return parse_checkpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def fail(message: str) -> NoReturn:

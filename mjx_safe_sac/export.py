@@ -91,7 +91,7 @@ def onnx_model(arrays: dict[str, np.ndarray]) -> Any:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mjx_safe_sac.eval_cli import checkpoint_arg
+    from mjx_safe_sac.evaluation.evaluate import checkpoint_arg
 
     parser = OneLineParser(
         prog="mjx-safe-sac-export",

@@ -125,6 +125,7 @@ def test_cli_refuses_bad_input_with_one_line(tmp_path: Path, capsys: pytest.Capt
     for argv, message in (
         ([str(tmp_path / "missing")], "no such run directory"),
         ([str(tmp_path), "--envs", "0"], "--envs: must be >= 1"),
+        ([str(tmp_path), "--checkpoint", "eval:x"], "expected eval:ENV_STEPS (a number)"),
         ([str(tmp_path)], "no run directory (config.json and episodes.csv)"),
     ):
         with pytest.raises(SystemExit) as exc:

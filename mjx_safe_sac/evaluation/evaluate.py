@@ -120,6 +120,17 @@ def parse_checkpoint(text: str) -> str | int:
     return step
 
 
+def checkpoint_arg(text: str) -> str | int:
+    """``--checkpoint``'s argparse type (eval.py's, the export's and the goal-critic probe's):
+    ``parse_checkpoint``, its error as argparse's one-line message."""
+    import argparse
+
+    try:
+        return parse_checkpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 @functools.lru_cache(maxsize=8)
 def make_env(env_cfg: EnvConfig) -> env_lib.SafeReachEnv:
     """One environment per config: loading the model and building MJX arrays is not free."""
@@ -171,7 +182,8 @@ def load_run(run_dir: str | Path, which: str | int = "final") -> Run:
                 "training, --eval-every)"
             )
         env_steps = int(best["env_steps"])
-    if isinstance(which, str) and which.startswith(EVAL_PREFIX):
+    kept_eval = isinstance(which, str) and which.startswith(EVAL_PREFIX)  # eval:ENV_STEPS
+    if kept_eval:
         env_steps = int(which[len(EVAL_PREFIX) :])
         params_path = run_dir / periodic_eval.EVALS_DIR / str(env_steps) / checkpoint.PARAMS_FILE
         if not params_path.is_file():
@@ -187,7 +199,7 @@ def load_run(run_dir: str | Path, which: str | int = "final") -> Run:
                 )
                 + ")"
             )
-    if which in ("final", "best") or (isinstance(which, str) and which.startswith(EVAL_PREFIX)):
+    if which in ("final", "best") or kept_eval:
         try:
             params = checkpoint.load_params(params_path, cfg.sac, env.observation_size, env.action_size)
         except checkpoint.CheckpointError as exc:

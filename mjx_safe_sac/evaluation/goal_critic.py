@@ -1,8 +1,8 @@
 """What the reward critic knows about arriving at the goal: the probe behind docs/results/goal_critic.
 
-``python -m mjx_safe_sac.evaluation.goal_critic RUN_OR_ROOT ... [--checkpoint final|best|latest|N] --out DIR``
+``python -m mjx_safe_sac.evaluation.goal_critic RUN_OR_ROOT ... [--checkpoint WHICH] --out DIR``
 measures two things on each trained run given (or found under an experiment root), both at random
-obstacle phases:
+obstacle phases (``--checkpoint`` as eval.py's: final, best, latest, eval:ENV_STEPS or an iteration):
 
 1. **The deterministic policy's hover.** ``--envs`` episodes of tanh(mean), as the evaluation during
    training runs them: per episode whether it arrived, its length, and the steps it spent within ``--near``
@@ -34,10 +34,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_safe_sac.agents.networks import deterministic_action, make_networks, sample_action
+from mjx_safe_sac.agents.networks import make_networks, sample_action
 from mjx_safe_sac.envs import env as env_lib
 from mjx_safe_sac.envs import task
 from mjx_safe_sac.evaluation import evaluate
+from mjx_safe_sac.evaluation.competence import _fmt, measured_where, run_dirs
 
 ARM_JOINTS, WRIST_JOINTS = slice(0, 3), slice(3, 6)
 QPOS = task.OBS_LAYOUT["qpos"]
@@ -54,8 +55,8 @@ def hover(
     ends: int,
     arrived: bool,
     near: float,
-    hazard_gap: np.ndarray | None = None,
-    std: np.ndarray | None = None,
+    hazard_gap: np.ndarray,
+    std: np.ndarray,
 ) -> dict:
     """One deterministic episode's hover, from its per-step arrays up to its end (or the time limit).
 
@@ -74,12 +75,15 @@ def hover(
     both = inside[:-1] & inside[1:]
     arm = float(dq[both][:, ARM_JOINTS].mean()) if both.any() else float("nan")
     wrist = float(dq[both][:, WRIST_JOINTS].mean()) if both.any() else float("nan")
-    out = {"arrived": bool(arrived), "length": t_end, "hover_steps": steps, "arm_dq": arm, "wrist_dq": wrist}
-    if hazard_gap is not None:
-        out["hazard_gap_at_end"] = float(hazard_gap[t_end - 1])
-    if std is not None:
-        out["hover_std"] = float(np.asarray(std)[:t_end][inside].mean()) if steps else float("nan")
-    return out
+    return {
+        "arrived": bool(arrived),
+        "length": t_end,
+        "hover_steps": steps,
+        "arm_dq": arm,
+        "wrist_dq": wrist,
+        "hazard_gap_at_end": float(hazard_gap[t_end - 1]),
+        "hover_std": float(std[:t_end][inside].mean()) if steps else float("nan"),
+    }
 
 
 def critic_at_arrival(q: np.ndarray, reward: np.ndarray, arrives: np.ndarray) -> dict:
@@ -115,32 +119,30 @@ def probe(
     k_reset, k_sample, k_cand = jax.random.split(jax.random.PRNGKey(seed), 3)
     resets = jax.random.split(k_reset, envs)
 
-    def rollout(stochastic: bool, length: int) -> Any:
-        def body(state: env_lib.State, key: jax.Array) -> tuple[env_lib.State, dict]:
-            _, log_std = nets.actor.apply(params["actor_params"], state.obs)
-            if stochastic:
-                action, _ = sample_action(nets.actor, params["actor_params"], state.obs, key)
-            else:
-                action = deterministic_action(nets.actor, params["actor_params"], state.obs)
-            nxt = jax.vmap(env.step)(state, action)
-            out = {
-                "dist": jnp.linalg.norm(state.obs[:, FLANGE] - goal, axis=-1),
-                "qpos": state.obs[:, QPOS],
-                "hazard_gap": jnp.min(state.obs[:, HAZARD_GAP], axis=-1),
-                "std": jnp.mean(jnp.exp(log_std), axis=-1),
-                "done": nxt.done,
-                "reached": nxt.metrics["reached_goal"],
-            }
-            if stochastic:  # the states to probe from (the deterministic rollout need not keep them)
-                out["state"] = state
-            return nxt, out
+    start = jax.vmap(env.reset)(resets)
 
-        start = jax.vmap(env.reset)(resets)
-        _, out = jax.lax.scan(body, start, jax.random.split(k_sample, length))
-        return out
+    def deterministic(state: env_lib.State, _: jax.Array) -> tuple[env_lib.State, dict]:
+        mean, log_std = nets.actor.apply(params["actor_params"], state.obs)
+        nxt = jax.vmap(env.step)(state, jnp.tanh(mean))  # deterministic_action's tanh of the mean
+        return nxt, {
+            "dist": jnp.linalg.norm(state.obs[:, FLANGE] - goal, axis=-1),
+            "qpos": state.obs[:, QPOS],
+            "hazard_gap": jnp.min(state.obs[:, HAZARD_GAP], axis=-1),
+            "std": jnp.mean(jnp.exp(log_std), axis=-1),
+            "done": nxt.done,
+            "reached": nxt.metrics["reached_goal"],
+        }
+
+    def sampled(state: env_lib.State, key: jax.Array) -> tuple[env_lib.State, dict]:
+        action, _ = sample_action(nets.actor, params["actor_params"], state.obs, key)
+        nxt = jax.vmap(env.step)(state, action)
+        return nxt, {"state": state, "done": nxt.done, "reached": nxt.metrics["reached_goal"]}
+
+    def rollout(body: Any, length: int) -> dict:
+        return jax.lax.scan(body, start, jax.random.split(k_sample, length))[1]
 
     # 1. THE DETERMINISTIC HOVER
-    det = jax.device_get(jax.jit(lambda: rollout(False, steps))())
+    det = jax.device_get(jax.jit(lambda: rollout(deterministic, steps))())
     episodes = []
     for i in range(envs):
         ended = np.nonzero(det["done"][:, i] > 0)[0]
@@ -151,9 +153,9 @@ def probe(
 
     # 2. THE CRITIC AT THE SAMPLED POLICY'S NEAR-GOAL STATES (each env's first sampled episode, if it
     # arrives within SAMPLED_STEPS)
-    sampled = jax.jit(lambda: rollout(True, min(steps, SAMPLED_STEPS)))()
-    states = sampled["state"]
-    done_s, reached_s = np.asarray(sampled["done"]), np.asarray(sampled["reached"])
+    walk = jax.jit(lambda: rollout(sampled, min(steps, SAMPLED_STEPS)))()
+    states = walk["state"]
+    done_s, reached_s = np.asarray(walk["done"]), np.asarray(walk["reached"])
 
     @jax.jit
     def score(state: env_lib.State, key: jax.Array) -> tuple:
@@ -183,8 +185,8 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
     eps, probes = result["episodes"], result["probes"]
     hovering = [e for e in eps if e["hover_steps"] > 0]
     long_ones = [e for e in eps if e["hover_steps"] >= LONG_HOVER]
-    arm = [e["arm_dq"] for e in hovering if np.isfinite(e["arm_dq"])]
-    wrist = [e["wrist_dq"] for e in hovering if np.isfinite(e["wrist_dq"])]
+    others = [e for e in eps if e["hover_steps"] < LONG_HOVER]
+    arm, wrist = [e["arm_dq"] for e in hovering], [e["wrist_dq"] for e in hovering]
     arriving = [p for p in probes if p["arriving"]]
     count = sum(p["arriving"] for p in arriving)  # the errors pooled over every arriving candidate
     error_mean = sum(p["arriving"] * p["terminal_error_mean"] for p in arriving) / count if count else None
@@ -194,7 +196,6 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
         else None
     )
     gaps = [p["gap"] for p in probes if p["gap"] is not None]
-    with_arrivals = [p for p in probes if p["arrive_share"] > 0]
     return {
         "deterministic": {
             "episodes": len(eps),
@@ -202,27 +203,24 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
             "mean_length": float(np.mean([e["length"] for e in eps])),
             "hover_steps_median": float(np.median([e["hover_steps"] for e in eps])),
             "hover_steps_max": int(max(e["hover_steps"] for e in eps)),
-            "arm_dq_per_step": float(np.mean(arm)) if arm else None,
-            "wrist_dq_per_step": float(np.mean(wrist)) if wrist else None,
-            "hover_std": _mean([e.get("hover_std") for e in hovering]),
+            "arm_dq_per_step": _mean(arm),
+            "wrist_dq_per_step": _mean(wrist),
+            "hover_std": _mean([e["hover_std"] for e in hovering]),
             # where the obstacle was when the long hovers ended, beside the others' (the arm's least
             # distance to H at the episode's last step)
             "long_hovers": len(long_ones),
-            "hazard_gap_at_end_long": _mean([e.get("hazard_gap_at_end") for e in long_ones]),
-            "hazard_gap_at_end_other": _mean([e.get("hazard_gap_at_end") for e in eps if e not in long_ones]),
+            "hazard_gap_at_end_long": _mean([e["hazard_gap_at_end"] for e in long_ones]),
+            "hazard_gap_at_end_other": _mean([e["hazard_gap_at_end"] for e in others]),
         },
         "critic": {
             "states": len(probes),
             "arriving_candidates": count,
             "terminal_error_mean": error_mean,
             "terminal_error_rms": error_rms,
-            "gap_mean": float(np.mean(gaps)) if gaps else None,
-            "arrive_share": float(np.mean([p["arrive_share"] for p in with_arrivals]))
-            if with_arrivals
-            else None,
-            "arrive_share_top": float(np.mean([p["arrive_share_top"] for p in with_arrivals]))
-            if with_arrivals
-            else None,
+            "gap_mean": _mean(gaps),
+            # over the states where some candidate arrives
+            "arrive_share": _mean([p["arrive_share"] for p in arriving]),
+            "arrive_share_top": _mean([p["arrive_share_top"] for p in arriving]),
         },
     }
 
@@ -251,7 +249,7 @@ def markdown(records: list[dict[str, Any]], command: str) -> str:
         d, c = r["summary"]["deterministic"], r["summary"]["critic"]
         lines.append(
             f"| {r['run']} | {d['goal_rate']:.3f} | {d['mean_length']:.0f} | {d['hover_steps_median']:.0f}, "
-            f"{d['hover_steps_max']} | {_fmt(d['arm_dq_per_step'])} / {_fmt(d['wrist_dq_per_step'])} | "
+            f"{d['hover_steps_max']} | {_fmt(d['arm_dq_per_step'], '{:.4f}')} / {_fmt(d['wrist_dq_per_step'], '{:.4f}')} | "
             f"{_fmt(d['hover_std'], '{:.2f}')} | {d['long_hovers']}: {_fmt(d['hazard_gap_at_end_long'], '{:.3f}')} "
             f"({_fmt(d['hazard_gap_at_end_other'], '{:.3f}')}) | "
             f"{_fmt(c['terminal_error_mean'], '{:.2f}')}, {_fmt(c['terminal_error_rms'], '{:.2f}')} | "
@@ -266,13 +264,7 @@ def _mean(values: list[float | None]) -> float | None:
     return float(np.mean(kept)) if kept else None
 
 
-def _fmt(value: float | None, spec: str = "{:.4f}") -> str:
-    return "-" if value is None else spec.format(value)
-
-
 def main(argv: list[str] | None = None) -> int:
-    from mjx_safe_sac.evaluation.competence import measured_where, run_dirs
-
     parser = argparse.ArgumentParser(
         prog="python -m mjx_safe_sac.evaluation.goal_critic",
         description="The deterministic policy's hover near the goal, and the critic's value of arriving.",
@@ -280,9 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("paths", nargs="+", type=Path, help="run directories or experiment roots")
     parser.add_argument(
         "--checkpoint",
-        type=evaluate.parse_checkpoint,
+        type=evaluate.checkpoint_arg,
         default="final",
-        help="final, best, latest or an iteration",
+        help="final, best, latest, eval:ENV_STEPS or an iteration, as eval.py's",
     )
     parser.add_argument("--envs", type=int, default=32, help="episodes of each policy, one per env")
     parser.add_argument(
