@@ -23,7 +23,6 @@ episode and per probed state, and where it was measured) and ``DIR/summary.md`` 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -265,7 +264,9 @@ def _mean(values: list[float | None]) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    from mjx_safe_sac.cli_options import OneLineParser  # the CLIs' one-line errors
+
+    parser = OneLineParser(
         prog="python -m mjx_safe_sac.evaluation.goal_critic",
         description="The deterministic policy's hover near the goal, and the critic's value of arriving.",
     )
