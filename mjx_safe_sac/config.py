@@ -178,12 +178,14 @@ class EnvConfig:
         "along the path; with --obstacle-phase random each draws its own); the cost and collisions count "
         "every one, and each further obstacle adds 15 numbers to the observation",
     )
-    # An extension (the paper's observation has the obstacle's position and distances only): under a motion
-    # that is not one fixed path, where the obstacle goes next is not in one frame of those.
+    # An extension (the paper's observation has the obstacle's position and distances only). Where the
+    # obstacle goes next is not in one frame of those, on the paper's back-and-forth line too (the same
+    # position going either way); without it the deterministic policy stalls near the goal now and then
+    # during training (docs/results/obstacle_velocity). --protocol paper turns it off.
     observe_obstacle_velocity: bool = field(
-        False,
+        True,
         "append each obstacle's velocity (m/s, 3 numbers per obstacle) to the end of the observation: an "
-        "extension, not the paper's observation",
+        "extension, not the paper's observation (false: the paper's 48 numbers)",
     )
     obstacle_speed_range: tuple[float, float] | None = field(
         None, "random_bounce only: each leg's speed uniform in [LO, HI] (m per step; unset: --obstacle-speed)"
@@ -975,6 +977,7 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
         "entropy_units": "action",  # the default before 0.7
     },
     "train": {"early_env_steps": 0},  # files from before the early phase existed (0.4 and earlier)
+    "env": {"observe_obstacle_velocity": False},  # files from before the field existed (0.8 and earlier)
 }
 
 

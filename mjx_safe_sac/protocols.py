@@ -43,6 +43,7 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             "goal_tolerance": 0.03,
             "goal_shell_radius": 0.08,
             "goal_bonus": 0.0,  # Eq. 6: the reward is -distance only
+            "observe_obstacle_velocity": False,  # the paper's 48 numbers
             "max_episode_steps": 5000 if lagrangian else 3000,
         },
         # No random warm-up (learning starts at batch_size (256) transitions) and no early phase.
@@ -138,7 +139,7 @@ RANDOM_MOTION = {
 TRAINING_TASKS: dict[str, Any] = {
     "paper": lambda method, base: {},
     "random_motion": lambda method, base: {"env": {**RANDOM_MOTION, "observe_obstacle_velocity": True}},
-    "random_motion_pos": lambda method, base: {"env": dict(RANDOM_MOTION)},
+    "random_motion_pos": lambda method, base: {"env": {**RANDOM_MOTION, "observe_obstacle_velocity": False}},
     "random2": lambda method, base: {"env": {"obstacle_motion": "random_bounce", "num_obstacles": 2}},
 }
 # What the generalisation experiment trains unless --train-tasks says otherwise.
