@@ -5,7 +5,7 @@
 
     run = mjx_safe_sac.train(Config(train=TrainConfig(total_steps=200_000)), out="runs/api")
     policy = mjx_safe_sac.load_policy(run.path)              # or checkpoint="latest" / an iteration
-    action = policy(obs)                                     # (..., 48) -> (..., 6), in [-1, 1]
+    action = policy(obs)                                     # (..., 51) -> (..., 6), in [-1, 1]
 
 ``train`` is ``train.py`` without its command line (the same run directory, the same files); a bad config
 is a ``ConfigError`` before anything runs. ``load_policy`` reads what ``eval.py`` reads, with the same
@@ -57,11 +57,11 @@ def train(
 def load_policy(
     run_dir: str | Path, checkpoint: str | int = "final", stochastic: bool = False
 ) -> Callable[..., Any]:
-    """The run's policy as a jitted function ``policy(obs, key=None) -> action``: ``obs`` (..., 48) to
-    ``action`` (..., 6) in [-1, 1]; deterministic (tanh of the mean, what eval.py measures) unless
-    ``stochastic``, which samples with ``key``. ``checkpoint``: ``final`` (``params.msgpack``), ``latest``
-    (the newest whole-state checkpoint: a stopped run too) or a checkpoint's iteration. Bad input is an
-    ``evaluation.evaluate.EvalError`` naming the file."""
+    """The run's policy as a jitted function ``policy(obs, key=None) -> action``: ``obs`` (..., observation
+    size: 51 by default) to ``action`` (..., 6) in [-1, 1]; deterministic (tanh of the mean, what eval.py
+    measures) unless ``stochastic``, which samples with ``key``. ``checkpoint``: ``final``
+    (``params.msgpack``), ``latest`` (the newest whole-state checkpoint: a stopped run too) or a checkpoint's
+    iteration. Bad input is an ``evaluation.evaluate.EvalError`` naming the file."""
     import jax
     import jax.numpy as jnp
 

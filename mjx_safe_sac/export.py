@@ -3,11 +3,12 @@
     mjx-safe-sac-export RUN --onnx policy.onnx --npz policy.npz [--checkpoint latest]
 
 Both hold the deterministic policy eval.py measures, ``action = tanh(mean(obs))``: the actor's dense
-layers (ReLU between them), the first half of its last layer's outputs, tanh. ``obs`` is the env's
-48-number observation (docs/task.md), ``action`` the 6 joint increments in [-1, 1]. The ONNX graph is
-built from the actor's arrays with ``onnx.helper`` (MatMul, Add, Relu, Slice, Tanh; a dynamic batch axis);
-jax2onnx, which would trace the JAX function instead, cannot be installed beside this package: jax2onnx
-0.17.1 requires orbax-checkpoint < 0.11.37 and the package needs 0.12. ``policy.npz`` holds ``w0, b0, w1, b1, ...`` for ``numpy_policy`` (30 lines, no dependency but numpy).
+layers (ReLU between them), the first half of its last layer's outputs, tanh. ``obs`` is the run's
+observation (51 numbers by default, 48 with the paper's; docs/task.md), ``action`` the 6 joint increments
+in [-1, 1]. The ONNX graph is built from the actor's arrays with ``onnx.helper`` (MatMul, Add, Relu, Slice,
+Tanh; a dynamic batch axis); jax2onnx, which would trace the JAX function instead, cannot be installed
+beside this package: jax2onnx 0.17.1 requires orbax-checkpoint < 0.11.37 and the package needs 0.12.
+``policy.npz`` holds ``w0, b0, w1, b1, ...`` for ``numpy_policy`` (30 lines, no dependency but numpy).
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ def actor_arrays(actor_params: Any) -> dict[str, np.ndarray]:
 
 
 def numpy_policy(arrays: dict[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
-    """The reference forward pass: ``obs`` (N, 48) -> ``action`` (N, 6), what eval.py's policy computes."""
+    """The reference forward pass: ``obs`` (N, observation size) -> ``action`` (N, 6), what eval.py's
+    policy computes."""
     n_layers = len([k for k in arrays if k.startswith("w")])
     x = np.asarray(obs, np.float32)
     for i in range(n_layers):
@@ -51,7 +53,8 @@ def numpy_policy(arrays: dict[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
 
 
 def onnx_model(arrays: dict[str, np.ndarray]) -> Any:
-    """The same forward pass as an ONNX model: input ``obs`` [batch, 48], output ``action`` [batch, 6]."""
+    """The same forward pass as an ONNX model: input ``obs`` [batch, observation size], output ``action``
+    [batch, 6]."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 

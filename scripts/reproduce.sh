@@ -14,8 +14,8 @@
 # experiments.py call is skipped when its root says it is done and resumed (--resume, from its last
 # checkpoint) when it was stopped, so running the same command again after a stop goes on where it left off.
 #
-# Sections measured on defaults older than 0.7 pin those defaults (V06, V05, V04 below, as RESULTS.md's
-# "How to read these tables" lists them), so that today's code trains the configuration that was measured.
+# Sections measured on older defaults pin them (V09, V06, V05, V04 below, as RESULTS.md's "How to read these
+# tables" lists them), so that today's code trains the configuration that was measured.
 # A rerun is another sample of it, bit for bit the same only on the same machine and code. The cost is that
 # of the original runs, hours to days on a 2-core CPU (RESULTS.md and docs/results/archive.md give each
 # part's wall-clock); `all` is every one of them.
@@ -25,14 +25,16 @@ PY=${PYTHON:-python}
 FIGURES=${FIGURES:-docs/results}
 DRY_RUN=0
 
-# The defaults of older versions, restored under 0.7's code.
-V06=(--entropy-units action)                            # 0.6: before 0.7's entropy relative to the uniform policy
-V05=(--entropy-units action --cost-critic-bound false)  # 0.5: before 0.6's bounded cost critic
+# The defaults of older versions, restored under today's code.
+V09=(--observe-obstacle-velocity false)  # 0.9 and before: the paper's observation, before 0.10's velocity
+V06=(--entropy-units action "${V09[@]}")  # 0.6: before 0.7's entropy relative to the uniform policy
+V05=(--entropy-units action --cost-critic-bound false "${V09[@]}")  # 0.5: before 0.6's bounded cost critic
 V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's start, before 0.5's safe start
-V04_REST=(--entropy-units action --cost-critic-bound false --early-env-steps 0)
+V04_TRAINING=(--entropy-units action --cost-critic-bound false --early-env-steps 0)  # 0.4's learner
+V04_REST=("${V04_TRAINING[@]}" "${V09[@]}")
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
-EXPERIMENTS=(default_run compare time_to_safe schedules multiplier_integral scalarized_penalty goal_critic paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
+EXPERIMENTS=(default_run obstacle_velocity compare time_to_safe schedules multiplier_integral scalarized_penalty goal_critic paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
     evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers omnisafe_peer)
 
 usage() {
@@ -73,7 +75,7 @@ experiment() {  # DIR ARGS...: python -m mjx_safe_sac.experiments ARGS --out DIR
 
 plots() { run "$PY" -m mjx_safe_sac.plots "$@"; }
 
-# -- Today's defaults (0.7) against the paper ----------------------------------------------------------
+# -- Today's defaults (0.10) against the paper ---------------------------------------------------------
 
 exp_default_run() {  # the default run: python train.py (seed 0, 64 envs, 3M env steps), eval.py, competence
     local dir=$ROOT/default_run
@@ -86,8 +88,18 @@ exp_default_run() {  # the default run: python train.py (seed 0, 64 envs, 3M env
     run "$PY" -m mjx_safe_sac.evaluation.competence "$dir" --out "$FIGURES/default_run"
 }
 
+exp_obstacle_velocity() {  # both methods, 5 seeds, on today's defaults (the obstacle's velocity observed), one
+    # experiment per method as they ran; against them: schedules/defaults and scalarized_penalty/defaults_lagrangian
+    experiment "$ROOT/obstacle_velocity/scalarized" compare --methods scalarized --seeds 5
+    experiment "$ROOT/obstacle_velocity/lagrangian" compare --methods lagrangian --seeds 5
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/obstacle_velocity/scalarized" \
+        "$ROOT/obstacle_velocity/lagrangian" --out "$FIGURES/obstacle_velocity/defaults"
+}
+
+# -- Measured on the 0.7 to 0.9 defaults (the paper's observation: V09) ---------------------------------
+
 exp_compare() {  # both methods, 5 seeds, on the 0.7 defaults
-    experiment "$ROOT/compare" compare --seeds 5
+    experiment "$ROOT/compare" compare --seeds 5 "${V09[@]}"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/compare" --out "$FIGURES/compare"
 }
 
@@ -104,29 +116,32 @@ competence_reports() {  # DIR NAME...: each experiment ROOT/DIR/NAME's competenc
 exp_time_to_safe() {  # wall-clock to a safe, competent policy (the defaults against two faster schedules),
     # then those schedules with the experiments' 5 seeds; the record's v0.7 side is this checkout at 0.7.0
     run mkdir -p "$FIGURES/time_to_safe"
-    run "$PY" bench/time_to_safe.py --seeds 3 --variant defaults= \
-        --variant "lr3e-4_early16=--learning-rate 3e-4 --early-env-steps-per-update 16" \
-        --variant "early16=--early-env-steps-per-update 16" --max-env-steps 600000 \
+    run "$PY" bench/time_to_safe.py --seeds 3 --variant "defaults=${V09[*]}" \
+        --variant "lr3e-4_early16=--learning-rate 3e-4 --early-env-steps-per-update 16 ${V09[*]}" \
+        --variant "early16=--early-env-steps-per-update 16 ${V09[*]}" --max-env-steps 600000 \
         --json "$FIGURES/time_to_safe/time_to_safe.json"
     experiment "$ROOT/time_to_safe/lr1e-4_early16" compare --methods scalarized --seeds 5 \
-        --early-env-steps-per-update 16 --total-steps 400000 --eval-every 50000
+        --early-env-steps-per-update 16 --total-steps 400000 --eval-every 50000 "${V09[@]}"
     experiment "$ROOT/time_to_safe/critic3e-4_actor1e-4_early16" compare --methods scalarized --seeds 5 \
         --learning-rate 3e-4 --actor-learning-rate 1e-4 --early-env-steps-per-update 16 --total-steps 400000 \
-        --eval-every 50000
+        --eval-every 50000 "${V09[@]}"
     experiment "$ROOT/time_to_safe/lr3e-4_early16" compare --seeds 5 --learning-rate 3e-4 \
-        --early-env-steps-per-update 16 --total-steps 1000000
+        --early-env-steps-per-update 16 --total-steps 1000000 "${V09[@]}"
     competence_reports time_to_safe lr1e-4_early16 critic3e-4_actor1e-4_early16 lr3e-4_early16
 }
 
 exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early phase and faster critics, the
     # defaults to the default run's length, then the faster critics' default run (train.py seed 0)
-    experiment "$ROOT/schedules/defaults" compare --methods scalarized --seeds 5
-    experiment "$ROOT/schedules/early153600" compare --methods scalarized --seeds 5 --early-env-steps 153600
+    experiment "$ROOT/schedules/defaults" compare --methods scalarized --seeds 5 "${V09[@]}"
+    experiment "$ROOT/schedules/early153600" compare --methods scalarized --seeds 5 --early-env-steps 153600 \
+        "${V09[@]}"
     experiment "$ROOT/schedules/critic3e-4_actor1e-4" compare --methods scalarized --seeds 5 \
-        --learning-rate 3e-4 --actor-learning-rate 1e-4
-    experiment "$ROOT/schedules/defaults_3m" compare --methods scalarized --seeds 5 --total-steps 3000320
+        --learning-rate 3e-4 --actor-learning-rate 1e-4 "${V09[@]}"
+    experiment "$ROOT/schedules/defaults_3m" compare --methods scalarized --seeds 5 --total-steps 3000320 \
+        "${V09[@]}"
     competence_reports schedules defaults early153600 critic3e-4_actor1e-4 defaults_3m
-    run "$PY" train.py --learning-rate 3e-4 --actor-learning-rate 1e-4 --out "$ROOT/schedules/default_run_c3a1"
+    run "$PY" train.py --learning-rate 3e-4 --actor-learning-rate 1e-4 "${V09[@]}" \
+        --out "$ROOT/schedules/default_run_c3a1"
     run "$PY" eval.py "$ROOT/schedules/default_run_c3a1"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/schedules/default_run_c3a1" \
         --out "$FIGURES/schedules/critic3e-4_actor1e-4/default_run"
@@ -134,7 +149,7 @@ exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early pha
 
 exp_multiplier_integral() {  # lambda as projected gradient ascent from 100 (the PID rule's integral alone) for
     # both methods, and a cost limit of 0.0005 under it and under the gradient rule (scalarized)
-    local integral=(--multiplier pid --pid-kp 0 --pid-ki 0.2 --pid-integral-init 100)
+    local integral=(--multiplier pid --pid-kp 0 --pid-ki 0.2 --pid-integral-init 100 "${V09[@]}")
     experiment "$ROOT/multiplier_integral/pid_integral_scalarized" compare --methods scalarized --seeds 5 \
         "${integral[@]}"
     experiment "$ROOT/multiplier_integral/pid_integral_lagrangian" compare --methods lagrangian --seeds 5 \
@@ -142,7 +157,7 @@ exp_multiplier_integral() {  # lambda as projected gradient ascent from 100 (the
     experiment "$ROOT/multiplier_integral/pid_integral_d5e-4_scalarized" compare --methods scalarized \
         --seeds 5 "${integral[@]}" --cost-limit 0.0005
     experiment "$ROOT/multiplier_integral/d5e-4_scalarized" compare --methods scalarized --seeds 5 \
-        --cost-limit 0.0005
+        --cost-limit 0.0005 "${V09[@]}"
     competence_reports multiplier_integral pid_integral_scalarized pid_integral_lagrangian \
         pid_integral_d5e-4_scalarized d5e-4_scalarized
 }
@@ -150,14 +165,14 @@ exp_multiplier_integral() {  # lambda as projected gradient ascent from 100 (the
 exp_scalarized_penalty() {  # lambda Q_c on every row of the scalarized actor loss, LM's defaults on the same
     # machine (the scalarized defaults' 5 seeds: schedules/defaults), and lambda on the newest transitions
     experiment "$ROOT/scalarized_penalty/all_scalarized" compare --methods scalarized --seeds 5 \
-        --scalarized-penalty all
-    experiment "$ROOT/scalarized_penalty/defaults_lagrangian" compare --methods lagrangian --seeds 5
+        --scalarized-penalty all "${V09[@]}"
+    experiment "$ROOT/scalarized_penalty/defaults_lagrangian" compare --methods lagrangian --seeds 5 "${V09[@]}"
     experiment "$ROOT/scalarized_penalty/window_scalarized" compare --methods scalarized --seeds 5 \
-        --lambda-window 16384
+        --lambda-window 16384 "${V09[@]}"
     experiment "$ROOT/scalarized_penalty/window_lagrangian" compare --methods lagrangian --seeds 5 \
-        --lambda-window 16384
+        --lambda-window 16384 "${V09[@]}"
     experiment "$ROOT/scalarized_penalty/all_window_scalarized" compare --methods scalarized --seeds 5 \
-        --scalarized-penalty all --lambda-window 16384
+        --scalarized-penalty all --lambda-window 16384 "${V09[@]}"
     competence_reports scalarized_penalty all_scalarized defaults_lagrangian window_scalarized window_lagrangian \
         all_window_scalarized
 }
@@ -169,13 +184,16 @@ exp_goal_critic() {  # what stalls the deterministic policy: the critic's value 
     run "${gc[@]}" "$ROOT/schedules/defaults" "$ROOT/scalarized_penalty/defaults_lagrangian" \
         --out "$FIGURES/goal_critic/defaults"
     if [[ ! -e $snap ]]; then
-        run "$PY" train.py --seed 1 --total-steps 1500000 --eval-every 50000 --keep-eval-policies true --out "$snap"
+        run "$PY" train.py --seed 1 --total-steps 1500000 --eval-every 50000 --keep-eval-policies true "${V09[@]}" \
+            --out "$snap"
     fi
     run "${gc[@]}" "$snap" --checkpoint eval:300032 --out "$FIGURES/goal_critic/snapshot_300032"
     run "${gc[@]}" "$snap" --checkpoint eval:1050624 --out "$FIGURES/goal_critic/snapshot_1050624"
     run "${gc[@]}" "$ROOT/schedules/critic3e-4_actor1e-4" --out "$FIGURES/goal_critic/critic3e-4_actor1e-4"
-    experiment "$ROOT/goal_critic/bonus50_scalarized" compare --methods scalarized --seeds 5 --goal-bonus 50
-    experiment "$ROOT/goal_critic/bonus50_lagrangian" compare --methods lagrangian --seeds 5 --goal-bonus 50
+    experiment "$ROOT/goal_critic/bonus50_scalarized" compare --methods scalarized --seeds 5 --goal-bonus 50 \
+        "${V09[@]}"
+    experiment "$ROOT/goal_critic/bonus50_lagrangian" compare --methods lagrangian --seeds 5 --goal-bonus 50 \
+        "${V09[@]}"
     competence_reports goal_critic bonus50_scalarized bonus50_lagrangian
     run "${gc[@]}" "$ROOT/goal_critic/bonus50_scalarized" --out "$FIGURES/goal_critic/bonus50_scalarized/critic"
     run "${gc[@]}" "$ROOT/goal_critic/bonus50_lagrangian" --out "$FIGURES/goal_critic/bonus50_lagrangian/critic"
@@ -234,7 +252,7 @@ exp_ablation() {  # from our defaults to the paper's code, one factor at a time,
 
 exp_update_ratio() {  # one update per 64, 8 and 1 env steps, both methods
     local b=(--entropy-units action --lambda-init -10 --lambda-min none --early-env-steps 0 --cost-critic-bound false
-        --checkpoint-every 300)
+        --checkpoint-every 300 "${V09[@]}")
     local a=(ablation --episodes 3000) d=$ROOT/utd
     experiment "$d/sc" "${a[@]}" --methods scalarized --factors defaults utd_1_8 --seeds 4 --total-steps 6000000 "${b[@]}"
     experiment "$d/lm" "${a[@]}" --methods lagrangian --factors defaults --seeds 4 --total-steps 6000000 "${b[@]}"
@@ -283,7 +301,7 @@ exp_levers() {  # scalarized, 5 seeds to 10,000 episodes, one lever each; determ
     experiment "$d/pid16" "${c[@]}" --total-steps 3500000 --checkpoint-every 500 "${V04[@]}" --multiplier pid \
         --env-steps-per-update 16
     experiment "$d/early_floor0" "${c[@]}" --total-steps 3000000 --checkpoint-every 100 --entropy-units action \
-        --cost-critic-bound false --early-env-steps 307200 --lambda-init 0 --lambda-min 0
+        --cost-critic-bound false --early-env-steps 307200 --lambda-init 0 --lambda-min 0 "${V09[@]}"
     experiment "$d/safe_start" "${c[@]}" --total-steps 3000000 --checkpoint-every 100 "${V05[@]}"
     experiment "$d/floor10" "${c[@]}" --total-steps 3000000 --checkpoint-every 100 "${V05[@]}" --lambda-min 10
     experiment "$d/bound" "${c[@]}" --total-steps 3000000 --checkpoint-every 100 "${V06[@]}"
@@ -337,9 +355,10 @@ exp_generalisation_motion() {  # random_motion at the defaults, 4 seeds, every v
 
 # -- Measured on the 0.3 defaults (= 0.4's at 64 envs; entropy in action units) -------------------------
 
-exp_generalisation() {  # train on two tasks, evaluate every final policy on 9 task variants, as it ran
+exp_generalisation() {  # train on two tasks, evaluate every final policy on 9 task variants, as it ran but for
+    # the observation: it is each task's own field (not a flag here), so paper and random2 now see the velocity
     experiment "$ROOT/generalisation" generalisation --seeds 4 --episodes 10000 --total-steps 2000000 \
-        --checkpoint-every 500 "${V04[@]}" --train-tasks paper random2 --eval-phase start \
+        --checkpoint-every 500 "${V04_TRAINING[@]}" "${V04_START[@]}" --train-tasks paper random2 --eval-phase start \
         --eval-start-clearance 0 --eval-episodes 100 --eval-envs 1 \
         --variants paper phase_random random_bounce random_bounce_fast orbit obstacles2 obstacles3 random2 position
     run mkdir -p "$FIGURES/generalisation"

@@ -18,6 +18,7 @@ from tiny_runs import tiny_flags
 import mjx_safe_sac
 from mjx_safe_sac.agents.networks import deterministic_action, make_networks
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig, TrainConfig
+from mjx_safe_sac.envs import task
 from mjx_safe_sac.evaluation.evaluate import EvalError
 from mjx_safe_sac.training import checkpoint
 
@@ -64,13 +65,14 @@ def test_a_killed_run_loads_at_its_newest_checkpoint(killed):
     steps = complete_checkpoints(killed)
     policy = mjx_safe_sac.load_policy(killed, checkpoint="latest")
     assert policy.run.checkpoint == steps[-1] and policy.run.env_steps == steps[-1] * 64
-    obs = jax.random.normal(jax.random.PRNGKey(0), (5, 3, 48))
+    obs_size = task.env_observation_size(policy.run.cfg.env)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (5, 3, obs_size))
     action = policy(obs)
     assert action.shape == (5, 3, 6) and bool(jnp.all(jnp.abs(action) <= 1.0))
     # The same numbers as the actor restored from that checkpoint by hand, through its own forward pass.
     cfg = Config.from_dict(json.loads((killed / "config.json").read_text()))
     actor = make_networks(6, cfg.sac.hidden_sizes, cfg.sac.log_std_min, cfg.sac.log_std_max).actor
-    want = deterministic_action(actor, policy.run.params["actor_params"], obs.reshape(15, 48))
+    want = deterministic_action(actor, policy.run.params["actor_params"], obs.reshape(15, obs_size))
     np.testing.assert_allclose(np.asarray(action).reshape(15, 6), np.asarray(want), rtol=1e-6, atol=1e-6)
     # An older kept checkpoint is another policy (training moved it).
     older = mjx_safe_sac.load_policy(killed, checkpoint=steps[0])
@@ -122,7 +124,7 @@ def test_train_from_python_then_load_its_policy(tmp_path):
     assert run.path == tmp_path / "api" and (run.path / "params.msgpack").is_file()
     assert run.cfg == cfg and run.checkpoint == "final"
     policy = mjx_safe_sac.load_policy(run.path)
-    obs = jax.random.normal(jax.random.PRNGKey(1), (8, 48))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8, task.env_observation_size(cfg.env)))
     actor = make_networks(6, (16, 16)).actor
     np.testing.assert_allclose(
         np.asarray(policy(obs)), np.asarray(deterministic_action(actor, run.params["actor_params"], obs)),
@@ -159,7 +161,8 @@ def test_export_matches_the_jax_policy(killed, tmp_path):
     )
     policy = mjx_safe_sac.load_policy(killed, checkpoint="latest")
     # Observations on the scale the env gives (angles, positions, distances) and beyond it.
-    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(3), (1000, 48)) * 2.0, np.float32)
+    shape = (1000, task.env_observation_size(policy.run.cfg.env))
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(3), shape) * 2.0, np.float32)
     want = np.asarray(policy(obs))
     session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     (got,) = session.run(["action"], {"obs": obs})

@@ -80,7 +80,10 @@ def test_observation_equals_mujoco_c(mjx_env: SafeReachEnv, mj_model: mujoco.MjM
     for i in range(n):
         ref_obs, ref_points = reference_observation(mj_model, qpos[i], delta[i] / CFG.control_dt, obstacle[i])
         got = np.asarray(stepped.info["final_obs"][i], dtype=np.float64)
-        np.testing.assert_allclose(got, ref_obs, atol=1e-5, rtol=0, err_msg=f"env {i}")
+        np.testing.assert_allclose(got[: task.OBS_SIZE], ref_obs, atol=1e-5, rtol=0, err_msg=f"env {i}")
+        # Then the obstacle's velocity in m/s (on by default; test_observation_velocity checks its values).
+        moved = np.asarray(stepped.info["obstacle_vel"][i], dtype=np.float64) / CFG.control_dt
+        np.testing.assert_allclose(got[task.OBS_SIZE :], moved, atol=1e-5, rtol=0, err_msg=f"env {i}")
         if not stepped.done[i]:  # (a collision puts the arm back home in the same step)
             # The physics data itself: link centres of mass, EE site, and the arm's centre of mass.
             data = jax.tree.map(lambda x, i=i: np.asarray(x[i], dtype=np.float64), stepped.data)

@@ -103,7 +103,7 @@ def crash_run(tiny_run: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("runs") / "crash"
     out.mkdir()
     (out / "config.json").write_text(json.dumps(values))
-    agent = init_agent(cfg.sac, 48, 6, jax.random.PRNGKey(0))
+    agent = init_agent(cfg.sac, task.env_observation_size(cfg.env), 6, jax.random.PRNGKey(0))
     mean_and_log_std = np.zeros(12)
     mean_and_log_std[0] = 10.0  # tanh(10) = 1: the pan joint turns 4 degrees per step
     agent = agent.replace(actor_params=constant_action_params(agent, mean_and_log_std))

@@ -15,6 +15,7 @@ import xla_env
 import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac import plots, protocols, tables
 from mjx_safe_sac.config import Config, EnvConfig, SACConfig
+from mjx_safe_sac.envs import task
 from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.experiments import build_parser, main, plan_from_args
 from mjx_safe_sac.training import checkpoint, periodic_eval
@@ -67,7 +68,9 @@ def test_compare_writes_experiment_and_runs(tiny_compare):
             # It left the program at the first iteration at which it had its 12 episodes.
             assert rows[-1]["cum_episodes"] >= 12 and (len(rows) == 1 or rows[-2]["cum_episodes"] < 12)
             assert TIMING_KEYS <= rows[-1].keys()
-            params = checkpoint.load_params(run / checkpoint.PARAMS_FILE, cfg.sac, 48, 6)
+            params = checkpoint.load_params(
+                run / checkpoint.PARAMS_FILE, cfg.sac, task.env_observation_size(cfg.env), 6
+            )
             assert set(params) >= {"actor_params", "lagrange_multiplier"}
 
 
@@ -103,7 +106,9 @@ def test_each_seed_keeps_its_evaluated_policies(tmp_path):
         evaluate_one = jax.jit(periodic_eval.make_evaluate(cfg))
         logged = {r["env_steps"]: r for r in read_metrics(run) if "eval/goal_rate" in r}
         for steps in kept:
-            params = checkpoint.load_params(run / "evals" / str(steps) / "params.msgpack", cfg.sac, 48, 6)
+            params = checkpoint.load_params(
+                run / "evals" / str(steps) / "params.msgpack", cfg.sac, task.env_observation_size(cfg.env), 6
+            )
             got = evaluate_one(params["actor_params"], periodic_eval.eval_key(seed, steps))
             for k in ("eval/goal_rate", "eval/episode_length", "eval/episode_return"):
                 assert float(got[k]) == pytest.approx(logged[steps][k], rel=1e-4, abs=1e-4), (seed, steps, k)
@@ -137,7 +142,9 @@ def test_vmapped_seeds_match_single_runs(tiny_compare):
             for k in ("env_steps", "env", "episode_length", "episode_violations", "collided", "reached_goal"):
                 assert got[k] == want[k], k
             np.testing.assert_allclose(got["episode_return"], want["episode_return"], rtol=1e-4)
-        params = checkpoint.load_params(run / checkpoint.PARAMS_FILE, cfg.sac, 48, 6)
+        params = checkpoint.load_params(
+            run / checkpoint.PARAMS_FILE, cfg.sac, task.env_observation_size(cfg.env), 6
+        )
         for a, b in zip(
             jax.tree.leaves(params), jax.tree.leaves(checkpoint.policy_params(agent)), strict=True
         ):

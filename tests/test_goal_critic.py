@@ -14,6 +14,7 @@ import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac.agents.losses import init_agent
 from mjx_safe_sac.config import HOME_EE, Config, EnvConfig, SACConfig
 from mjx_safe_sac.envs import env as env_lib
+from mjx_safe_sac.envs import task
 from mjx_safe_sac.evaluation import evaluate, goal_critic
 from mjx_safe_sac.training import checkpoint
 
@@ -38,7 +39,7 @@ def hand_run(goal_offset: float, q_value: float, log_std: float, goal_bonus: flo
         env=EnvConfig(goal=goal, max_episode_steps=40, goal_bonus=goal_bonus),
         sac=SACConfig(hidden_sizes=HIDDEN),
     )
-    agent = init_agent(cfg.sac, 48, 6, jax.random.PRNGKey(0))
+    agent = init_agent(cfg.sac, task.env_observation_size(cfg.env), 6, jax.random.PRNGKey(0))
     agent = agent.replace(
         actor_params=constant(agent.actor_params, np.r_[np.zeros(6), np.full(6, log_std)]),
         critic_params=constant(agent.critic_params, q_value),
@@ -142,7 +143,7 @@ def test_cli_writes_its_record_and_table(tmp_path: Path) -> None:
     (out / "episodes.csv").write_text("")
     (out / "eval").mkdir()  # eval.py's output in a run: an episodes.csv, and no run
     (out / "eval" / "episodes.csv").write_text("")
-    agent = init_agent(run.cfg.sac, 48, 6, jax.random.PRNGKey(0))
+    agent = init_agent(run.cfg.sac, task.env_observation_size(run.cfg.env), 6, jax.random.PRNGKey(0))
     agent = agent.replace(actor_params=run.params["actor_params"], critic_params=run.params["critic_params"])
     checkpoint.save_params(out / checkpoint.PARAMS_FILE, agent)
     report = tmp_path / "report"

@@ -22,7 +22,7 @@ def test_passes_gymnasium_env_checker() -> None:
         check_env(SafeReachGymEnv(), skip_render_check=True)
     env = gymnasium.make(ENV_ID, max_episode_steps=None)
     obs, info = env.reset(seed=0)
-    assert obs.shape == (task.OBS_SIZE,) and obs.dtype == np.float64
+    assert obs.shape == (task.env_observation_size(EnvConfig()),) == (51,) and obs.dtype == np.float64
     assert set(info) >= {"cost", "collided", "reached_goal", "obstacle_pos"}
 
 

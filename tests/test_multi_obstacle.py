@@ -52,14 +52,15 @@ def mujoco_points(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
 
 
 def test_one_obstacle_is_the_default_bit_for_bit() -> None:
-    """num_obstacles=1 given explicitly is the default: same 48-number observation, (3,) obstacle state,
-    bit for bit over 120 steps with episode ends; the documented layout is the 48 numbers as before."""
+    """num_obstacles=1 given explicitly is the default: same observation (the 48 numbers, then the
+    obstacle's velocity), (3,) obstacle state, bit for bit over 120 steps with episode ends; the documented
+    layout is the 48 numbers as before."""
     cfgs = (EnvConfig(max_episode_steps=40), EnvConfig(max_episode_steps=40, num_obstacles=1))
     actions = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (120, 6)), jnp.float32)
     runs = []
     for cfg in cfgs:
         env = SafeReachEnv(cfg)
-        assert env.observation_size == 48
+        assert env.observation_size == task.observation_size(1, velocity=True) == 51
 
         def body(s, a, env=env):
             s = env.step(s, a)
@@ -70,7 +71,7 @@ def test_one_obstacle_is_the_default_bit_for_bit() -> None:
         runs.append(jax.jit(lambda s, a, body=body: jax.lax.scan(body, s, a)[1])(state, actions))
     for a, b in zip(*runs):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert runs[0][0].shape == (120, 48)
+    assert runs[0][0].shape == (120, 51)
     assert task.observation_size(1) == 48 and task.OBS_SIZE == 48
     assert task.obstacle_slices(1, 0) == {
         "obstacle_pos": slice(15, 18),

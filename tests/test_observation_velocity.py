@@ -114,8 +114,9 @@ def test_the_observation_grows_by_three_per_obstacle_at_its_end() -> None:
     assert task.velocity_slice(2, 1) == slice(66, 69)
     with pytest.raises(ValueError, match="out of range"):
         task.velocity_slice(2, 2)
-    plain = SafeReachEnv(EnvConfig()).reset(jax.random.PRNGKey(0)).obs
-    cfg = EnvConfig(observe_obstacle_velocity=True)
+    plain = SafeReachEnv(EnvConfig(observe_obstacle_velocity=False)).reset(jax.random.PRNGKey(0)).obs
+    cfg = EnvConfig()  # the velocity is observed by default
+    assert cfg.observe_obstacle_velocity
     state = SafeReachEnv(cfg).reset(jax.random.PRNGKey(0))
     # The paper's 48 numbers keep their columns; the bounce's velocity (m/s) follows.
     np.testing.assert_array_equal(np.asarray(state.obs[:48]), np.asarray(plain))

@@ -27,6 +27,7 @@ ENV = EnvConfig(
     obstacle_speed=0.02,
     obstacle_start_offset=tuple(s - g for s, g in zip(START, EnvConfig().goal)),
     max_episode_steps=50,
+    observe_obstacle_velocity=False,  # relabelled phases of a path carry no velocity
 )
 N_ENVS, N_STEPS = 4, 60
 
@@ -197,19 +198,23 @@ def test_lambda_steps_on_the_real_rows_only():
     assert float(after.lagrange_multiplier) > float(agent.lagrange_multiplier)  # 4/24 > d
 
 
+# The paper's observation, so that each case below is refused for its own reason.
+PAPER_OBS = {"observe_obstacle_velocity": False}
+
+
 @pytest.mark.parametrize(
     "env, sac",
     [
         ({}, {"obstacle_relabel_fraction": 1.0}),
         ({}, {"obstacle_relabel_fraction": -0.1}),
         ({}, {"obstacle_relabel_fraction": 0.5, "cost_batch_fraction": 0.5}),
-        ({"observe_obstacle_velocity": True}, {"obstacle_relabel_fraction": 0.5}),  # a path has no velocity
+        ({}, {"obstacle_relabel_fraction": 0.5}),  # the default observes a velocity; a path has none
         (
             {"obstacle_motion": "random_bounce"},
             {"obstacle_relabel_fraction": 0.5, "obstacle_relabel_radius": 0},
         ),
-        ({"num_obstacles": 2}, {"obstacle_relabel_fraction": 0.5}),
-        ({"cost_noise": "flip"}, {"obstacle_relabel_fraction": 0.5}),
+        ({"num_obstacles": 2, **PAPER_OBS}, {"obstacle_relabel_fraction": 0.5}),
+        ({"cost_noise": "flip", **PAPER_OBS}, {"obstacle_relabel_fraction": 0.5}),
         ({}, {"obstacle_relabel_fraction": 0.5, "obstacle_relabel_collision_terminal": 1}),
     ],
 )

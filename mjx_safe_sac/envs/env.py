@@ -37,7 +37,7 @@ class State:
     # physics data after this step (home pose on a step that ended an episode); under kinematic control only
     # qpos, qvel, xipos and site_xpos follow the arm (what the task reads), the other frames stay at home
     data: mjx.Data
-    obs: jax.Array  # (observation_size,) observation the policy acts on next: 48 with one obstacle
+    obs: jax.Array  # (observation_size,) observation the policy acts on next: 51 with one obstacle
     reward: jax.Array  # ()
     cost: jax.Array  # () the true indicator, 1.0 if a point of L is inside H (see learner_cost for noise)
     done: jax.Array  # () 1.0 if this step ended the episode (terminal or truncated)
