@@ -94,6 +94,12 @@ exp_obstacle_velocity() {  # both methods, 5 seeds, on today's defaults (the obs
     experiment "$ROOT/obstacle_velocity/lagrangian" compare --methods lagrangian --seeds 5
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/obstacle_velocity/scalarized" \
         "$ROOT/obstacle_velocity/lagrangian" --out "$FIGURES/obstacle_velocity/defaults"
+    run "$PY" -m mjx_safe_sac.evaluation.goal_critic "$ROOT/obstacle_velocity/scalarized" \
+        "$ROOT/obstacle_velocity/lagrangian" --out "$FIGURES/obstacle_velocity/critic"
+    run "$PY" -m mjx_safe_sac.evaluation.generalisation "$ROOT/obstacle_velocity/scalarized" \
+        --out "$FIGURES/generalisation_paper/velocity"
+    run "$PY" -m mjx_safe_sac.evaluation.generalisation "$ROOT/schedules/defaults" \
+        --out "$FIGURES/generalisation_paper/paper_observation"
 }
 
 # -- Measured on the 0.7 to 0.9 defaults (the paper's observation: V09) ---------------------------------

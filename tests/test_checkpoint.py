@@ -13,6 +13,7 @@ import pytest
 
 import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac.config import Config, ConfigError, SACConfig, TrainConfig, check_resumable
+from mjx_safe_sac.envs import task
 from mjx_safe_sac.training import checkpoint, metrics
 from mjx_safe_sac.training.train import make_trainer, nonfinite_quantities, tree_is_finite
 
@@ -75,7 +76,7 @@ def test_round_trip_is_exact_for_every_leaf(tmp_path, template):
     assert_same(state, restored)
     # The obstacles and the replay buffer are in it, not just the networks.
     assert restored.env_state.info["obstacle_pos"].shape == (4, 3)
-    assert restored.buffer.data.obs.shape == (2048, 48)
+    assert restored.buffer.data.obs.shape == (2048, task.env_observation_size(CFG.env)) == (2048, 51)
 
 
 def test_keeps_the_newest_k(tmp_path, template):

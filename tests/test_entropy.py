@@ -19,7 +19,7 @@ import pytest
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac.agents.losses import init_agent, make_losses, make_update, temperature
 from mjx_safe_sac.agents.networks import make_networks, sample_action
-from mjx_safe_sac.config import Config, ConfigError, SACConfig
+from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig
 from mjx_safe_sac.envs import env as env_lib
 from mjx_safe_sac.training.replay import Transition
 
@@ -107,9 +107,12 @@ def test_hovering_is_not_worth_more_than_arriving_on_the_defaults(env: env_lib.S
     hover, arrive = fitted_values("uniform", env)
     assert arrive == pytest.approx(-0.05, abs=0.25)
     assert hover < -1.0 < arrive  # arriving pays (hovering forever at 0.1 m is worth -10 and less)
-    # The default before 0.7, action units: the same critic values hovering above arriving (and above 0,
-    # though every reward is negative), which is why its deterministic policy stopped short of the goal.
-    hover_action, arrive_action = fitted_values("action", env)
+    # The defaults before 0.7, action units and the paper's observation: the same critic values hovering
+    # above arriving (and above 0, though every reward is negative), which is why their deterministic policy
+    # stopped short of the goal. (How far the fit gets towards the bonus's fixed point, ~+8.5, within its
+    # iterations depends on the inputs; with today's observation it reaches +0.6, still above arriving.)
+    paper_obs = env_lib.SafeReachEnv(EnvConfig(observe_obstacle_velocity=False))
+    hover_action, arrive_action = fitted_values("action", paper_obs)
     assert arrive_action == pytest.approx(-0.05, abs=0.25)
     assert hover_action > 1.0 > arrive_action
 

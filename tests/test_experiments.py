@@ -493,7 +493,8 @@ UNEVEN = [
     "compare", "--methods", "scalarized", "--seeds", "3", "--num-envs", "4", "--total-steps", "4096",
     "--episodes", "13", "--steps-per-iteration", "16", "--updates-per-step", "1", "--buffer-size", "4096",
     "--warmup-steps", "256", "--batch-size", "32", "--hidden-sizes", "16", "16", "--max-episode-steps", "200",
-    "--goal-tolerance", "0.3", "--checkpoint-every", "4", "--entropy-units", "action", "--quiet",
+    "--goal-tolerance", "0.3", "--checkpoint-every", "4", "--entropy-units", "action",
+    "--observe-obstacle-velocity", "false", "--quiet",
 ]  # fmt: skip
 
 
@@ -578,7 +579,7 @@ def test_generalisation_trains_both_tasks_and_tabulates_every_variant(tiny_gener
         "bounce",
         "start",
     )
-    assert not paper_env.observe_obstacle_velocity
+    assert paper_env.observe_obstacle_velocity  # the default observation
     assert (motion_env.obstacle_motion, motion_env.obstacle_speed_range, motion_env.obstacle_phase) == (
         "random_bounce",
         (0.004, 0.012),

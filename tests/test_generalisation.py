@@ -1,18 +1,24 @@
-"""generalisation.py: the observation adapter against the task's own observation, the variants' envs."""
+"""generalisation.py: the observation adapter against the task's own observation, the variants' envs, and
+the command that evaluates any finished runs on them."""
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from tiny_runs import tiny_flags
 
 import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac.config import EnvConfig
 from mjx_safe_sac.envs import task
 from mjx_safe_sac.evaluation import generalisation
 from mjx_safe_sac.evaluation.generalisation import FAR_CENTRE, adapt_observation
+from mjx_safe_sac.train_cli import main as train_main
 
-CFG = EnvConfig()
+# The paper's observation: the adapter's blocks (the velocity's are tested in test_observation_velocity).
+CFG = EnvConfig(observe_obstacle_velocity=False)
 RNG = np.random.default_rng(0)
 POINTS = RNG.uniform(-0.5, 0.8, (task.NUM_LINK_POINTS, 3))
 COM, QPOS, QVEL = RNG.normal(size=3), RNG.normal(size=6), RNG.normal(size=6)
@@ -117,3 +123,56 @@ def test_the_evaluation_phase_applies_unless_the_variant_sets_it():
     assert set(generalisation.HELD_OUT) <= set(generalisation.EVAL_VARIANTS)
     faster = generalisation.variant_env(EnvConfig(), "random_bounce_faster")
     assert faster.obstacle_speed_bounds[0] > 0.012 - 1e-12  # beyond random_motion's 0.004-0.012
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An experiment-like root holding one finished tiny train.py run (seed 3), on today's defaults."""
+    root = tmp_path_factory.mktemp("gen") / "root"
+    assert train_main([*tiny_flags(512), "--seed", "3", "--out", str(root / "seed3")]) == 0
+    return root
+
+
+def test_the_command_evaluates_finished_runs_on_each_variant(tiny_root: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "table"
+    argv = [str(tiny_root), "--out", str(out), "--variants", "paper", "random_bounce", "--episodes", "4",
+            "--num-envs", "2"]  # fmt: skip
+    assert generalisation.main(argv) == 0
+    table = json.loads((out / generalisation.JSON_FILE).read_text())
+    assert table["evaluation"]["episodes"] == 4 and table["evaluation"]["num_envs"] == 2
+    (row,) = table["per_seed"]
+    assert (
+        row["config"] == str(tiny_root)
+        and row["seed"] == 3
+        and set(row["variants"]) == {"paper", "random_bounce"}
+    )
+    for variant in ("paper", "random_bounce"):
+        summary = json.loads((tiny_root / "seed3" / "generalisation" / f"{variant}.json").read_text())
+        assert summary["episodes"] == 4
+        assert row["variants"][variant]["success_rate"] == pytest.approx(summary["success_rate"])
+    assert "**success %**" in (out / generalisation.MARKDOWN_FILE).read_text()
+    # Again: every (run, variant) is read back from its file, not evaluated a second time.
+    capsys.readouterr()
+    assert generalisation.main(argv) == 0
+    assert capsys.readouterr().out.count("done earlier") == 2
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["{root}", "--variants", "spiral"], "unknown variant 'spiral'"),
+        (["{root}/missing"], "no such run directory"),
+        (["{empty}"], "no run directory"),
+        (["{root}", "--episodes", "0"], "--episodes: must be >= 1"),
+    ],
+)
+def test_bad_input_is_one_line(
+    tiny_root: Path, tmp_path: Path, capsys, argv: list[str], message: str
+) -> None:
+    (tmp_path / "empty").mkdir()
+    argv = [a.format(root=tiny_root, empty=tmp_path / "empty") for a in argv]
+    with pytest.raises(SystemExit) as exc:
+        generalisation.main([*argv, "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out" / generalisation.JSON_FILE).exists()

@@ -82,7 +82,9 @@ def test_task_distances_and_cost_match_brute_force() -> None:
             or np.min(np.abs(gaps - cfg.obstacle_radius)) < 0.01
         ):
             continue
-        q = task.step_quantities(cfg, points, points.mean(0), np.zeros(6), np.zeros(6), centre, np)
+        q = task.step_quantities(
+            cfg, points, points.mean(0), np.zeros(6), np.zeros(6), centre, np, np.zeros(3)
+        )
         o_dist, o_inside = brute_force(points, centre, cfg.obstacle_radius)
         h_dist, h_inside = brute_force(points, centre, cfg.hazard_radius)
         np.testing.assert_allclose(q.obs[task.OBS_LAYOUT["obstacle_surface_distance"]], o_dist, atol=1e-3)

@@ -11,7 +11,7 @@ import pytest
 
 import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac.agents.losses import init_agent, make_update
-from mjx_safe_sac.config import Config, ConfigError, SACConfig, TrainConfig
+from mjx_safe_sac.config import Config, ConfigError, EnvConfig, SACConfig, TrainConfig
 from mjx_safe_sac.training.replay import Transition
 from mjx_safe_sac.training.train import make_trainer
 
@@ -21,8 +21,11 @@ OBS, ACT = 48, 6
 def config(num_envs: int, clock: str, **train) -> Config:
     # The paper's start, which is what the clock decides (lambda from -10 with no floor, no early phase; 0.5
     # starts at 100), the default 10,000 warm-up steps, which give the buffer its first costs, and small
-    # networks and batch so that one env's 30k updates stay quick.
+    # networks and batch so that one env's 30k updates stay quick. The paper's observation: with the
+    # obstacle's velocity (0.10's default) these tiny runs' lambdas crossed 0 at 27,648 / 38,912 / 72,704
+    # env steps at 1 / 16 / 64 envs, as their policies' cost rates fell at different times.
     return Config(
+        env=EnvConfig(observe_obstacle_velocity=False),
         sac=SACConfig(
             lambda_clock=clock, hidden_sizes=(16, 16), batch_size=128, lambda_init=-10.0, lambda_min=None
         ),

@@ -23,7 +23,8 @@ from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.training.train import make_trainer, tree_is_finite
 
 K = 3
-CFG3 = EnvConfig(num_obstacles=K, max_episode_steps=250)
+# The paper's observation, whose blocks these tests write out (the velocities: test_observation_velocity).
+CFG3 = EnvConfig(num_obstacles=K, max_episode_steps=250, observe_obstacle_velocity=False)
 LINK_BODIES = ("upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")
 
 
@@ -258,8 +259,8 @@ def test_the_mjx_env_and_its_twin_agree_with_two_random_bouncing_obstacles() -> 
 
 
 def test_a_short_training_run_with_two_obstacles_finishes_finite() -> None:
-    """A real training run with K = 2 (63-number observations through networks and replay): finite
-    metrics and parameters, and the buffer holds 63-number observations."""
+    """A real training run with K = 2 (69-number observations, the velocities included, through networks
+    and replay): finite metrics and parameters, and the buffer holds 69-number observations."""
     cfg = Config(
         sac=SACConfig(hidden_sizes=(16, 16), batch_size=32),
         train=TrainConfig(
@@ -275,7 +276,7 @@ def test_a_short_training_run_with_two_obstacles_finishes_finite() -> None:
     metrics = jax.device_get(metrics)
     assert metrics and all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values()), metrics
     assert bool(tree_is_finite(state.agent))
-    assert state.buffer.data.obs.shape[-1] == 63 and state.env_state.obs.shape == (4, 63)
+    assert state.buffer.data.obs.shape[-1] == 69 and state.env_state.obs.shape == (4, 69)
     assert int(state.buffer.size) > cfg.sac.batch_size  # updates ran on stored transitions
 
 

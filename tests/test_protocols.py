@@ -128,7 +128,7 @@ def quantities(cfg: EnvConfig, ee_offset: float) -> task.StepQuantities:
     """Step quantities with the EE ``ee_offset`` metres from the goal (along x) and the obstacle far away."""
     points = np.tile(np.asarray(cfg.goal) + [ee_offset, 0.0, 0.0], (6, 1))
     far = np.asarray([1.5, 1.5, 1.5])
-    return task.step_quantities(cfg, points, np.zeros(3), np.zeros(6), np.zeros(6), far, np)
+    return task.step_quantities(cfg, points, np.zeros(3), np.zeros(6), np.zeros(6), far, np, np.zeros(3))
 
 
 def test_goal_shell_of_the_original() -> None:

@@ -12,6 +12,7 @@ import pytest
 
 import mjx_safe_sac  # noqa: F401
 from mjx_safe_sac.config import GOAL, HOME_EE, Config
+from mjx_safe_sac.envs import task
 from mjx_safe_sac.train_cli import main
 from mjx_safe_sac.training import checkpoint
 from mjx_safe_sac.training.metrics import read_episodes, read_metrics
@@ -102,7 +103,9 @@ def test_run_writes_everything(tiny_run):
     finished = sum(e["episode_violations"] for e in episodes)
     assert rows[-1]["cum_violations"] == finished + float(running.sum())
 
-    params = checkpoint.load_params(tiny_run / "params.msgpack", cfg.sac, 48, 6)
+    params = checkpoint.load_params(
+        tiny_run / "params.msgpack", cfg.sac, task.env_observation_size(cfg.env), 6
+    )
     assert set(params) == {"actor_params", "critic_params", "cost_critic_params", "lagrange_multiplier"}
     assert float(params["lagrange_multiplier"]) == rows[-1]["lagrange_multiplier"]
     for got, want in zip(jax.tree.leaves(params), jax.tree.leaves(checkpoint.policy_params(final.agent))):

@@ -21,6 +21,10 @@ eval.py's evaluation exactly).
 Resumable: each (run, variant) evaluation is written to ``RUN/generalisation/VARIANT.json`` (with the
 episode rows in ``VARIANT.csv``, written first); one whose file exists with the same evaluation settings is
 skipped, so a stopped evaluation continues where it stopped.
+
+``python -m mjx_safe_sac.evaluation.generalisation RUN_OR_ROOT ... --out DIR`` does the same for any
+finished runs (a ``train.py`` run, or every seed under an experiment root such as ``compare``'s): each
+path given is one row of the table, its seeds the runs found under it.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -471,3 +476,66 @@ def _fields(fields: dict[str, Any]) -> str:
     if not fields:
         return "the paper's task (defaults)"
     return ", ".join(f"{k}={' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in fields.items())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Every finished run under the paths given, on every variant asked for; the table into ``--out``."""
+    from mjx_safe_sac.cli_options import OneLineParser
+    from mjx_safe_sac.evaluation.competence import run_dirs
+    from mjx_safe_sac.training.metrics import CONFIG_FILE
+
+    parser = OneLineParser(
+        prog="python -m mjx_safe_sac.evaluation.generalisation",
+        description="Finished runs' deterministic policies on task variants, held-out motions included.",
+    )
+    parser.add_argument(
+        "paths", nargs="+", type=Path, help="run directories or experiment roots (one row each)"
+    )
+    parser.add_argument("--out", type=Path, required=True, help="where generalisation.json and .md go")
+    parser.add_argument(
+        "--variants", nargs="+", default=list(EVAL_VARIANTS), metavar="NAME",
+        help=f"task variants (default: all: {', '.join(EVAL_VARIANTS)})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--episodes", type=int, default=200, help="episodes per (run, variant) (default: 200)"
+    )
+    parser.add_argument("--num-envs", type=int, default=16, help="batched envs per evaluation (default: 16)")
+    parser.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
+    parser.add_argument(
+        "--start-clearance", type=float, default=protocols.RANDOM_MOTION["obstacle_start_clearance"],
+        help="obstacle clearance from the home pose at each episode's start, m (default: 0.3, as the experiment)",
+    )  # fmt: skip
+    args = parser.parse_args(argv)
+    try:
+        variants = check_variants(args.variants)
+    except ValueError as exc:
+        parser.error(str(exc))
+    for name in ("episodes", "num_envs"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+    if args.start_clearance < 0:
+        parser.error(f"--start-clearance: must be >= 0, got {args.start_clearance}")
+    runs = []
+    for path in args.paths:
+        if not path.exists():
+            parser.error(f"{path}: no such run directory or experiment root")
+        found = run_dirs([path])
+        if not found:
+            parser.error(f"{path}: no run directory (config.json and episodes.csv) under it")
+        for run in found:
+            seed = int(json.loads((run / CONFIG_FILE).read_text())["train"]["seed"])
+            runs.append(TrainedRun(config=str(path), seed=seed, path=run))
+    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        evaluate_experiment(
+            args.out, runs, variants, args.episodes, args.num_envs, args.seed, False, "random",
+            args.start_clearance,
+        )  # fmt: skip
+    except GeneralisationError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    print(f"wrote {args.out / JSON_FILE} and {args.out / MARKDOWN_FILE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
