@@ -58,7 +58,7 @@ def test_a_split_run_keeps_the_agent_replicated_and_the_buffer_sharded(worker) -
     assert worker["agent_replicated"]  # identical parameters and optimizer states on both devices
     assert worker["learning"] == 1.0 and worker["all_finite"] == 1.0
     assert worker["env_steps"] == 6 * 64 and worker["updates"] == 40  # 8 per learning iteration
-    assert worker["buffer_shape"] == [2, 2048, 48]  # buffer_size / devices each
+    assert worker["buffer_shape"] == [2, 2048, 51]  # buffer_size / devices each, of 51-number observations
     assert worker["buffer_sizes"] == [192, 192]  # 6 iterations x 8 steps x 4 local envs each
     assert worker["episodes_shape"] == [8, 8]  # (steps, all envs): both devices' envs, joined
     assert worker["episode_rows"] > 0 and worker["cum_episodes"] == worker["episode_rows"]
