@@ -885,7 +885,8 @@ class Config:
                 (env.num_obstacles == 1, f"num_obstacles {env.num_obstacles}"),
                 (
                     not (path and env.observe_obstacle_velocity),
-                    f"observe_obstacle_velocity on the {env.obstacle_motion!r} motion",
+                    f"observe_obstacle_velocity on the {env.obstacle_motion!r} motion (the default: set it "
+                    "false, a path's drawn phases carry no velocity)",
                 ),
                 (env.cost_noise == "none", f"cost_noise {env.cost_noise!r}"),
             ):
