@@ -211,13 +211,11 @@ def _add_evaluation_options(p: argparse.ArgumentParser) -> None:
 
 def check_evaluation_args(args: argparse.Namespace) -> tuple[str, ...]:
     """The variants to evaluate, after checking the evaluation options (one-line error otherwise)."""
-    for name in ("eval_episodes", "eval_envs"):
-        if getattr(args, name) < 1:
-            fail(f"{flag(name)}: must be >= 1, got {getattr(args, name)}")
-    if not args.eval_start_clearance >= 0:  # NaN too
-        fail(f"--eval-start-clearance: must be >= 0, got {args.eval_start_clearance}")
+    counts = {flag(name): getattr(args, name) for name in ("eval_episodes", "eval_envs")}
     try:
-        return generalisation.check_variants(args.variants)
+        return generalisation.check_evaluation(
+            args.variants, counts, "--eval-start-clearance", args.eval_start_clearance
+        )
     except generalisation.GeneralisationError as exc:
         fail(str(exc))
 

@@ -164,6 +164,7 @@ def test_the_command_evaluates_finished_runs_on_each_variant(tiny_root: Path, tm
         (["{root}/missing"], "no such run directory"),
         (["{empty}"], "no run directory"),
         (["{root}", "--episodes", "0"], "--episodes: must be >= 1"),
+        (["{root}", "--start-clearance", "nan"], "--start-clearance: must be >= 0"),
     ],
 )
 def test_bad_input_is_one_line(

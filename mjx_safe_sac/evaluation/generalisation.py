@@ -117,6 +117,20 @@ def check_variants(names: Sequence[str]) -> tuple[str, ...]:
     return tuple(names)
 
 
+def check_evaluation(
+    variants: Sequence[str], counts: dict[str, int], clearance_flag: str, clearance: float
+) -> tuple[str, ...]:
+    """The evaluation options of the experiment and of this module's command, checked (a
+    ``GeneralisationError`` naming the flag): ``counts`` maps each count's flag to its value (>= 1), the
+    clearance must be >= 0 (NaN is not). Returns the checked variant names."""
+    for flag, value in counts.items():
+        if value < 1:
+            raise GeneralisationError(f"{flag}: must be >= 1, got {value}")
+    if not clearance >= 0:
+        raise GeneralisationError(f"{clearance_flag}: must be >= 0, got {clearance}")
+    return check_variants(variants)
+
+
 def variant_env(
     env: EnvConfig, variant: str, phase: str | None = None, clearance: float | None = None
 ) -> EnvConfig:
@@ -507,14 +521,10 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     args = parser.parse_args(argv)
     try:
-        variants = check_variants(args.variants)
-    except ValueError as exc:
+        counts = {"--episodes": args.episodes, "--num-envs": args.num_envs}
+        variants = check_evaluation(args.variants, counts, "--start-clearance", args.start_clearance)
+    except GeneralisationError as exc:
         parser.error(str(exc))
-    for name in ("episodes", "num_envs"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
-    if args.start_clearance < 0:
-        parser.error(f"--start-clearance: must be >= 0, got {args.start_clearance}")
     runs = []
     for path in args.paths:
         if not path.exists():
