@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from mjx_safe_sac.config import METHODS, MULTIPLIER_RULES, Config, ConfigError
+from mjx_safe_sac.config import GOAL, METHODS, MULTIPLIER_RULES, Config, ConfigError
 
 PROTOCOLS = ("default", "paper")
 
@@ -136,10 +136,27 @@ RANDOM_MOTION = {
     # least 0.35 + 0.3 m from it, 25 steps at the fastest speed.
     "obstacle_start_clearance": 0.3,
 }
+# random_motion with the legs kept in a box around the goal (1.4 x 1.4 m across, 0-1 m high; the default box
+# is 3.2 m across): the obstacle passes through the goal pose often, so arriving takes a timed entry, which
+# the wide box rarely asks for and the orbit's and figure of eight's paths do (they stay held out).
+GOAL_BOX_HALF_WIDTH = 0.7
+GOAL_BOX_HEIGHT = 1.0
+RANDOM_MOTION_GOAL = {
+    **RANDOM_MOTION,
+    "obstacle_low": (round(GOAL[0] - GOAL_BOX_HALF_WIDTH, 3), round(GOAL[1] - GOAL_BOX_HALF_WIDTH, 3), 0.0),
+    "obstacle_high": (
+        round(GOAL[0] + GOAL_BOX_HALF_WIDTH, 3),
+        round(GOAL[1] + GOAL_BOX_HALF_WIDTH, 3),
+        GOAL_BOX_HEIGHT,
+    ),
+}
 TRAINING_TASKS: dict[str, Any] = {
     "paper": lambda method, base: {},
     "random_motion": lambda method, base: {"env": {**RANDOM_MOTION, "observe_obstacle_velocity": True}},
     "random_motion_pos": lambda method, base: {"env": {**RANDOM_MOTION, "observe_obstacle_velocity": False}},
+    "random_motion_goal": lambda method, base: {
+        "env": {**RANDOM_MOTION_GOAL, "observe_obstacle_velocity": True}
+    },
     "random2": lambda method, base: {"env": {"obstacle_motion": "random_bounce", "num_obstacles": 2}},
 }
 # What the generalisation experiment trains unless --train-tasks says otherwise.

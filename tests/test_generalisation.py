@@ -11,6 +11,7 @@ import pytest
 from tiny_runs import tiny_flags
 
 import mjx_safe_sac  # noqa: F401
+from mjx_safe_sac import protocols
 from mjx_safe_sac.config import EnvConfig
 from mjx_safe_sac.envs import task
 from mjx_safe_sac.evaluation import generalisation
@@ -101,6 +102,18 @@ def test_variant_envs_reset_the_task_fields_and_keep_the_rest():
         env = generalisation.variant_env(EnvConfig(), name)
         assert dataclasses.replace(env) == env
     assert generalisation.variant_env(EnvConfig(), "position").control == "position"
+
+
+def test_a_goal_box_training_task_is_evaluated_in_the_default_box():
+    trained = EnvConfig(**protocols.RANDOM_MOTION_GOAL, observe_obstacle_velocity=True)
+    assert (
+        trained.obstacle_high[0] - trained.obstacle_low[0]
+        < EnvConfig().obstacle_high[0] - EnvConfig().obstacle_low[0]
+    )
+    for name in ("paper", "random_bounce", "random_bounce_faster"):
+        env = generalisation.variant_env(trained, name)
+        assert (env.obstacle_low, env.obstacle_high) == (EnvConfig().obstacle_low, EnvConfig().obstacle_high)
+        assert env.observe_obstacle_velocity
 
 
 def test_bad_variant_names():

@@ -152,6 +152,8 @@ EXPERIMENTS = {
                     "obstacle_phase",
                     "obstacle_start_clearance",
                     "observe_obstacle_velocity",
+                    "obstacle_low",
+                    "obstacle_high",
                 }
             ),
             evaluates=True,
