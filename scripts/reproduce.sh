@@ -35,7 +35,7 @@ V04_REST=("${V04_TRAINING[@]}" "${V09[@]}")
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
 EXPERIMENTS=(default_run obstacle_velocity compare time_to_safe schedules multiplier_integral scalarized_penalty goal_critic paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
-    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation peers omnisafe_peer)
+    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation_goal generalisation peers omnisafe_peer)
 
 usage() {
     sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
@@ -357,6 +357,16 @@ exp_generalisation_motion() {  # random_motion at the defaults, 4 seeds, every v
         "$FIGURES/generalisation_motion/defaults/"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_motion" \
         --out "$FIGURES/generalisation_motion/defaults"
+}
+
+exp_generalisation_goal() {  # random_motion's legs in a box around the goal (timed entry), 4 seeds, every variant
+    experiment "$ROOT/generalisation_goal" generalisation --seeds 4 --train-tasks random_motion_goal \
+        --episodes 10000 --total-steps 1500000
+    run mkdir -p "$FIGURES/generalisation_goal/defaults"
+    run cp "$ROOT/generalisation_goal/experiment.json" "$ROOT/generalisation_goal/generalisation".* \
+        "$FIGURES/generalisation_goal/"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_goal" \
+        --out "$FIGURES/generalisation_goal/defaults"
 }
 
 # -- Measured on the 0.3 defaults (= 0.4's at 64 envs; entropy in action units) -------------------------
