@@ -20,9 +20,9 @@ from mjx_safe_sac.config import CONTROLS, Config, ConfigError, EnvConfig, SACCon
 
 SECTIONS = (("train", TrainConfig), ("sac", SACConfig), ("env", EnvConfig))
 # Fields whose None default is chosen from the others (see TrainConfig).
-AUTO_FIELDS = ("steps_per_iteration", "updates_per_step", "target_entropy")
+AUTO_FIELDS = ("steps_per_iteration", "updates_per_step", "target_entropy", "lambda_window")
 # The flag type of fields whose default is None (automatic or unset); the others are floats.
-OPTIONAL_TYPES = {"steps_per_iteration": int}
+OPTIONAL_TYPES = {"steps_per_iteration": int, "lambda_window": int}
 # Fields whose default is None but whose value is several numbers: how many, and their names.
 OPTIONAL_TUPLES = {"obstacle_speed_range": ("LO", "HI")}
 # Fields that may be unset (None) although their default is a number: the flag takes "none" for that.

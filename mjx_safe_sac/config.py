@@ -336,6 +336,12 @@ def _from_json_fields(cls: type, values: dict[str, Any]) -> dict[str, Any]:
 
 # The actor objective: "scalarized", the paper's (Eq. 10); "lagrangian", the LM baseline.
 METHODS = ("scalarized", "lagrangian")
+# Each method's default --lambda-window. LM, whose λ Q_c is on every row, waited for hundreds of steps at the
+# λ of 140-180 that the whole replay's lagging cost rate holds it at; the newest 65,536 transitions (1,024 env
+# steps of each of 64 envs) let λ fall once the policy is safe: stable in 5 of 5 seeds (the whole replay: 3),
+# every final policy collision-free. Scalarized with that window was less safe than with the whole replay
+# (docs/results/obstacle_velocity, "LM with λ on the newest transitions").
+LAMBDA_WINDOWS = {"scalarized": 0, "lagrangian": 65_536}
 # What lambda steps on: "cost", the sampled c - d (the published code); "qc", Q_c(s, a) - d (the
 # paper's text).
 LAMBDA_SIGNALS = ("cost", "qc")
@@ -399,10 +405,12 @@ class SACConfig:
     )
     # The replay holds the last 300,000 env steps, so a uniform batch's cost rate is that of policies up to
     # 300k env steps old: lambda goes on rising after the policy is safe and falls long after it is not.
-    lambda_window: int = field(
-        0,
+    # Each method's default is the window that met its targets over 5 seeds (LAMBDA_WINDOWS).
+    lambda_window: int | None = field(
+        None,
         "lambda steps on a batch drawn from the last N transitions written to the replay (the newest "
-        "policy's cost rate) instead of the whole replay; 0: the whole replay (the paper)",
+        "policy's cost rate) instead of the whole replay; 0: the whole replay (the paper); auto: the "
+        f"method's ({', '.join(f'{m} {w}' for m, w in LAMBDA_WINDOWS.items())})",
     )
     lambda_term_scale: float = field(
         1.0, "scale of the lambda term in the actor loss (the original LM code used 10)"
@@ -542,6 +550,12 @@ class SACConfig:
         last uniform rows, just before the cost rows. Lambda steps on the rows before them."""
         return int(round(self.obstacle_relabel_fraction * batch_size))
 
+    @property
+    def lambda_window_size(self) -> int:
+        """The transitions lambda's batch is drawn from the newest of: ``lambda_window``, or the method's
+        (``LAMBDA_WINDOWS``) where it is None; 0: the update's uniform rows of the whole replay."""
+        return LAMBDA_WINDOWS[self.method] if self.lambda_window is None else self.lambda_window
+
     def lambda_batch_rows(self, batch_size: int) -> int:
         """The leading rows of a batch that lambda steps on: uniform draws, not relabelled."""
         return batch_size - self.cost_batch_rows(batch_size) - self.relabel_batch_rows(batch_size)
@@ -638,7 +652,8 @@ class SACConfig:
         fraction = _check_number(self, "cost_batch_fraction", nonneg=True)
         _check(fraction < 1, "cost_batch_fraction", f"must be in [0, 1), got {fraction}")
         _check_int(self, "cost_batch_candidates", 1)
-        _check_int(self, "lambda_window", 0)
+        if self.lambda_window is not None:
+            _check_int(self, "lambda_window", 0)
         rows = self.cost_batch_rows(self.batch_size)
         _check(
             rows < self.batch_size,
@@ -976,6 +991,7 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
         "lambda_clock": "update",  # files from before the env-step clock existed (0.1)
         "cost_critic_bound": False,  # files from before the bound existed (added during 0.5, off then)
         "entropy_units": "action",  # the default before 0.7
+        "lambda_window": 0,  # files from before the field existed (0.8 and earlier)
     },
     "train": {"early_env_steps": 0},  # files from before the early phase existed (0.4 and earlier)
     "env": {"observe_obstacle_velocity": False},  # files from before the field existed (0.8 and earlier)

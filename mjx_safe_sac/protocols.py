@@ -37,6 +37,7 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             "lambda_min": None,
             "cost_critic_bound": False,  # the original's cost critic was unclipped
             "scalarized_penalty": "hazard",  # Eq. 10: lambda Q_c only on the rows that entered H
+            "lambda_window": 0,  # lambda on the replay's uniform batch, for both methods
         },
         "env": {
             # EE within 0.03 m of the nearest vertex of a radius-0.08 m sphere mesh around the target

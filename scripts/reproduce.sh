@@ -26,7 +26,8 @@ FIGURES=${FIGURES:-docs/results}
 DRY_RUN=0
 
 # The defaults of older versions, restored under today's code.
-V09=(--observe-obstacle-velocity false)  # 0.9 and before: the paper's observation, before 0.10's velocity
+V010=(--lambda-window 0)  # 0.10 and before: LM's lambda on the whole replay, before 0.11's window
+V09=(--observe-obstacle-velocity false "${V010[@]}")  # 0.9 and before: the paper's observation, before 0.10's velocity
 V06=(--entropy-units action "${V09[@]}")  # 0.6: before 0.7's entropy relative to the uniform policy
 V05=(--entropy-units action --cost-critic-bound false "${V09[@]}")  # 0.5: before 0.6's bounded cost critic
 V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's start, before 0.5's safe start
@@ -75,7 +76,7 @@ experiment() {  # DIR ARGS...: python -m mjx_safe_sac.experiments ARGS --out DIR
 
 plots() { run "$PY" -m mjx_safe_sac.plots "$@"; }
 
-# -- Today's defaults (0.10) against the paper ---------------------------------------------------------
+# -- Today's defaults (0.11) against the paper ---------------------------------------------------------
 
 exp_default_run() {  # the default run: python train.py (seed 0, 64 envs, 3M env steps), eval.py, competence
     local dir=$ROOT/default_run
@@ -88,10 +89,18 @@ exp_default_run() {  # the default run: python train.py (seed 0, 64 envs, 3M env
     run "$PY" -m mjx_safe_sac.evaluation.competence "$dir" --out "$FIGURES/default_run"
 }
 
-exp_obstacle_velocity() {  # both methods, 5 seeds, on today's defaults (the obstacle's velocity observed), one
-    # experiment per method as they ran; against them: schedules/defaults and scalarized_penalty/defaults_lagrangian
+exp_obstacle_velocity() {  # both methods, 5 seeds, the obstacle's velocity observed, one experiment per method
+    # as they ran (LM on 0.10's whole replay: V010); against them: schedules/defaults and
+    # scalarized_penalty/defaults_lagrangian. Then LM on today's defaults (the newest 65,536 transitions), a
+    # shorter window, and scalarized with LM's window.
     experiment "$ROOT/obstacle_velocity/scalarized" compare --methods scalarized --seeds 5
-    experiment "$ROOT/obstacle_velocity/lagrangian" compare --methods lagrangian --seeds 5
+    experiment "$ROOT/obstacle_velocity/lagrangian" compare --methods lagrangian --seeds 5 "${V010[@]}"
+    experiment "$ROOT/obstacle_velocity/lagrangian_window64k" compare --methods lagrangian --seeds 5
+    experiment "$ROOT/obstacle_velocity/lagrangian_window16k" compare --methods lagrangian --seeds 5 \
+        --lambda-window 16384
+    experiment "$ROOT/obstacle_velocity/scalarized_window64k" compare --methods scalarized --seeds 5 \
+        --lambda-window 65536
+    competence_reports obstacle_velocity lagrangian_window64k lagrangian_window16k scalarized_window64k
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/obstacle_velocity/scalarized" \
         "$ROOT/obstacle_velocity/lagrangian" --out "$FIGURES/obstacle_velocity/defaults"
     run "$PY" -m mjx_safe_sac.evaluation.goal_critic "$ROOT/obstacle_velocity/scalarized" \
@@ -174,11 +183,11 @@ exp_scalarized_penalty() {  # lambda Q_c on every row of the scalarized actor lo
         --scalarized-penalty all "${V09[@]}"
     experiment "$ROOT/scalarized_penalty/defaults_lagrangian" compare --methods lagrangian --seeds 5 "${V09[@]}"
     experiment "$ROOT/scalarized_penalty/window_scalarized" compare --methods scalarized --seeds 5 \
-        --lambda-window 16384 "${V09[@]}"
+        "${V09[@]}" --lambda-window 16384
     experiment "$ROOT/scalarized_penalty/window_lagrangian" compare --methods lagrangian --seeds 5 \
-        --lambda-window 16384 "${V09[@]}"
+        "${V09[@]}" --lambda-window 16384
     experiment "$ROOT/scalarized_penalty/all_window_scalarized" compare --methods scalarized --seeds 5 \
-        --scalarized-penalty all --lambda-window 16384 "${V09[@]}"
+        --scalarized-penalty all "${V09[@]}" --lambda-window 16384
     competence_reports scalarized_penalty all_scalarized defaults_lagrangian window_scalarized window_lagrangian \
         all_window_scalarized
 }

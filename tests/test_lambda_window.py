@@ -2,6 +2,8 @@
 from them (across the ring's wrap), the update steps lambda on the batch it is given and nothing else, bad
 values are refused, and the real trainer runs with it."""
 
+import json
+
 import costly_start
 import jax
 import jax.numpy as jnp
@@ -89,3 +91,28 @@ def test_the_trainer_steps_lambda_on_the_window():
         runs[window] = float(state.agent.lagrange_multiplier)
     assert runs[0] > 0.0 and runs[64] > 0.0
     assert runs[0] != runs[64]
+
+
+def test_each_method_has_its_own_default_window():
+    """Unset, the window is the method's; a given one wins, 0 included; the paper protocol pins 0 for both;
+    a config.json from before the field existed reads 0 (it ran on the whole replay), one written since
+    keeps its unset value and so its method's window."""
+    from mjx_safe_sac import protocols
+    from mjx_safe_sac.config import LAMBDA_WINDOWS, Config
+
+    assert SACConfig().lambda_window is None
+    assert SACConfig(method="scalarized").lambda_window_size == LAMBDA_WINDOWS["scalarized"] == 0
+    assert SACConfig(method="lagrangian").lambda_window_size == LAMBDA_WINDOWS["lagrangian"] > 0
+    assert SACConfig(method="lagrangian", lambda_window=0).lambda_window_size == 0
+    assert SACConfig(method="scalarized", lambda_window=512).lambda_window_size == 512
+    for method in ("scalarized", "lagrangian"):
+        paper = protocols.apply(Config(sac=SACConfig(method=method)), "paper")
+        assert paper.sac.lambda_window_size == 0
+    lm = Config(sac=SACConfig(method="lagrangian"))
+    assert (
+        Config.from_dict(json.loads(json.dumps(lm.to_dict()))).sac.lambda_window_size
+        == LAMBDA_WINDOWS["lagrangian"]
+    )
+    old = lm.to_dict()
+    del old["sac"]["lambda_window"]
+    assert Config.from_dict(old).sac.lambda_window_size == 0

@@ -163,7 +163,7 @@ def make_trainer(cfg: Config) -> Trainer:
     cost_rows = sac.cost_batch_rows(local_batch)  # 0: uniform batches
     relabel_rows = sac.relabel_batch_rows(local_batch)  # 0: no counterfactual obstacle phases
     # Each device's shard holds its own envs' transitions, so its share of the window is the newest of those.
-    lambda_window = -(-sac.lambda_window // n_devices)  # 0: lambda steps on the batch's uniform rows
+    lambda_window = -(-sac.lambda_window_size // n_devices)  # 0: lambda steps on the batch's uniform rows
     # The rows given other obstacle phases: the last uniform ones, just before any cost rows.
     relabelled = slice(local_batch - cost_rows - relabel_rows, local_batch - cost_rows)
     # A path's period to draw phases from; random motion has none (relabel.encounters instead).
