@@ -358,24 +358,21 @@ exp_per_link() {  # one lambda for the arm against one per point of L
     plots "$ROOT/per_link" --episodes 10000 --out "$FIGURES/per_link"
 }
 
+trained_generalisation() {  # NAME TASK RECORD: TASK's 4 seeds to 10,000 episodes, every variant; the
+    # experiment's record and tables copied to FIGURES/NAME/RECORD, competence per seed in FIGURES/NAME/defaults
+    local name=$1 task=$2 record=$3
+    experiment "$ROOT/$name" generalisation --seeds 4 --train-tasks "$task" --episodes 10000 --total-steps 1500000
+    run mkdir -p "$FIGURES/$name/defaults"
+    run cp "$ROOT/$name/experiment.json" "$ROOT/$name/generalisation".* "$FIGURES/$name/$record"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/$name" --out "$FIGURES/$name/defaults"
+}
+
 exp_generalisation_motion() {  # random_motion at the defaults, 4 seeds, every variant; competence per seed
-    experiment "$ROOT/generalisation_motion" generalisation --seeds 4 --train-tasks random_motion \
-        --episodes 10000 --total-steps 1500000
-    run mkdir -p "$FIGURES/generalisation_motion/defaults"
-    run cp "$ROOT/generalisation_motion/experiment.json" "$ROOT/generalisation_motion/generalisation".* \
-        "$FIGURES/generalisation_motion/defaults/"
-    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_motion" \
-        --out "$FIGURES/generalisation_motion/defaults"
+    trained_generalisation generalisation_motion random_motion defaults/
 }
 
 exp_generalisation_goal() {  # random_motion's legs in a box around the goal (timed entry), 4 seeds, every variant
-    experiment "$ROOT/generalisation_goal" generalisation --seeds 4 --train-tasks random_motion_goal \
-        --episodes 10000 --total-steps 1500000
-    run mkdir -p "$FIGURES/generalisation_goal/defaults"
-    run cp "$ROOT/generalisation_goal/experiment.json" "$ROOT/generalisation_goal/generalisation".* \
-        "$FIGURES/generalisation_goal/"
-    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_goal" \
-        --out "$FIGURES/generalisation_goal/defaults"
+    trained_generalisation generalisation_goal random_motion_goal ""
 }
 
 # -- Measured on the 0.3 defaults (= 0.4's at 64 envs; entropy in action units) -------------------------
