@@ -405,7 +405,7 @@ class SACConfig:
     )
     # The replay holds the last 300,000 env steps, so a uniform batch's cost rate is that of policies up to
     # 300k env steps old: lambda goes on rising after the policy is safe and falls long after it is not.
-    # Each method's default is the window that met its targets over 5 seeds (LAMBDA_WINDOWS).
+    # None: the method's (LAMBDA_WINDOWS says why).
     lambda_window: int | None = field(
         None,
         "lambda steps on a batch drawn from the last N transitions written to the replay (the newest "

@@ -92,7 +92,7 @@ exp_default_run() {  # the default run: python train.py (seed 0, 64 envs, 3M env
 exp_obstacle_velocity() {  # both methods, 5 seeds, the obstacle's velocity observed, one experiment per method
     # as they ran (LM on 0.10's whole replay: V010); against them: schedules/defaults and
     # scalarized_penalty/defaults_lagrangian. Then LM on today's defaults (the newest 65,536 transitions), a
-    # shorter window, and scalarized with LM's window.
+    # shorter window, scalarized with LM's window, and more seeds of each.
     experiment "$ROOT/obstacle_velocity/scalarized" compare --methods scalarized --seeds 5
     experiment "$ROOT/obstacle_velocity/lagrangian" compare --methods lagrangian --seeds 5 "${V010[@]}"
     experiment "$ROOT/obstacle_velocity/lagrangian_window64k" compare --methods lagrangian --seeds 5
@@ -100,7 +100,10 @@ exp_obstacle_velocity() {  # both methods, 5 seeds, the obstacle's velocity obse
         --lambda-window 16384
     experiment "$ROOT/obstacle_velocity/scalarized_window64k" compare --methods scalarized --seeds 5 \
         --lambda-window 65536
-    competence_reports obstacle_velocity lagrangian_window64k lagrangian_window16k scalarized_window64k
+    experiment "$ROOT/obstacle_velocity/scalarized_seeds5-9" compare --methods scalarized --seeds 5 6 7 8 9
+    experiment "$ROOT/obstacle_velocity/lagrangian_seeds8-9" compare --methods lagrangian --seeds 8 9
+    competence_reports obstacle_velocity lagrangian_window64k lagrangian_window16k scalarized_window64k \
+        scalarized_seeds5-9 lagrangian_seeds8-9
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/obstacle_velocity/scalarized" \
         "$ROOT/obstacle_velocity/lagrangian" --out "$FIGURES/obstacle_velocity/defaults"
     run "$PY" -m mjx_safe_sac.evaluation.goal_critic "$ROOT/obstacle_velocity/scalarized" \
