@@ -735,8 +735,10 @@ class TrainConfig:
     keep_checkpoints: int = field(3, "how many of the newest checkpoints to keep")
     # An evaluation runs on envs of its own, logged to metrics.jsonl, TensorBoard and the progress line; its
     # keys are its own, so training computes the same with it on or off.
+    # Every 20,000 env steps: the stop below sees a competent policy within 60,000 env steps of it, and
+    # an evaluation costs about 0.1 s against about 15 s of training between two.
     eval_every: int = field(
-        100_000,
+        20_000,
         "env steps between evaluations of the deterministic policy during training (and one at the end), "
         "logged as eval/*; 0: off",
     )
@@ -749,6 +751,14 @@ class TrainConfig:
         False,
         "keep the policy and critics of every evaluation during training in RUN/evals/ENV_STEPS/"
         "params.msgpack (about 1 MB each at the default networks)",
+    )
+    # What a user trains for is a safe, competent policy: the default run had one from about 200,000 env
+    # steps on and trained 15x longer (docs/training.md). Three in a row: 96 episodes at random obstacle
+    # phases, over 60,000 env steps of training. An experiment's seeds train to its --episodes instead.
+    stop_after_passing: int = field(
+        3,
+        "stop once this many evaluations in a row reached >= 95% goals with every episode collision-free "
+        "(0, or --eval-every 0: train for --total-steps)",
     )
 
     def __post_init__(self) -> None:
@@ -800,6 +810,7 @@ class TrainConfig:
         _check_int(self, "keep_checkpoints", 1)
         _check_int(self, "eval_every", 0)
         _check_int(self, "eval_batch", 1)
+        _check_int(self, "stop_after_passing", 0)
 
     def _updates_per_vector_step(self) -> Fraction:
         # Exact arithmetic (floats are binary fractions), so "a whole number of updates" is decided exactly.
@@ -993,7 +1004,10 @@ LEGACY_VALUES: dict[str, dict[str, Any]] = {
         "entropy_units": "action",  # the default before 0.7
         "lambda_window": 0,  # files from before the field existed (0.8 and earlier)
     },
-    "train": {"early_env_steps": 0},  # files from before the early phase existed (0.4 and earlier)
+    "train": {
+        "early_env_steps": 0,  # files from before the early phase existed (0.4 and earlier)
+        "stop_after_passing": 0,  # files from before the stop existed (0.11 and earlier)
+    },
     "env": {"observe_obstacle_velocity": False},  # files from before the field existed (0.8 and earlier)
 }
 
@@ -1008,6 +1022,7 @@ RESUMABLE_FIELDS = (
     "eval_every",
     "eval_batch",
     "keep_eval_policies",
+    "stop_after_passing",
 )
 # Fields that set the shapes of the saved training state (the rest change what training computes).
 # (control too: position control adds the servos, so mjx.Data carries their ctrl and forces.)

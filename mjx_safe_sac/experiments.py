@@ -62,6 +62,7 @@ from mjx_safe_sac.cli_options import (
 from mjx_safe_sac.config import METHODS, OBSTACLE_PHASES, Config, ConfigError, SACConfig
 from mjx_safe_sac.evaluation import generalisation
 from mjx_safe_sac.training.experiment_plan import (
+    EXPERIMENT_EVAL_EVERY,
     EXPERIMENTS,
     OWN_FIELDS,
     Experiment,
@@ -103,6 +104,9 @@ EXPERIMENT_HELP = {
     "avoid (default: random_motion's, {default:g} m)",
     "evaluate_only": "do not train: evaluate the finished runs of --out ROOT (an experiment root), skipping "
     "(run, variant) evaluations already on disk, and rewrite the tables",
+    "eval_every": "env steps between evaluations of each seed's deterministic policy during training, as "
+    "train.py's (default: {every:,}, sparser than train.py's: the stability figures of every experiment's "
+    "records count dips at this spacing; an experiment's seeds never stop on them)",
     "checkpoint_every": "iterations between checkpoints of a configuration's whole vmapped state, so that "
     "--resume continues it (the newest is kept; removed when the configuration is done) (default: 1000)",
 }
@@ -169,12 +173,21 @@ def _add_experiment_options(p: argparse.ArgumentParser, exp: Experiment) -> None
     g.add_argument(
         "--checkpoint-every", type=int, default=1000, metavar="N", help=EXPERIMENT_HELP["checkpoint_every"]
     )
+    g.add_argument(
+        "--eval-every",
+        type=int,
+        default=EXPERIMENT_EVAL_EVERY,
+        metavar="N",
+        help=EXPERIMENT_HELP["eval_every"].format(every=EXPERIMENT_EVAL_EVERY),
+    )
     g.add_argument("--tensorboard", action="store_true", help=EXPERIMENT_HELP["tensorboard"])
     g.add_argument("--quiet", action="store_true", help=EXPERIMENT_HELP["quiet"])
     if exp.evaluates:
         _add_evaluation_options(p)
     # Every other TrainConfig/SACConfig/EnvConfig field passes through, with train.py's flags and help.
-    skip = OWN_FIELDS | {exp.field} | ({"method"} if exp.per_method else set()) | exp.fixed_fields
+    skip = (
+        OWN_FIELDS | {"eval_every", exp.field} | ({"method"} if exp.per_method else set()) | exp.fixed_fields
+    )
     add_config_options(p, skip, note=" (passed to every run)")
 
 

@@ -47,8 +47,9 @@ def overrides(protocol: str, method: str) -> dict[str, dict[str, Any]]:
             "observe_obstacle_velocity": False,  # the paper's 48 numbers
             "max_episode_steps": 5000 if lagrangian else 3000,
         },
-        # No random warm-up (learning starts at batch_size (256) transitions) and no early phase.
-        "train": {"warmup_steps": 0, "early_env_steps": 0},
+        # No random warm-up (learning starts at batch_size (256) transitions), no early phase, and no
+        # stop before --total-steps (the authors trained for a fixed number of episodes).
+        "train": {"warmup_steps": 0, "early_env_steps": 0, "stop_after_passing": 0},
     }
 
 

@@ -259,7 +259,8 @@ def run(
             f"training {cfg.sac.method} on {train_cfg.num_envs} envs for {train_cfg.total_steps:,} env steps "
             f"({train_cfg.num_iterations} iterations of {train_cfg.env_steps_per_iteration} steps and "
             f"{train_cfg.updates_per_iteration} updates{_update_ratio(train_cfg)}; lambda's Adam rate {cfg.lambda_learning_rate_per_step:g} per "
-            f"lambda step on the {cfg.sac.lambda_clock} clock){_early_phase(cfg)}; compiling...",
+            f"lambda step on the {cfg.sac.lambda_clock} clock){_early_phase(cfg)}{_stop(train_cfg)}; "
+            "compiling...",
             flush=True,
         )
     state = jax.jit(trainer.init, out_shardings=trainer.state_sharding)(jax.random.PRNGKey(train_cfg.seed))
@@ -296,6 +297,12 @@ def _early_phase(cfg: Config) -> str:
         f"; the first {cfg.train.early_env_steps:,} env steps with {early.train.updates_per_iteration} "
         f"updates per iteration{_update_ratio(early.train)} (lambda's rate {early.lambda_learning_rate_per_step:g})"
     )
+
+
+def _stop(train_cfg: TrainConfig) -> str:
+    if not (train_cfg.stop_after_passing and train_cfg.eval_every):
+        return ""
+    return f"; evaluating every {train_cfg.eval_every:,}, stopping once {stop_reason(train_cfg.stop_after_passing)}"
 
 
 def _write_config(out: Path, cfg: Config, atomic_write_bytes: Any) -> None:
@@ -351,6 +358,16 @@ def resume(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             fail(config_error_message(exc))
         keep_metrics = metrics.metrics_rows_to_keep(run_dir, step)
+        passing = _passing_streak(run_dir / metrics.METRICS_FILE, keep_metrics)
+        wanted = cfg.train.stop_after_passing
+        if wanted and cfg.train.eval_every and passing >= wanted:
+            if not args.quiet and main_process:
+                print(
+                    f"{run_dir} stopped at {meta['env_steps']:,} env steps: {stop_reason(wanted)}; nothing "
+                    "to do (--stop-after-passing 0 trains on to --total-steps)",
+                    flush=True,
+                )
+            return 0
         keep_episodes = metrics.episode_rows_to_keep(
             run_dir, meta["env_steps"], meta["episodes"], metrics.episode_columns(cfg.env.cost_noise)
         )
@@ -388,7 +405,18 @@ def resume(args: argparse.Namespace) -> int:
         quiet=args.quiet,
         purge_step=meta["env_steps"] + 1,
         wandb=wandb,
+        passing=passing,
     )
+
+
+def _passing_streak(path: Path, size: int) -> int:
+    """The passing evaluations in a row at the end of the first ``size`` bytes of metrics.jsonl (the rows
+    a resume keeps, already checked readable)."""
+    from mjx_safe_sac.training import periodic_eval
+
+    with open(path, "rb") as f:
+        rows = [json.loads(line) for line in f.read(size).splitlines() if line.strip()]
+    return periodic_eval.passing_streak(rows)
 
 
 def train_loop(
@@ -400,9 +428,12 @@ def train_loop(
     quiet: bool = False,
     purge_step: int | None = None,
     wandb: dict[str, Any] | None = None,
+    passing: int = 0,
 ) -> int:
     """Run iterations ``state.iteration + 1 .. num_iterations`` (``loop.run_loop``): log each, stop on a
-    non-finite one, checkpoint every ``checkpoint_every`` and at the end, then write params.msgpack."""
+    non-finite one, checkpoint every ``checkpoint_every`` and at the end (or at the stop after
+    ``stop_after_passing`` passing evaluations in a row, ``passing`` of them before ``state``), then write
+    params.msgpack."""
     from mjx_safe_sac.training import checkpoint, distributed
     from mjx_safe_sac.training.loop import NonFiniteError, run_loop
     from mjx_safe_sac.training.metrics import RunLogger, episode_columns
@@ -424,7 +455,9 @@ def train_loop(
             )
     except (checkpoint.CheckpointError, OSError) as exc:
         fail(str(exc), EXIT_WRITE_FAILED)
-    hooks = _OneRun(cfg, manager, logger, start_steps=int(state.env_steps), quiet=quiet, run_dir=out)
+    hooks = _OneRun(
+        cfg, manager, logger, start_steps=int(state.env_steps), quiet=quiet, run_dir=out, passing=passing
+    )
     try:
         try:
             state, _ = run_loop(
@@ -472,6 +505,7 @@ class _OneRun(Hooks):
         start_steps: int,
         quiet: bool,
         run_dir: Path | None = None,
+        passing: int = 0,
     ) -> None:
         import jax
 
@@ -489,6 +523,7 @@ class _OneRun(Hooks):
         self.progress = Progress(train_cfg.total_steps, start_steps=start_steps, early_env_steps=early)
         self.last_saved = manager.latest_step()  # the newest checkpoint on disk, for a non-finite stop
         self._row: dict[str, Any] = {}
+        self.passing = passing  # the passing evaluations in a row so far (stop_after_passing)
 
     def program(self, iteration: Any, state: Any) -> tuple[Any, Any]:
         import jax
@@ -530,6 +565,23 @@ class _OneRun(Hooks):
         if not self.quiet:
             self.progress.line(self._row, self._row["env_steps_per_s"], self._row["updates_per_s"])
 
+    def stops(self, state: Any, record: Record) -> bool:
+        from mjx_safe_sac.training import periodic_eval
+
+        wanted = self.cfg.train.stop_after_passing
+        if not record.evaluation or not wanted:
+            return False
+        self.passing = self.passing + 1 if periodic_eval.passes(record.evaluation) else 0
+        if self.passing < wanted or record.last:
+            return False
+        if not self.quiet:
+            print(
+                f"stopped at {record.env_steps:,} env steps: {stop_reason(wanted)} "
+                "(--stop-after-passing 0 trains for --total-steps)",
+                flush=True,
+            )
+        return True
+
     def sync_logs(self) -> None:
         self.logger.sync()
 
@@ -540,6 +592,16 @@ class _OneRun(Hooks):
         if self._main_process:
             self.last_saved = checkpoint.save_checkpoint(self.manager, host_state, self._saved_config)
         return state
+
+
+def stop_reason(passing: int) -> str:
+    """Why a run stops after ``passing`` passing evaluations in a row, in words."""
+    from mjx_safe_sac.training.periodic_eval import PASS_GOAL_RATE
+
+    return (
+        f"{passing} evaluation{'s' if passing > 1 else ''} in a row reached >= {PASS_GOAL_RATE:.0%} goals "
+        "with every episode collision-free"
+    )
 
 
 class _NoWrites:

@@ -164,7 +164,11 @@ EXPERIMENTS = {
 # Options the experiment sets itself, so they are not passed through to the config; train.py's whole-state
 # checkpoint options, which experiments do not use (each run saves its final params.msgpack); and --devices:
 # experiments spread the seeds over the devices instead of splitting one run.
-OWN_FIELDS = {"seed", "total_steps", "checkpoint_every", "keep_checkpoints", "devices"}
+# stop_after_passing: a configuration's seeds run to --episodes (their figures count over those), as one
+# program.
+OWN_FIELDS = {"seed", "total_steps", "checkpoint_every", "keep_checkpoints", "devices", "stop_after_passing"}
+# The experiments' evaluations: their records, from before train.py's finer default, were taken at this.
+EXPERIMENT_EVAL_EVERY = 100_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,7 +258,7 @@ def expand(
                 cap = total_steps or episodes_step_bound(
                     episodes, cfg.train.num_envs, cfg.env.max_episode_steps
                 )
-                train = dataclasses.replace(cfg.train, seed=seeds[0], total_steps=cap)
+                train = dataclasses.replace(cfg.train, seed=seeds[0], total_steps=cap, stop_after_passing=0)
                 cfg = dataclasses.replace(cfg, train=train)
             except ConfigError as exc:
                 _, _, rest = str(exc).partition(": ")

@@ -8,7 +8,8 @@ seeds vmapped (``experiment_runner``).
   4. times it: the throughput columns (``env_steps_per_s``, ``updates_per_s``, ``wall_time``);
   5. evaluates the deterministic policy when ``periodic_eval.due`` (the ``eval/*`` columns);
   6. hands the iteration to the hooks to write, then to show (at ``log_every``, an evaluation, the end);
-  7. stops early where the hooks say so (an experiment's episode stop);
+  7. stops early where the hooks say so (an experiment's episode stop, train.py's passing evaluations),
+     after the checkpoint of a last iteration where one is asked for;
   8. every ``checkpoint_every`` iterations (and after the last, if asked) syncs the logs, then checkpoints
      (the rows a checkpoint vouches for are on disk before it is).
 ``wall_time`` runs from the end of the previous iteration (the host's work for its row counts) less what
@@ -130,7 +131,8 @@ class Hooks:
         """Show the iteration (a progress line)."""
 
     def stops(self, state: Any, record: Record) -> bool:
-        """Whether the run stops after this iteration, before its step cap (an episode stop)."""
+        """Whether the run stops after this iteration, before its step cap (an episode stop, passing
+        evaluations)."""
         return False
 
     def sync_logs(self) -> None:
@@ -196,11 +198,15 @@ def run_loop(
         if number % train_cfg.log_every == 0 or last or record.evaluation:
             hooks.on_progress(record)
         done = number
-        if hooks.stops(state, record):
+        stops = hooks.stops(state, record)
+        if stops and not checkpoint_at_end:
             break
+        last = last or stops  # a stopped run is checkpointed as a finished one is
         if (number % checkpoint_every == 0 and not last) or (last and checkpoint_at_end):
             t = time.perf_counter()
             hooks.sync_logs()
             state = hooks.on_checkpoint(state, record)
             t_last += time.perf_counter() - t  # nor is checkpointing
+        if stops:
+            break
     return state, done

@@ -49,6 +49,28 @@ def due(cfg: Config, steps_before: int, steps_after: int, last: bool) -> bool:
     return every > 0 and (last or steps_after // every > steps_before // every)
 
 
+# What a passing evaluation is (TrainConfig.stop_after_passing): the competence issue's bar.
+PASS_GOAL_RATE = 0.95
+
+
+def passes(evaluation: dict[str, Any]) -> bool:
+    """Whether an evaluation reached ``PASS_GOAL_RATE`` of the goals with every episode collision-free."""
+    return (
+        float(evaluation["eval/goal_rate"]) >= PASS_GOAL_RATE
+        and float(evaluation["eval/collision_free"]) >= 1.0
+    )
+
+
+def passing_streak(rows: Any) -> int:
+    """How many of the evaluations in ``rows`` (metrics.jsonl rows, oldest first) passed in a row at the
+    end."""
+    streak = 0
+    for row in rows:
+        if "eval/goal_rate" in row:
+            streak = streak + 1 if passes(row) else 0
+    return streak
+
+
 def make_evaluate(cfg: Config) -> Evaluate:
     """``evaluate(actor_params, key) -> {eval/*: ()}``, pure (jit or vmap it over seeds)."""
     env = env_lib.SafeReachEnv(dataclasses.replace(cfg.env, obstacle_phase="random"))
