@@ -754,11 +754,16 @@ class TrainConfig:
     )
     # What a user trains for is a safe, competent policy: the default run had one from about 200,000 env
     # steps on and trained 15x longer (docs/training.md). Three in a row: 96 episodes at random obstacle
-    # phases, over 60,000 env steps of training. An experiment's seeds train to its --episodes instead.
+    # phases, over 40,000 env steps of training. An experiment's seeds train to its --episodes instead.
     stop_after_passing: int = field(
         3,
         "stop once this many evaluations in a row reached >= 95% goals with every episode collision-free "
-        "(0, or --eval-every 0: train for --total-steps)",
+        "and --stop-episode-length at most (0, or --eval-every 0: train for --total-steps)",
+    )
+    # Arriving, not waiting: the first policies to pass take 300-500 steps, waiting near the goal; the
+    # default run's final one 37 (docs/training.md).
+    stop_episode_length: int = field(
+        100, "the longest mean episode length, in steps, of an evaluation that lets a run stop"
     )
 
     def __post_init__(self) -> None:
@@ -811,6 +816,7 @@ class TrainConfig:
         _check_int(self, "eval_every", 0)
         _check_int(self, "eval_batch", 1)
         _check_int(self, "stop_after_passing", 0)
+        _check_int(self, "stop_episode_length", 1)
 
     def _updates_per_vector_step(self) -> Fraction:
         # Exact arithmetic (floats are binary fractions), so "a whole number of updates" is decided exactly.
@@ -1023,6 +1029,7 @@ RESUMABLE_FIELDS = (
     "eval_batch",
     "keep_eval_policies",
     "stop_after_passing",
+    "stop_episode_length",
 )
 # Fields that set the shapes of the saved training state (the rest change what training computes).
 # (control too: position control adds the servos, so mjx.Data carries their ctrl and forces.)

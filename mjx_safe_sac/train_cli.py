@@ -302,7 +302,7 @@ def _early_phase(cfg: Config) -> str:
 def _stop(train_cfg: TrainConfig) -> str:
     if not (train_cfg.stop_after_passing and train_cfg.eval_every):
         return ""
-    return f"; evaluating every {train_cfg.eval_every:,}, stopping once {stop_reason(train_cfg.stop_after_passing)}"
+    return f"; evaluating every {train_cfg.eval_every:,}, stopping once {stop_reason(train_cfg)}"
 
 
 def _write_config(out: Path, cfg: Config, atomic_write_bytes: Any) -> None:
@@ -358,12 +358,12 @@ def resume(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             fail(config_error_message(exc))
         keep_metrics = metrics.metrics_rows_to_keep(run_dir, step)
-        passing = _passing_streak(run_dir / metrics.METRICS_FILE, keep_metrics)
+        passing = _passing_streak(run_dir / metrics.METRICS_FILE, keep_metrics, cfg.train.stop_episode_length)
         wanted = cfg.train.stop_after_passing
         if wanted and cfg.train.eval_every and passing >= wanted:
             if not args.quiet and main_process:
                 print(
-                    f"{run_dir} stopped at {meta['env_steps']:,} env steps: {stop_reason(wanted)}; nothing "
+                    f"{run_dir} stopped at {meta['env_steps']:,} env steps: {stop_reason(cfg.train)}; nothing "
                     "to do (--stop-after-passing 0 trains on to --total-steps)",
                     flush=True,
                 )
@@ -409,14 +409,14 @@ def resume(args: argparse.Namespace) -> int:
     )
 
 
-def _passing_streak(path: Path, size: int) -> int:
+def _passing_streak(path: Path, size: int, max_length: float) -> int:
     """The passing evaluations in a row at the end of the first ``size`` bytes of metrics.jsonl (the rows
     a resume keeps, already checked readable)."""
     from mjx_safe_sac.training import periodic_eval
 
     with open(path, "rb") as f:
         rows = [json.loads(line) for line in f.read(size).splitlines() if line.strip()]
-    return periodic_eval.passing_streak(rows)
+    return periodic_eval.passing_streak(rows, max_length)
 
 
 def train_loop(
@@ -571,12 +571,13 @@ class _OneRun(Hooks):
         wanted = self.cfg.train.stop_after_passing
         if not record.evaluation or not wanted:
             return False
-        self.passing = self.passing + 1 if periodic_eval.passes(record.evaluation) else 0
+        passed = periodic_eval.passes(record.evaluation, self.cfg.train.stop_episode_length)
+        self.passing = self.passing + 1 if passed else 0
         if self.passing < wanted or record.last:
             return False
         if not self.quiet:
             print(
-                f"stopped at {record.env_steps:,} env steps: {stop_reason(wanted)} "
+                f"stopped at {record.env_steps:,} env steps: {stop_reason(self.cfg.train)} "
                 "(--stop-after-passing 0 trains for --total-steps)",
                 flush=True,
             )
@@ -594,13 +595,14 @@ class _OneRun(Hooks):
         return state
 
 
-def stop_reason(passing: int) -> str:
-    """Why a run stops after ``passing`` passing evaluations in a row, in words."""
+def stop_reason(train_cfg: TrainConfig) -> str:
+    """Why a run stops (``stop_after_passing`` passing evaluations in a row), in words."""
     from mjx_safe_sac.training.periodic_eval import PASS_GOAL_RATE
 
+    n = train_cfg.stop_after_passing
     return (
-        f"{passing} evaluation{'s' if passing > 1 else ''} in a row reached >= {PASS_GOAL_RATE:.0%} goals "
-        "with every episode collision-free"
+        f"{n} evaluation{'s' if n > 1 else ''} in a row reached >= {PASS_GOAL_RATE:.0%} goals with every "
+        f"episode collision-free in at most {train_cfg.stop_episode_length:,} steps per episode"
     )
 
 

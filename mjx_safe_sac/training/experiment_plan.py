@@ -164,9 +164,17 @@ EXPERIMENTS = {
 # Options the experiment sets itself, so they are not passed through to the config; train.py's whole-state
 # checkpoint options, which experiments do not use (each run saves its final params.msgpack); and --devices:
 # experiments spread the seeds over the devices instead of splitting one run.
-# stop_after_passing: a configuration's seeds run to --episodes (their figures count over those), as one
-# program.
-OWN_FIELDS = {"seed", "total_steps", "checkpoint_every", "keep_checkpoints", "devices", "stop_after_passing"}
+# The stop on passing evaluations: a configuration's seeds run to --episodes (their figures count over
+# those), as one program.
+OWN_FIELDS = {
+    "seed",
+    "total_steps",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "devices",
+    "stop_after_passing",
+    "stop_episode_length",
+}
 # The experiments' evaluations: their records, from before train.py's finer default, were taken at this.
 EXPERIMENT_EVAL_EVERY = 100_000
 

@@ -49,25 +49,28 @@ def due(cfg: Config, steps_before: int, steps_after: int, last: bool) -> bool:
     return every > 0 and (last or steps_after // every > steps_before // every)
 
 
-# What a passing evaluation is (TrainConfig.stop_after_passing): the competence issue's bar.
+# What a passing evaluation is (TrainConfig.stop_after_passing): the competence issue's bar, reached by a
+# policy that arrives rather than waits (TrainConfig.stop_episode_length).
 PASS_GOAL_RATE = 0.95
 
 
-def passes(evaluation: dict[str, Any]) -> bool:
-    """Whether an evaluation reached ``PASS_GOAL_RATE`` of the goals with every episode collision-free."""
+def passes(evaluation: dict[str, Any], max_length: float) -> bool:
+    """Whether an evaluation reached ``PASS_GOAL_RATE`` of the goals with every episode collision-free, in
+    a mean episode length of at most ``max_length`` steps."""
     return (
         float(evaluation["eval/goal_rate"]) >= PASS_GOAL_RATE
         and float(evaluation["eval/collision_free"]) >= 1.0
+        and float(evaluation["eval/episode_length"]) <= max_length
     )
 
 
-def passing_streak(rows: Any) -> int:
+def passing_streak(rows: Any, max_length: float) -> int:
     """How many of the evaluations in ``rows`` (metrics.jsonl rows, oldest first) passed in a row at the
     end."""
     streak = 0
     for row in rows:
         if "eval/goal_rate" in row:
-            streak = streak + 1 if passes(row) else 0
+            streak = streak + 1 if passes(row, max_length) else 0
     return streak
 
 
