@@ -174,7 +174,9 @@ def run_ours(seed: int, steps: int, work: Path) -> dict[str, Any]:
     from mjx_safe_sac.training.metrics import read_episodes, read_metrics
 
     base = Config()
-    cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, seed=seed, total_steps=steps))
+    # To the same env steps as OmniSafe's side: no stop on passing evaluations.
+    train = dataclasses.replace(base.train, seed=seed, total_steps=steps, stop_after_passing=0)
+    cfg = dataclasses.replace(base, train=train)
     start = time.perf_counter()
     run = mjx_safe_sac.train(cfg, out=work / f"ours-seed{seed}", tensorboard=False, quiet=True)
     train_s = time.perf_counter() - start

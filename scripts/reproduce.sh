@@ -26,6 +26,8 @@ FIGURES=${FIGURES:-docs/results}
 DRY_RUN=0
 
 # The defaults of older versions, restored under today's code.
+# train.py runs of 0.11 and before: to --total-steps, an evaluation every 100,000 env steps
+V011_RUN=(--stop-after-passing 0 --eval-every 100000)
 V010=(--lambda-window 0)  # 0.10 and before: LM's lambda on the whole replay, before 0.11's window
 V09=(--observe-obstacle-velocity false "${V010[@]}")  # 0.9 and before: the paper's observation, before 0.10's velocity
 V06=(--entropy-units action "${V09[@]}")  # 0.6: before 0.7's entropy relative to the uniform policy
@@ -78,15 +80,20 @@ plots() { run "$PY" -m mjx_safe_sac.plots "$@"; }
 
 # -- Today's defaults (0.11) against the paper ---------------------------------------------------------
 
-exp_default_run() {  # the default run: python train.py (seed 0, 64 envs, 3M env steps), eval.py, competence
-    local dir=$ROOT/default_run
-    if [[ -e $dir ]]; then
-        echo "reproduce: $dir exists, training skipped (python train.py --resume $dir continues a stopped run)"
-    else
-        run "$PY" train.py --out "$dir"
-    fi
-    run "$PY" eval.py "$dir"
-    run "$PY" -m mjx_safe_sac.evaluation.competence "$dir" --out "$FIGURES/default_run"
+exp_default_run() {  # the default run: python train.py (seeds 0-2, 64 envs, until their evaluations pass),
+    # eval.py, the competence report (the A/B beside 0.7's code: docs/results/default_run/README.md)
+    local dirs=() dir seed
+    for seed in 0 1 2; do
+        dir=$ROOT/default_run$([[ $seed == 0 ]] || echo "_seed$seed")
+        if [[ -e $dir ]]; then
+            echo "reproduce: $dir exists, training skipped (python train.py --resume $dir continues an interrupted run)"
+        else
+            run "$PY" train.py --seed "$seed" --out "$dir"
+        fi
+        run "$PY" eval.py "$dir"
+        dirs+=("$dir")
+    done
+    run "$PY" -m mjx_safe_sac.evaluation.competence "${dirs[@]}" --out "$FIGURES/default_run"
 }
 
 exp_obstacle_velocity() {  # both methods, 5 seeds, the obstacle's velocity observed, one experiment per method
@@ -158,7 +165,7 @@ exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early pha
     experiment "$ROOT/schedules/defaults_3m" compare --methods scalarized --seeds 5 --total-steps 3000320 \
         "${V09[@]}"
     competence_reports schedules defaults early153600 critic3e-4_actor1e-4 defaults_3m
-    run "$PY" train.py --learning-rate 3e-4 --actor-learning-rate 1e-4 "${V09[@]}" \
+    run "$PY" train.py --learning-rate 3e-4 --actor-learning-rate 1e-4 "${V09[@]}" "${V011_RUN[@]}" \
         --out "$ROOT/schedules/default_run_c3a1"
     run "$PY" eval.py "$ROOT/schedules/default_run_c3a1"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/schedules/default_run_c3a1" \
@@ -202,7 +209,8 @@ exp_goal_critic() {  # what stalls the deterministic policy: the critic's value 
     run "${gc[@]}" "$ROOT/schedules/defaults" "$ROOT/scalarized_penalty/defaults_lagrangian" \
         --out "$FIGURES/goal_critic/defaults"
     if [[ ! -e $snap ]]; then
-        run "$PY" train.py --seed 1 --total-steps 1500000 --eval-every 50000 --keep-eval-policies true "${V09[@]}" \
+        run "$PY" train.py --seed 1 --total-steps 1500000 "${V011_RUN[@]}" --eval-every 50000 \
+            --keep-eval-policies true "${V09[@]}" \
             --out "$snap"
     fi
     run "${gc[@]}" "$snap" --checkpoint eval:300032 --out "$FIGURES/goal_critic/snapshot_300032"
