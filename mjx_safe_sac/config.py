@@ -735,8 +735,8 @@ class TrainConfig:
     keep_checkpoints: int = field(3, "how many of the newest checkpoints to keep")
     # An evaluation runs on envs of its own, logged to metrics.jsonl, TensorBoard and the progress line; its
     # keys are its own, so training computes the same with it on or off.
-    # Every 20,000 env steps: the stop below sees a competent policy within 60,000 env steps of it, and
-    # an evaluation costs about 0.1 s against about 15 s of training between two.
+    # Every 20,000 env steps: the stop below sees a competent policy within 60,000 env steps of it, and an
+    # evaluation costs about 0.1 s against 2-20 s of training between two.
     eval_every: int = field(
         20_000,
         "env steps between evaluations of the deterministic policy during training (and one at the end), "
@@ -752,13 +752,14 @@ class TrainConfig:
         "keep the policy and critics of every evaluation during training in RUN/evals/ENV_STEPS/"
         "params.msgpack (about 1 MB each at the default networks)",
     )
-    # What a user trains for is a safe, competent policy: the default run had one from about 200,000 env
-    # steps on and trained 15x longer (docs/training.md). Three in a row: 96 episodes at random obstacle
-    # phases, over 40,000 env steps of training. An experiment's seeds train to its --episodes instead.
+    # What a user trains for is a safe, competent policy: 0.11's default run had one from about 500,000 env
+    # steps on and trained to 3M (docs/training.md). Three in a row: 96 episodes at random obstacle phases on
+    # three policies, as one evaluation can be a good one between dips. An experiment's seeds train to its
+    # --episodes instead.
     stop_after_passing: int = field(
         3,
-        "stop once this many evaluations in a row reached >= 95% goals with every episode collision-free "
-        "and --stop-episode-length at most (0, or --eval-every 0: train for --total-steps)",
+        "stop once this many evaluations in a row had a goal rate >= 0.95, every episode collision-free, in "
+        "at most --stop-episode-length steps per episode (0, or --eval-every 0: train for --total-steps)",
     )
     # Arriving, not waiting: the first policies to pass take 300-500 steps, waiting near the goal; the
     # default run's final one 37 (docs/training.md).

@@ -56,7 +56,7 @@ def test_a_run_stops_at_its_second_passing_evaluation(stopped) -> None:
     rows = read_metrics(stopped)
     evaluations = [r for r in rows if "eval/goal_rate" in r]
     assert [r["env_steps"] for r in evaluations] == [128, 256]
-    assert all(periodic_eval.passes(r) for r in evaluations)
+    assert all(periodic_eval.passes(r, 100) for r in evaluations)
     assert rows[-1]["env_steps"] == 256 and [r["iteration"] for r in rows] == [1, 2, 3, 4]
     # Stopped as a finished run ends: a checkpoint of its last iteration and the final parameters.
     assert sorted(p.name for p in (stopped / "checkpoints").iterdir()) == ["4"]
