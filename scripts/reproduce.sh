@@ -80,10 +80,10 @@ plots() { run "$PY" -m mjx_safe_sac.plots "$@"; }
 
 # -- Today's defaults (0.11) against the paper ---------------------------------------------------------
 
-exp_default_run() {  # the default run: python train.py (seeds 0-2, 64 envs, until their evaluations pass),
+exp_default_run() {  # the default run: python train.py (seeds 0-4, 64 envs, until their evaluations pass),
     # eval.py, the competence report (the A/B beside 0.7's code: docs/results/default_run/README.md)
     local dirs=() dir seed
-    for seed in 0 1 2; do
+    for seed in 0 1 2 3 4; do
         dir=$ROOT/default_run$([[ $seed == 0 ]] || echo "_seed$seed")
         if [[ -e $dir ]]; then
             echo "reproduce: $dir exists, training skipped (python train.py --resume $dir continues an interrupted run)"
