@@ -42,6 +42,8 @@ def parse_named(text: str, what: str) -> tuple[str, str]:
 
 
 def passes(row: dict, goal_rate: float) -> bool:
+    # periodic_eval.passes without its length bar, written out: importing the package here would set
+    # XLA_FLAGS in this process, which every checkout's train.py it starts would inherit.
     return row.get("eval/goal_rate", -1.0) >= goal_rate and row.get("eval/collision_free", 0.0) >= 1.0
 
 

@@ -761,8 +761,8 @@ class TrainConfig:
         "stop once this many evaluations in a row had a goal rate >= 0.95, every episode collision-free, in "
         "at most --stop-episode-length steps per episode (0, or --eval-every 0: train for --total-steps)",
     )
-    # Arriving, not waiting: the first policies to pass take 300-500 steps, waiting near the goal; the
-    # default run's final one 37 (docs/training.md).
+    # Arriving, not waiting: the first policies to reach every goal collision-free took 127-476 steps in the
+    # default run, waiting near the goal; its final one at 3M env steps takes 37 (docs/training.md).
     stop_episode_length: int = field(
         100, "the longest mean episode length, in steps, of an evaluation that lets a run stop"
     )
@@ -859,6 +859,11 @@ class TrainConfig:
     @property
     def num_iterations(self) -> int:
         return -(-self.total_steps // self.env_steps_per_iteration)
+
+    @property
+    def stops_on_evaluations(self) -> bool:
+        """Whether the run stops once ``stop_after_passing`` evaluations in a row passed (it has some)."""
+        return self.stop_after_passing > 0 and self.eval_every > 0
 
     def early_phase(self) -> TrainConfig | None:
         """The early phase's loop (None without one): ``early_env_steps_per_update`` in place of the ratio,

@@ -300,7 +300,7 @@ def _early_phase(cfg: Config) -> str:
 
 
 def _stop(train_cfg: TrainConfig) -> str:
-    if not (train_cfg.stop_after_passing and train_cfg.eval_every):
+    if not train_cfg.stops_on_evaluations:
         return ""
     return f"; evaluating every {train_cfg.eval_every:,}, stopping once {stop_reason(train_cfg)}"
 
@@ -359,8 +359,7 @@ def resume(args: argparse.Namespace) -> int:
             fail(config_error_message(exc))
         keep_metrics = metrics.metrics_rows_to_keep(run_dir, step)
         passing = _passing_streak(run_dir / metrics.METRICS_FILE, keep_metrics, cfg.train.stop_episode_length)
-        wanted = cfg.train.stop_after_passing
-        if wanted and cfg.train.eval_every and passing >= wanted:
+        if cfg.train.stops_on_evaluations and passing >= cfg.train.stop_after_passing:
             if not args.quiet and main_process:
                 print(
                     f"{run_dir} stopped at {meta['env_steps']:,} env steps: {stop_reason(cfg.train)}; nothing "
@@ -568,16 +567,17 @@ class _OneRun(Hooks):
     def stops(self, state: Any, record: Record) -> bool:
         from mjx_safe_sac.training import periodic_eval
 
-        wanted = self.cfg.train.stop_after_passing
-        if not record.evaluation or not wanted:
+        train_cfg = self.cfg.train
+        if not train_cfg.stops_on_evaluations:
             return False
-        passed = periodic_eval.passes(record.evaluation, self.cfg.train.stop_episode_length)
-        self.passing = self.passing + 1 if passed else 0
-        if self.passing < wanted or record.last:
+        self.passing = periodic_eval.streak_after(
+            self.passing, record.evaluation, train_cfg.stop_episode_length
+        )
+        if self.passing < train_cfg.stop_after_passing or record.last:
             return False
         if not self.quiet:
             print(
-                f"stopped at {record.env_steps:,} env steps: {stop_reason(self.cfg.train)} "
+                f"stopped at {record.env_steps:,} env steps: {stop_reason(train_cfg)} "
                 "(--stop-after-passing 0 trains for --total-steps)",
                 flush=True,
             )

@@ -43,6 +43,9 @@ def test_the_streak_is_the_last_run_of_passing_evaluations() -> None:
     assert periodic_eval.passing_streak([], 100) == 0
     train = TrainConfig()
     assert (train.stop_after_passing, train.stop_episode_length, train.eval_every) == (3, 100, 20_000)
+    assert train.stops_on_evaluations
+    assert not TrainConfig(eval_every=0).stops_on_evaluations  # no evaluations, nothing to stop on
+    assert not TrainConfig(stop_after_passing=0).stops_on_evaluations
 
 
 @pytest.fixture(scope="module")

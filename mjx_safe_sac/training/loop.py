@@ -199,10 +199,8 @@ def run_loop(
             hooks.on_progress(record)
         done = number
         stops = hooks.stops(state, record)
-        if stops and not checkpoint_at_end:
-            break
-        last = last or stops  # a stopped run is checkpointed as a finished one is
-        if (number % checkpoint_every == 0 and not last) or (last and checkpoint_at_end):
+        ends = last or stops  # a stopped run is checkpointed as a finished one is
+        if (number % checkpoint_every == 0 and not ends) or (ends and checkpoint_at_end):
             t = time.perf_counter()
             hooks.sync_logs()
             state = hooks.on_checkpoint(state, record)

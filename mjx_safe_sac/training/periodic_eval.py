@@ -64,13 +64,20 @@ def passes(evaluation: dict[str, Any], max_length: float) -> bool:
     )
 
 
+def streak_after(streak: int, row: dict[str, Any], max_length: float) -> int:
+    """The passing evaluations in a row after metrics row ``row``: one more if it holds a passing evaluation,
+    none if it holds a failing one, ``streak`` if it holds none."""
+    if "eval/goal_rate" not in row:
+        return streak
+    return streak + 1 if passes(row, max_length) else 0
+
+
 def passing_streak(rows: Any, max_length: float) -> int:
     """How many of the evaluations in ``rows`` (metrics.jsonl rows, oldest first) passed in a row at the
     end."""
     streak = 0
     for row in rows:
-        if "eval/goal_rate" in row:
-            streak = streak + 1 if passes(row, max_length) else 0
+        streak = streak_after(streak, row, max_length)
     return streak
 
 
