@@ -322,6 +322,34 @@ def test_update_order_matches_a_hand_ordered_update(setup):
     assert abs(float(got.lagrange_multiplier) - float(stale_lambda.lagrange_multiplier)) > 1e-5
 
 
+def test_losses_on_given_noise_equal_their_own_draw(setup):
+    """The update draws the three losses' policy noise in one vmapped call; each row must be what the
+    loss draws from its own key, and each loss's gradient and metrics on that row must equal the loss's on
+    the key to float32 rounding (the two are compiled as different programs)."""
+    agent, batch, _ = setup
+    fns = make_losses(CFG, make_networks(ACT, CFG.hidden_sizes))
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    noise = jax.jit(jax.vmap(lambda k: jax.random.normal(k, (B, ACT))))(keys)
+    for k, row in zip(keys, noise, strict=True):
+        np.testing.assert_array_equal(np.asarray(row), np.asarray(jax.random.normal(k, (B, ACT))))
+    k_critic, k_cost, k_actor = keys
+    critic_args = (agent.critic_params, agent.critic_target, agent.actor_params, batch, k_critic, CFG.alpha)
+    cost_args = (agent.cost_critic_params, agent.cost_critic_target, agent.actor_params, batch, k_cost)
+    actor_args = (
+        agent.actor_params, agent.critic_params, agent.cost_critic_params, agent.lagrange_multiplier,
+        batch, k_actor, CFG.alpha,
+    )  # fmt: skip
+    for name, args, row in (
+        ("critic", critic_args, 0),
+        ("cost_critic", cost_args, 1),
+        ("actor", actor_args, 2),
+    ):
+        by_key = jax.jit(jax.grad(fns[name], has_aux=True))(*args)
+        by_noise = jax.jit(jax.grad(fns[name], has_aux=True))(*args, noise[row])
+        for got, want in zip(jax.tree.leaves(by_noise), jax.tree.leaves(by_key), strict=True):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6, err_msg=name)
+
+
 def test_cost_critic_bound_clips_target_and_actor_qc(setup):
     """cost_critic_bound: the cost critic's TD target and the actor's Q_c clipped to [0, 1/(1-gamma)] (10
     here), against numpy, on networks scaled until their Q_c falls outside that range on both sides."""

@@ -43,7 +43,7 @@ from jax.flatten_util import ravel_pytree
 
 from mjx_safe_sac.agents import penalizers
 from mjx_safe_sac.agents.batch import Transition
-from mjx_safe_sac.agents.networks import Networks, make_networks, sample_action
+from mjx_safe_sac.agents.networks import Networks, make_networks, noisy_action, sample_action
 from mjx_safe_sac.config import SACConfig
 
 Params = Any
@@ -157,6 +157,11 @@ def make_losses(
     ``target_entropy``: the entropy the temperature loss holds the policy at (``Config.target_entropy``)."""
     qc_max = 1.0 / (1.0 - cfg.gamma)  # the value of a cost of 1 at every step (cost_critic_bound)
 
+    def policy_sample(actor_params: Params, obs: jax.Array, key: jax.Array, noise: jax.Array | None):
+        if noise is None:
+            return sample_action(nets.actor, actor_params, obs, key)
+        return noisy_action(nets.actor, actor_params, obs, noise)
+
     def critic_loss(
         critic_params: Params,
         critic_target: Params,
@@ -164,9 +169,10 @@ def make_losses(
         batch: Transition,
         key: jax.Array,
         alpha: jax.Array | None = None,
+        noise: jax.Array | None = None,
     ) -> tuple[jax.Array, dict]:
         alpha = cfg.alpha if alpha is None else alpha  # the update passes the temperature() it uses
-        next_action, next_log_prob = sample_action(nets.actor, actor_params, batch.next_obs, key)
+        next_action, next_log_prob = policy_sample(actor_params, batch.next_obs, key, noise)
         next_q = jnp.min(nets.critic.apply(critic_target, batch.next_obs, next_action), axis=0)
         next_log_prob = next_log_prob + log_prob_offset
         target = batch.reward + cfg.gamma * (1.0 - batch.terminal) * (next_q - alpha * next_log_prob)
@@ -175,9 +181,14 @@ def make_losses(
         return loss, {"critic_loss": loss, "q_mean": jnp.mean(q)}
 
     def cost_critic_loss(
-        cost_params: Params, cost_target: Params, actor_params: Params, batch: Transition, key: jax.Array
+        cost_params: Params,
+        cost_target: Params,
+        actor_params: Params,
+        batch: Transition,
+        key: jax.Array,
+        noise: jax.Array | None = None,
     ) -> tuple[jax.Array, dict]:
-        next_action, _ = sample_action(nets.actor, actor_params, batch.next_obs, key)
+        next_action, _ = policy_sample(actor_params, batch.next_obs, key, noise)
         next_qc = nets.cost_critic.apply(cost_target, batch.next_obs, next_action)  # (B,) or (B, 6)
         not_done = 1.0 - batch.terminal
         if cfg.per_link_lambda:
@@ -199,9 +210,10 @@ def make_losses(
         batch: Transition,
         key: jax.Array,
         alpha: jax.Array | None = None,
+        noise: jax.Array | None = None,
     ) -> tuple[jax.Array, dict]:
         alpha = cfg.alpha if alpha is None else alpha
-        action, log_prob = sample_action(nets.actor, actor_params, batch.obs, key)
+        action, log_prob = policy_sample(actor_params, batch.obs, key, noise)
         q = jnp.min(nets.critic.apply(critic_params, batch.obs, action), axis=0)
         qc = nets.cost_critic.apply(cost_params, batch.obs, action)
         if cfg.cost_critic_bound:  # no gradient towards values a 0/1 cost cannot have
@@ -307,17 +319,22 @@ def make_update(
     def update(
         agent: AgentState, batch: Transition, key: jax.Array, lambda_batch: Transition | None = None
     ) -> tuple[AgentState, dict]:
-        k_critic, k_cost, k_actor = jax.random.split(key, 3)
+        keys = jax.random.split(key, 3)
+        k_critic, k_cost, k_actor = keys
         alpha = temperature(cfg, agent)
+        # The three losses' policy noise in one draw: row i is jax.random.normal(keys[i]), exactly what the
+        # loss would draw from its key, but XLA:CPU runs one threefry loop for the three instead of one
+        # each, and no longer recomputes the normal inside the losses' fusions (docs/performance.md).
+        noise = jax.vmap(lambda k: jax.random.normal(k, (batch.reward.shape[0], action_size)))(keys)
 
         grads, critic_metrics = jax.grad(losses["critic"], has_aux=True)(
-            agent.critic_params, agent.critic_target, agent.actor_params, batch, k_critic, alpha
+            agent.critic_params, agent.critic_target, agent.actor_params, batch, k_critic, alpha, noise[0]
         )
         grads = mean(grads)
         critic_params, critic_opt = step(opts.network, agent.critic_params, agent.critic_opt, grads)
 
         grads, cost_metrics = jax.grad(losses["cost_critic"], has_aux=True)(
-            agent.cost_critic_params, agent.cost_critic_target, agent.actor_params, batch, k_cost
+            agent.cost_critic_params, agent.cost_critic_target, agent.actor_params, batch, k_cost, noise[1]
         )
         grads = mean(grads)
         cost_params, cost_opt = step(opts.network, agent.cost_critic_params, agent.cost_critic_opt, grads)
@@ -326,7 +343,14 @@ def make_update(
         cost_target = optax.incremental_update(cost_params, agent.cost_critic_target, cfg.tau)
 
         grads, actor_metrics = jax.grad(losses["actor"], has_aux=True)(
-            agent.actor_params, critic_params, cost_params, agent.lagrange_multiplier, batch, k_actor, alpha
+            agent.actor_params,
+            critic_params,
+            cost_params,
+            agent.lagrange_multiplier,
+            batch,
+            k_actor,
+            alpha,
+            noise[2],
         )
         grads = mean(grads)
         actor_params, actor_opt = step(opts.actor, agent.actor_params, agent.actor_opt, grads)

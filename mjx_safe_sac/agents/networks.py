@@ -97,9 +97,15 @@ def make_networks(
 
 def sample_action(actor: Actor, params: dict, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Reparameterized sample a = tanh(mean + std * eps) and its log-probability under the squashed policy."""
+    eps = jax.random.normal(key, (*obs.shape[:-1], actor.action_size), obs.dtype)
+    return noisy_action(actor, params, obs, eps)
+
+
+def noisy_action(actor: Actor, params: dict, obs: jax.Array, eps: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """sample_action with its standard-normal noise ``eps`` (..., action_size) given: the same action and
+    log-probability as sample_action(key) when eps = jax.random.normal(key, ...)."""
     mean, log_std = actor.apply(params, obs)
     std = jnp.exp(log_std)
-    eps = jax.random.normal(key, mean.shape, mean.dtype)
     pre_tanh = mean + std * eps
     gaussian_log_prob = -0.5 * (eps**2 + jnp.log(2 * jnp.pi)) - log_std
     # log(1 - tanh(u)^2) in a form that stays finite for large |u|.
