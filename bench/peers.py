@@ -59,7 +59,11 @@ def ours(num_envs, updates_per_step, fill, timed_iterations):
                         warmup_steps=warmup)
     sac = SACConfig(batch_size=BATCH, hidden_sizes=HIDDEN, learning_rate=LR, gamma=GAMMA, tau=TAU, alpha=ALPHA)
     trainer = make_trainer(Config(train=train, sac=sac))
-    iteration = jax.jit(trainer.iteration, donate_argnums=0)
+    # As train.py compiles it (xla_flags.iteration_compiler_options).
+    from mjx_safe_sac.xla_flags import iteration_compiler_options
+
+    options = iteration_compiler_options("kinematic")
+    iteration = jax.jit(trainer.iteration, donate_argnums=0, compiler_options=options)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     while True:  # until learning has started (and, for "full", the buffer is full), then one more
         state, metrics, _ = iteration(state)

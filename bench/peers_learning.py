@@ -73,7 +73,11 @@ def ours():
         (_, _, reached), _ = jax.lax.scan(body, (state, ones, 0.0 * ones), jax.random.split(k_act, EVAL_STEPS))
         return jnp.mean(reached)
 
-    iteration = jax.jit(trainer.iteration, donate_argnums=0)
+    # As train.py compiles it (xla_flags.iteration_compiler_options).
+    from mjx_safe_sac.xla_flags import iteration_compiler_options
+
+    options = iteration_compiler_options("kinematic")
+    iteration = jax.jit(trainer.iteration, donate_argnums=0, compiler_options=options)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(args["seed"]))
     eval_key = jax.random.PRNGKey(10_000 + args["seed"])
     train_seconds, next_eval = 0.0, args["eval_every"]

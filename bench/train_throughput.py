@@ -31,6 +31,7 @@ from mjx_safe_sac.agents.losses import init_agent, make_update
 from mjx_safe_sac.config import METHODS, Config, ConfigError
 from mjx_safe_sac.training import replay
 from mjx_safe_sac.training.train import make_trainer
+from mjx_safe_sac.xla_flags import iteration_compiler_options
 
 OBS, ACT = 48, 6
 
@@ -50,7 +51,9 @@ def timed(fn, *args, repeats: int = 5) -> float:
 def iteration_rate(cfg: Config, iterations: int) -> tuple[float, float]:
     """(env-steps/s, updates/s) of the jitted iteration, with the buffer already past learning_starts."""
     trainer = make_trainer(cfg)
-    iteration = jax.jit(trainer.iteration, donate_argnums=0)
+    # As train.py compiles it (xla_flags.iteration_compiler_options).
+    options = iteration_compiler_options(cfg.env.control)
+    iteration = jax.jit(trainer.iteration, donate_argnums=0, compiler_options=options)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     train_cfg = cfg.train
     warm = -(-max(train_cfg.warmup_steps, cfg.sac.batch_size) // train_cfg.env_steps_per_iteration) + 2

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn
 
+from mjx_safe_sac import xla_flags
 from mjx_safe_sac.cli_options import (
     OneLineParser,
     add_config_options,
@@ -515,6 +516,7 @@ class _OneRun(Hooks):
         self.run_dir = run_dir  # where the best evaluated policy goes (RUN_DIR/best)
         train_cfg = cfg.train
         self._programs: dict[Any, Any] = {}
+        self.compiler_options = xla_flags.iteration_compiler_options(cfg.env.control)
         self._evaluate = jax.jit(periodic_eval.make_evaluate(cfg)) if train_cfg.eval_every else None
         self._saved_config = cfg.to_dict()
         self._main_process = distributed.is_main_process()
@@ -530,7 +532,9 @@ class _OneRun(Hooks):
         if iteration not in self._programs:
             # Donating the state lets XLA update the replay buffer in place instead of copying it each
             # iteration.
-            self._programs[iteration] = jax.jit(iteration, donate_argnums=0)
+            self._programs[iteration] = jax.jit(
+                iteration, donate_argnums=0, compiler_options=self.compiler_options
+            )
         return self._programs[iteration], state
 
     def to_host(self, tree: Any) -> Any:

@@ -12,11 +12,17 @@ on a GPU machine they are CPU devices, which ``jax.devices()`` does not list (it
 
 Set ``MJX_SAFE_SAC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` exactly as you set it; a flag you set
 yourself, either way, is kept as you set it.
+
+A training iteration that never steps MJX (kinematic control, the default: ``envs/kinematics.py`` computes
+the arm's chain itself) compiles with the fusion emitters back on (``iteration_compiler_options``): its
+updates run 13-19% faster that way and the env step no slower (docs/performance.md). Position control's
+iteration steps ``mjx.step`` and keeps them off, and so does every program when the flag was yours.
 """
 
 from __future__ import annotations
 
 import os
+from typing import Any
 
 FUSION_EMITTERS_OFF = "--xla_cpu_use_fusion_emitters=false"
 OPT_OUT_VARIABLE = "MJX_SAFE_SAC_KEEP_XLA_FLAGS"
@@ -29,6 +35,21 @@ def usable_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # macOS, Windows
         return max(1, os.cpu_count() or 1)
+
+
+# Whether apply_xla_flags turned the fusion emitters off itself (so a program may turn them back on).
+_emitters_off_by_package = False
+
+
+def iteration_compiler_options(control: str) -> dict[str, Any]:
+    """``jax.jit(..., compiler_options=...)`` for a training iteration under ``control``: the fusion
+    emitters on where the program does not step MJX (``"kinematic"``) and the package, not the user, turned
+    them off; else none. A CPU option only: other backends get none."""
+    if control != "kinematic" or not _emitters_off_by_package:
+        return {}
+    import jax
+
+    return {"xla_cpu_use_fusion_emitters": True} if jax.default_backend() == "cpu" else {}
 
 
 def host_devices_flag() -> str:
@@ -54,6 +75,8 @@ def apply_xla_flags() -> bool:
     ]
     if added:
         os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
+    global _emitters_off_by_package
+    _emitters_off_by_package = _emitters_off_by_package or FUSION_EMITTERS_OFF in added
     if FUSION_EMITTERS_OFF in added:
         if backend_started():
             import warnings

@@ -104,3 +104,70 @@ def test_flag_is_in_effect(tmp_path: Path) -> None:
     default_options, default_kernels = compiled_with(tmp_path / "opt_out", **{OPT_OUT_VARIABLE: "1"})
     assert "xla_cpu_use_fusion_emitters" not in default_options, default_options
     assert kernels and default_kernels and kernels != default_kernels, (kernels, default_kernels)
+
+
+REPORT_OPTIONS = """
+import json, mjx_safe_sac
+from mjx_safe_sac.xla_flags import iteration_compiler_options
+print(json.dumps({c: iteration_compiler_options(c) for c in ("kinematic", "position")}))
+"""
+
+
+def test_kinematic_iterations_turn_the_emitters_back_on() -> None:
+    """Only where the package turned the emitters off, and only for a program that never steps MJX."""
+    on = {"xla_cpu_use_fusion_emitters": True}
+    assert json.loads(run_python(REPORT_OPTIONS)) == {"kinematic": on, "position": {}}
+    mine = json.loads(run_python(REPORT_OPTIONS, XLA_FLAGS=FUSION_EMITTERS_OFF))
+    assert mine == {"kinematic": {}, "position": {}}
+    assert json.loads(run_python(REPORT_OPTIONS, **{OPT_OUT_VARIABLE: "1"})) == {
+        "kinematic": {},
+        "position": {},
+    }
+
+
+COMPILE_WITH_OPTIONS = """
+import mjx_safe_sac, jax, jax.numpy as jnp
+from mjx_safe_sac.xla_flags import iteration_compiler_options
+f = jax.jit(lambda x: jnp.sin(x) * 2.0 + jnp.cos(x).sum(), compiler_options=iteration_compiler_options("kinematic"))
+f(jnp.ones((64, 8))).block_until_ready()
+print("compiled")
+"""
+
+
+def test_the_option_reaches_the_compiler(tmp_path: Path) -> None:
+    out = run_python(COMPILE_WITH_OPTIONS, XLA_FLAGS=f"--xla_dump_to={tmp_path}")
+    assert out == "compiled"
+    (options,) = tmp_path.glob("*jit__lambda.debug_options")
+    # The dump lists the options that differ from XLA's defaults: the package's "false" (which
+    # test_flag_is_in_effect finds there) is gone, overridden for this program back to the default, on.
+    lines = options.read_text().splitlines()
+    assert "xla_cpu_use_fusion_emitters: false" not in lines and "xla_dump_to" in options.read_text(), lines
+
+
+def test_iteration_computes_the_same_with_the_emitters_on() -> None:
+    """One training iteration with updates, compiled both ways from the same state: the same agent and
+    metrics to float32 rounding (the emitters change how elementwise ops are fused, not what they compute)."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    import mjx_safe_sac  # noqa: F401
+    from mjx_safe_sac.config import Config, SACConfig, TrainConfig
+    from mjx_safe_sac.training.train import make_trainer
+
+    cfg = Config(
+        sac=SACConfig(hidden_sizes=(32, 32), batch_size=64),
+        train=TrainConfig(num_envs=8, steps_per_iteration=8, updates_per_step=0.25, warmup_steps=256, seed=1),
+    )
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, buffer_size=4096, early_env_steps=0))
+    trainer = make_trainer(cfg)
+    off = jax.jit(trainer.iteration)
+    on = jax.jit(trainer.iteration, compiler_options={"xla_cpu_use_fusion_emitters": True})
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    for _ in range(6):  # past the warm-up, with a few updates done
+        state, _, _ = off(state)
+    (a, metrics_a, _), (b, metrics_b, _) = off(state), on(state)
+    assert float(metrics_a["learning"]) == 1.0
+    for x, y in zip(jax.tree.leaves((a, metrics_a)), jax.tree.leaves((b, metrics_b)), strict=True):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-5)

@@ -282,6 +282,15 @@ def device_sum(tree: Any, axis_name: str | None) -> Any:
     return tree if axis_name is None else _all_reduce(tree, jax.lax.psum, axis_name)
 
 
+def policy_noise(key: jax.Array, batch_size: int, action_size: int) -> jax.Array:
+    """The standard-normal noise of one update's three sampled actions (critic target, cost-critic target,
+    actor), (3, batch_size, action_size): row i is what loss i would draw from the i-th of
+    ``jax.random.split(key, 3)``. One vmapped draw, because XLA:CPU runs each draw as a loop with a cost
+    per call, and a draw inside a loss gets recomputed inside the fusions that read it."""
+    keys = jax.random.split(key, 3)
+    return jax.vmap(lambda k: jax.random.normal(k, (batch_size, action_size)))(keys)
+
+
 def make_update(
     cfg: SACConfig,
     action_size: int,
@@ -292,8 +301,9 @@ def make_update(
 ) -> Callable[[AgentState, Transition, jax.Array], tuple]:
     """One update: critic step, cost-critic step, soft target update, actor step, a temperature step
     (``alpha_auto`` only), and a lambda step on every ``lambda_update_every``-th update. Returns
-    ``update(agent, batch, key, lambda_batch=None) -> (agent, metrics)``; lambda steps on ``lambda_batch``
-    where one is given, else on ``batch``'s uniform rows. ``log_prob_offset``, ``target_entropy``: see
+    ``update(agent, batch, key, lambda_batch=None, noise=None) -> (agent, metrics)``; lambda steps on
+    ``lambda_batch`` where one is given, else on ``batch``'s uniform rows; ``noise`` is
+    ``policy_noise(key, ...)``, drawn here where not given. ``log_prob_offset``, ``target_entropy``: see
     make_losses.
 
     ``lambda_clock_scale``: the env steps one lambda step stands for (``Config.lambda_clock_scale``; the
@@ -317,15 +327,16 @@ def make_update(
         return optax.apply_updates(params, updates), opt_state
 
     def update(
-        agent: AgentState, batch: Transition, key: jax.Array, lambda_batch: Transition | None = None
+        agent: AgentState,
+        batch: Transition,
+        key: jax.Array,
+        lambda_batch: Transition | None = None,
+        noise: jax.Array | None = None,
     ) -> tuple[AgentState, dict]:
-        keys = jax.random.split(key, 3)
-        k_critic, k_cost, k_actor = keys
+        k_critic, k_cost, k_actor = jax.random.split(key, 3)
+        if noise is None:  # the same numbers the trainer draws ahead of its scan of updates
+            noise = policy_noise(key, batch.reward.shape[0], action_size)
         alpha = temperature(cfg, agent)
-        # The three losses' policy noise in one draw: row i is jax.random.normal(keys[i]), exactly what the
-        # loss would draw from its key, but XLA:CPU runs one threefry loop for the three instead of one
-        # each, and no longer recomputes the normal inside the losses' fusions (docs/performance.md).
-        noise = jax.vmap(lambda k: jax.random.normal(k, (batch.reward.shape[0], action_size)))(keys)
 
         grads, critic_metrics = jax.grad(losses["critic"], has_aux=True)(
             agent.critic_params, agent.critic_target, agent.actor_params, batch, k_critic, alpha, noise[0]

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from mjx_safe_sac import xla_flags
 from mjx_safe_sac.training.loop import Hooks, NonFiniteError, Record
 from mjx_safe_sac.training.metrics import CONFIG_FILE, EXPERIMENT_FILE, Pace, duration, eval_text
 
@@ -458,7 +459,10 @@ class _SeedGroup(Hooks):
         t = time.perf_counter()
         shardings = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
         # Donating the state lets XLA update the replay buffers in place instead of copying them.
-        lowered = jax.jit(jax.vmap(iteration), donate_argnums=0, **shardings).lower(state)
+        options = xla_flags.iteration_compiler_options(self.group.config.env.control)
+        lowered = jax.jit(jax.vmap(iteration), donate_argnums=0, compiler_options=options, **shardings).lower(
+            state
+        )
         self._program = lowered.compile()
         self.compile_s += time.perf_counter() - t  # not training time, nor the next iteration's
         self._compiled_for = (iteration, tuple(self.active))

@@ -60,7 +60,16 @@ def insert(buffer: ReplayBuffer, batch: Transition) -> ReplayBuffer:
 
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
     """Uniform sample (with replacement) over the filled slots only. Needs size > 0."""
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
+    return gather(buffer, sample_indices(buffer, key, batch_size))
+
+
+def sample_indices(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> jax.Array:
+    """The slots ``sample`` reads: (batch_size,) int32, uniform over the filled slots."""
+    return jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
+
+
+def gather(buffer: ReplayBuffer, idx: jax.Array) -> Transition:
+    """The transitions in slots ``idx``."""
     return jax.tree.map(lambda store: store[idx], buffer.data)
 
 

@@ -30,6 +30,7 @@ from mjx_safe_sac.agents.losses import (
     device_sum,
     init_agent,
     make_update,
+    policy_noise,
     softplus_beta,
 )
 from mjx_safe_sac.agents.networks import make_networks, sample_action
@@ -145,7 +146,7 @@ def device_mesh(num_devices: int) -> jax.sharding.Mesh:
 
 def make_trainer(cfg: Config) -> Trainer:
     """Build the pure ``init(key)`` and ``iteration(state)`` functions (not yet jitted: the caller jits
-    them, or vmaps them over seeds first).
+    them, or vmaps them over seeds first, with ``xla_flags.iteration_compiler_options``).
 
     With ``train.devices`` > 1 the run is data parallel under ``shard_map``: each device steps its
     ``num_envs / devices`` envs, writes its own replay shard, samples ``batch_size / devices`` per update,
@@ -250,7 +251,21 @@ def make_trainer(cfg: Config) -> Trainer:
             )
             return update(agent, batch, k_update, lambda_batch)
 
-        return jax.lax.scan(one_update, agent, jax.random.split(key, n_updates))
+        keys = jax.random.split(key, n_updates)
+        if cost_rows or relabel_rows or lambda_window:
+            return jax.lax.scan(one_update, agent, keys)
+        # Uniform batches: every update's slots and policy noise drawn before the scan, each from the key
+        # the update would draw it from (vmapped, so the same numbers), because XLA:CPU runs each draw as a
+        # loop with a fixed cost per call (docs/performance.md).
+        k_sample, k_update = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
+        slots = jax.vmap(lambda k: replay.sample_indices(buffer, k, local_batch))(k_sample)
+        noise = jax.vmap(lambda k: policy_noise(k, local_batch, action_size))(k_update)
+
+        def drawn_update(agent: AgentState, drawn: tuple) -> tuple[AgentState, dict]:
+            idx, k, eps = drawn
+            return update(agent, replay.gather(buffer, idx), k, noise=eps)
+
+        return jax.lax.scan(drawn_update, agent, (slots, k_update, noise))
 
     def local_iteration(ts: TrainState, n_updates: int, update: Callable) -> tuple[TrainState, dict, dict]:
         """One iteration on one device's share (all of it on one device)."""
