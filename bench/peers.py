@@ -216,7 +216,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
-    for module in ("brax", "stable_baselines3"):
+    runners = {CASES[name][0] for name in args.cases}
+    for module in [m for runner, m in (("brax", "brax"), ("sb3", "stable_baselines3")) if runner in runners]:
         try:
             __import__(module)
         except ImportError:
@@ -259,6 +260,12 @@ def main() -> None:
     out["repeats"] = repeats
     out["capacity"] = args.capacity
     out["machine"] = {"cpus": os.cpu_count(), "load_before": load_before, "load_after": os.getloadavg()}
+    rev = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True
+    )
+    out["code"] = rev.stdout.strip() or "unknown"
+    # A user's flags, if any: this process never imports the package, so it never adds its own here.
+    out["xla_flags"] = os.environ.get("XLA_FLAGS", "")
     print(f"load average before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))

@@ -5,7 +5,9 @@
 
 Prints, for the config at the given env count (the defaults, or a protocol's values for a method):
 env-steps/s and gradient updates/s of the whole iteration (collect + insert + updates), the same with
-updates off (collect only) and with collection amortized away (updates only); the FLOPs of one update
+updates off (collect only) and with collection amortized away (updates only), each compiled as train.py
+compiles it, and the full and updates-only ones again with the package's XLA flag alone (the fusion
+emitters off, as before 0.13) for the ratio in one run; the FLOPs of one update
 (XLA's own cost analysis of the compiled update, beside an analytic count of the dense layers) and the
 GFLOP/s that implies, next to two measured float32 matmul rates of this machine: a 1024x1024 matmul, and a
 chain of the update's own shape (batch x width @ width x width, the first hidden width); and the time of
@@ -18,7 +20,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import platform
 import statistics
+import subprocess
 import time
 
 import jax
@@ -34,6 +39,7 @@ from mjx_safe_sac.training.train import make_trainer
 from mjx_safe_sac.xla_flags import iteration_compiler_options
 
 OBS, ACT = 48, 6
+FULL, UPDATES = "full iteration", "updates-dominated (1 update per env step)"
 
 
 def timed(fn, *args, repeats: int = 5) -> float:
@@ -48,11 +54,12 @@ def timed(fn, *args, repeats: int = 5) -> float:
     return statistics.median(times)
 
 
-def iteration_rate(cfg: Config, iterations: int) -> tuple[float, float]:
-    """(env-steps/s, updates/s) of the jitted iteration, with the buffer already past learning_starts."""
+def iteration_rate(cfg: Config, iterations: int, emitters_off: bool = False) -> tuple[float, float]:
+    """(env-steps/s, updates/s) of the jitted iteration, with the buffer already past learning_starts;
+    compiled as train.py compiles it (xla_flags.iteration_compiler_options), or with the package's XLA flag
+    alone (``emitters_off``)."""
     trainer = make_trainer(cfg)
-    # As train.py compiles it (xla_flags.iteration_compiler_options).
-    options = iteration_compiler_options(cfg.env.control)
+    options = {} if emitters_off else iteration_compiler_options(cfg.env.control)
     iteration = jax.jit(trainer.iteration, donate_argnums=0, compiler_options=options)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     train_cfg = cfg.train
@@ -176,11 +183,11 @@ def main() -> None:
         parser.error(str(exc))
     train_cfg = base.train
     variants = {
-        "full iteration": base,
+        FULL: base,
         "collect only (no updates)": dataclasses.replace(
             base, train=dataclasses.replace(train_cfg, updates_per_step=0.0)
         ),
-        "updates-dominated (1 update per env step)": dataclasses.replace(
+        UPDATES: dataclasses.replace(
             base,
             train=dataclasses.replace(
                 train_cfg, steps_per_iteration=1, updates_per_step=float(args.num_envs)
@@ -202,16 +209,24 @@ def main() -> None:
         f"hidden {base.sac.hidden_sizes}, buffer {train_cfg.buffer_size:,}"
     )
     print(f"{'configuration':36s} {'env-steps/s':>12s} {'updates/s':>10s}")
-    for name, cfg in variants.items():
-        steps, updates = iteration_rate(cfg, args.iterations)
+    runs = [(name, cfg, False) for name, cfg in variants.items()]
+    if iteration_compiler_options(base.env.control):  # the same programs with the package's flag alone
+        runs += [(f"{name}, emitters off", variants[name], True) for name in (FULL, UPDATES)]
+    for name, cfg, emitters_off in runs:
+        steps, updates = iteration_rate(cfg, args.iterations, emitters_off)
         results[name] = {"env_steps_per_s": steps, "updates_per_s": updates}
         print(f"{name:36s} {steps:12,.0f} {updates:10,.1f}")
+    for name in (FULL, UPDATES):
+        if f"{name}, emitters off" in results:
+            ratio = results[name]["env_steps_per_s"] / results[f"{name}, emitters off"]["env_steps_per_s"]
+            results[f"{name}: emitters on / off"] = ratio
+            print(f"{name}: {ratio:.2f}x with the fusion emitters on")
 
     xla = update_flops(base)
     analytic = dense_flops(base)
     peak = matmul_gflops()
     chain = chain_gflops(base.sac.batch_size, base.sac.hidden_sizes[0])
-    updates_per_s = results["updates-dominated (1 update per env step)"]["updates_per_s"]
+    updates_per_s = results[UPDATES]["updates_per_s"]
     results.update(
         update_flops_xla=xla,
         update_flops_analytic=analytic,
@@ -240,6 +255,18 @@ def main() -> None:
         f"\nring buffer insert of {train_cfg.env_steps_per_iteration} transitions into {train_cfg.buffer_size:,}: "
         f"{inserts['10%'] * 1e3:.3f} ms at 10% full, {inserts['100%'] * 1e3:.3f} ms at 100% full"
     )
+    results["machine"] = {
+        "processor": platform.processor() or platform.machine(),
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "load_1min_at_end": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "jax": jax.__version__,
+    }
+    results["code"] = subprocess.run(
+        ["git", "rev-parse", "HEAD"],
+        cwd=os.path.dirname(os.path.abspath(__file__)),
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -161,7 +161,7 @@ def main() -> None:
         kind = re.sub(r"\.\d+$", "", name)
         by_kind[kind] += e["dur"]
         count[kind] += 1
-        by_role[roles.get(name, role(''))] += e["dur"]
+        by_role[roles.get(name, role(""))] += e["dur"]
     op_us = sum(by_kind.values()) / n
     print(
         f"{ms_per_update:.3f} ms per update (median of {args.repeats} scans of {args.updates}); ops' summed time "

@@ -151,7 +151,9 @@ def temperature(cfg: SACConfig, agent: AgentState) -> jax.Array:
 def make_losses(
     cfg: SACConfig, nets: Networks, log_prob_offset: float = 0.0, target_entropy: float = -6.0
 ) -> dict[str, Callable[..., tuple[jax.Array, dict]]]:
-    """The five losses as pure functions of (params being optimised, fixed inputs, batch, key).
+    """The five losses as pure functions of (params being optimised, fixed inputs, batch, key). The three
+    that sample actions also take ``noise`` (their last argument): the standard-normal draw of ``key`` that
+    they would otherwise make themselves, as ``policy_noise`` draws it for the update.
     ``log_prob_offset`` is added to every log pi the critic and actor losses use (``Config.log_prob_offset``:
     0 in action units); the reported entropy, and the temperature loss's, stay in action units.
     ``target_entropy``: the entropy the temperature loss holds the policy at (``Config.target_entropy``)."""
