@@ -145,6 +145,8 @@ exp_time_to_safe() {  # wall-clock to a safe, competent policy (the defaults aga
         --variant "lr3e-4_early16=--learning-rate 3e-4 --early-env-steps-per-update 16 ${V09[*]}" \
         --variant "early16=--early-env-steps-per-update 16 ${V09[*]}" --max-env-steps 600000 \
         --json "$FIGURES/time_to_safe/time_to_safe.json"
+    # Today's defaults (defaults_v013.json's v0.13 side; its v0.7 side: --checkout v0.7=<a worktree at 6b01383>)
+    run "$PY" bench/time_to_safe.py --seeds 3 --max-env-steps 600000 --json "$FIGURES/time_to_safe/defaults_v013.json"
     experiment "$ROOT/time_to_safe/lr1e-4_early16" compare --methods scalarized --seeds 5 \
         --early-env-steps-per-update 16 --total-steps 400000 --eval-every 50000 "${V09[@]}"
     experiment "$ROOT/time_to_safe/critic3e-4_actor1e-4_early16" compare --methods scalarized --seeds 5 \
