@@ -14,9 +14,10 @@ Set ``MJX_SAFE_SAC_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` exactly as you set 
 yourself, either way, is kept as you set it.
 
 A training iteration that never steps MJX (kinematic control, the default: ``envs/kinematics.py`` computes
-the arm's chain itself) compiles with the fusion emitters back on (``iteration_compiler_options``): its
-updates run 13-19% faster that way and the env step no slower (docs/performance.md). Position control's
-iteration steps ``mjx.step`` and keeps them off, and so does every program when the flag was yours.
+the arm's chain itself) compiles with the fusion emitters back on (``iteration_compiler_options``): the
+default iteration, env steps and updates together, runs 1.18x faster that way (docs/performance.md).
+Position control's iteration steps ``mjx.step`` and keeps them off, and so does every program when the
+flag was yours.
 """
 
 from __future__ import annotations
