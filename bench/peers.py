@@ -36,6 +36,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import time_to_safe  # noqa: E402  (its git_version; neither imports the package, so XLA_FLAGS stay the user's)
+
 ROOT = Path(__file__).resolve().parents[1]
 NUM_ENVS, BATCH, HIDDEN, CAPACITY = 64, 256, (128, 128), 300_000
 LEARNING_RATE, GAMMA, TAU, ALPHA = 1e-4, 0.99, 0.005, 0.05
@@ -58,11 +61,12 @@ def ours(num_envs, updates_per_step, fill, timed_iterations):
     train = TrainConfig(num_envs=num_envs, updates_per_step=updates_per_step, buffer_size=CAPACITY,
                         warmup_steps=warmup)
     sac = SACConfig(batch_size=BATCH, hidden_sizes=HIDDEN, learning_rate=LR, gamma=GAMMA, tau=TAU, alpha=ALPHA)
-    trainer = make_trainer(Config(train=train, sac=sac))
+    cfg = Config(train=train, sac=sac)
+    trainer = make_trainer(cfg)
     # As train.py compiles it (xla_flags.iteration_compiler_options).
     from mjx_safe_sac.xla_flags import iteration_compiler_options
 
-    options = iteration_compiler_options("kinematic")
+    options = iteration_compiler_options(cfg.env.control)
     iteration = jax.jit(trainer.iteration, donate_argnums=0, compiler_options=options)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     while True:  # until learning has started (and, for "full", the buffer is full), then one more
@@ -260,10 +264,7 @@ def main() -> None:
     out["repeats"] = repeats
     out["capacity"] = args.capacity
     out["machine"] = {"cpus": os.cpu_count(), "load_before": load_before, "load_after": os.getloadavg()}
-    rev = subprocess.run(
-        ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True
-    )
-    out["code"] = rev.stdout.strip() or "unknown"
+    out["code"] = time_to_safe.git_version(Path(__file__).parent)
     # A user's flags, if any: this process never imports the package, so it never adds its own here.
     out["xla_flags"] = os.environ.get("XLA_FLAGS", "")
     print(f"load average before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f}")

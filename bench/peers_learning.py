@@ -76,7 +76,7 @@ def ours():
     # As train.py compiles it (xla_flags.iteration_compiler_options).
     from mjx_safe_sac.xla_flags import iteration_compiler_options
 
-    options = iteration_compiler_options("kinematic")
+    options = iteration_compiler_options(cfg.env.control)
     iteration = jax.jit(trainer.iteration, donate_argnums=0, compiler_options=options)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(args["seed"]))
     eval_key = jax.random.PRNGKey(10_000 + args["seed"])

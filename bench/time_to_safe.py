@@ -203,11 +203,11 @@ def main() -> None:
             "load_before": os.getloadavg(),
             "cpu_count": os.cpu_count(),
             "machine": platform.processor() or platform.machine(),
-            "code_version": _git_version(ROOT),
+            "code_version": git_version(ROOT),
         },
     }
     for name, path, _ in sides:
-        record["sides"][name]["code_version"] = _git_version(path)
+        record["sides"][name]["code_version"] = git_version(path)
     scratch = Path(tempfile.mkdtemp(prefix="time_to_safe_"))
     try:
         for seed in range(args.seeds):
@@ -237,7 +237,7 @@ def main() -> None:
         _write(args.json, record)
 
 
-def _git_version(path: Path) -> str | None:
+def git_version(path: Path) -> str | None:
     proc = subprocess.run(
         ["git", "describe", "--always", "--dirty"], cwd=path, capture_output=True, text=True
     )

@@ -20,10 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import statistics
-import subprocess
 import time
 
 import jax
@@ -34,6 +31,7 @@ import mjx_safe_sac  # noqa: F401  (XLA flags before JAX starts)
 from mjx_safe_sac import protocols
 from mjx_safe_sac.agents.losses import init_agent, make_update
 from mjx_safe_sac.config import METHODS, Config, ConfigError
+from mjx_safe_sac.evaluation.competence import measured_where
 from mjx_safe_sac.training import replay
 from mjx_safe_sac.training.train import make_trainer
 from mjx_safe_sac.xla_flags import iteration_compiler_options
@@ -255,18 +253,7 @@ def main() -> None:
         f"\nring buffer insert of {train_cfg.env_steps_per_iteration} transitions into {train_cfg.buffer_size:,}: "
         f"{inserts['10%'] * 1e3:.3f} ms at 10% full, {inserts['100%'] * 1e3:.3f} ms at 100% full"
     )
-    results["machine"] = {
-        "processor": platform.processor() or platform.machine(),
-        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "load_1min_at_end": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-        "jax": jax.__version__,
-    }
-    results["code"] = subprocess.run(
-        ["git", "rev-parse", "HEAD"],
-        cwd=os.path.dirname(os.path.abspath(__file__)),
-        capture_output=True,
-        text=True,
-    ).stdout.strip()
+    results["where"] = measured_where()  # machine, load, code version
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

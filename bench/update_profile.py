@@ -12,7 +12,7 @@ source location in the compiled HLO (the actor's, twin critics' or cost critic's
 the random draws, and the rest: optimizer steps, soft targets, lambda). On two cores XLA runs independent
 ops at once, so the ops' summed time exceeds the wall-clock per update; pin to one core
 (``taskset -c 0``) for a profile whose sum is the wall-clock. Prints both tables and writes them to
-``--json`` with the machine's load and the code version. The scan compiles as train.py compiles its
+``--json`` with where it was measured (machine, load, code version: ``competence.measured_where``). The scan compiles as train.py compiles its
 iterations (``xla_flags.iteration_compiler_options``); ``--emitters-off`` with the package's flag alone.
 """
 
@@ -29,10 +29,8 @@ import functools  # noqa: E402
 import glob  # noqa: E402
 import gzip  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import re  # noqa: E402
 import statistics  # noqa: E402
-import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
@@ -42,9 +40,10 @@ import numpy as np  # noqa: E402
 
 import mjx_safe_sac  # noqa: E402, F401  (XLA flags before JAX starts)
 from mjx_safe_sac.agents.batch import Transition  # noqa: E402
-from mjx_safe_sac.agents.losses import init_agent, make_update  # noqa: E402
+from mjx_safe_sac.agents.losses import init_agent, make_update, policy_noise  # noqa: E402
 from mjx_safe_sac.config import Config  # noqa: E402
 from mjx_safe_sac.envs.env import SafeReachEnv  # noqa: E402
+from mjx_safe_sac.evaluation.competence import measured_where  # noqa: E402
 from mjx_safe_sac.xla_flags import iteration_compiler_options  # noqa: E402
 
 NETWORKS = {"Actor": "actor", "TwinQ": "twin critics", "CostQ": "cost critic"}
@@ -83,21 +82,6 @@ def op_roles(hlo_text: str) -> dict[str, str]:
     return roles
 
 
-def load() -> float:
-    return os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-
-
-def git_rev() -> str:
-    try:
-        here = os.path.dirname(os.path.abspath(__file__))
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True
-        )
-        return out.stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=64, help="updates per compiled scan (default 64)")
@@ -125,11 +109,16 @@ def main() -> None:
 
     @functools.partial(jax.jit, compiler_options=options)
     def scan_updates(agent, batches, key):
+        # The policy noise drawn before the scan, as the trainer draws it (train.make_trainer).
+        keys = jax.random.split(key, args.updates)
+        noise = jax.vmap(lambda k: policy_noise(k, batch, act))(keys)
+
         def body(agent, xs):
-            agent, metrics = update(agent, *xs)
+            batch_, k, eps = xs
+            agent, metrics = update(agent, batch_, k, noise=eps)
             return agent, metrics["critic_loss"]
 
-        return jax.lax.scan(body, agent, (batches, jax.random.split(key, args.updates)))
+        return jax.lax.scan(body, agent, (batches, keys, noise))
 
     agent = init_agent(cfg.sac, obs, act, jax.random.PRNGKey(0))
     key = jax.random.PRNGKey(1)
@@ -191,13 +180,8 @@ def main() -> None:
                 "obs": obs,
                 "compiler_options": options,
             },
-            "machine": {
-                "processor": platform.processor() or platform.machine(),
-                "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-                "load_1min_at_end": load(),
-                "jax": jax.__version__,
-            },
-            "code": git_rev(),
+            "where": measured_where(),
+            "jax": jax.__version__,
         }
         with open(args.json, "w") as f:
             json.dump(record, f, indent=1)

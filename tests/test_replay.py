@@ -60,3 +60,19 @@ def test_insert_larger_than_capacity_is_refused():
     buf = replay.init_buffer(3, OBS, ACT)
     with pytest.raises(ValueError, match="capacity 3"):
         replay.insert(buf, batch(0, 4))
+
+
+def test_slots_drawn_ahead_are_the_slots_each_sample_draws():
+    """The trainer draws every update's slots before its scan of updates, vmapped over the updates' keys:
+    each row must be the slots that update's own sample (or recent sample) reads."""
+    buf = replay.insert(replay.init_buffer(50, OBS, ACT), batch(1, 37))
+    keys = jax.random.split(jax.random.PRNGKey(4), 5)
+    uniform = jax.vmap(lambda k: replay.sample_indices(buf, k, 16))(keys)
+    recent = jax.vmap(lambda k: replay.recent_indices(buf, k, 16, 8))(keys)
+    for k, slots, newest in zip(keys, uniform, recent, strict=True):
+        own = replay.sample(buf, k, 16)
+        np.testing.assert_array_equal(np.asarray(replay.gather(buf, slots).reward), np.asarray(own.reward))
+        own_recent = replay.sample_recent(buf, k, 16, 8)
+        got = np.asarray(replay.gather(buf, newest).reward)
+        np.testing.assert_array_equal(got, np.asarray(own_recent.reward))
+        assert got.min() >= 30  # the newest 8 of ids 1..37

@@ -147,8 +147,6 @@ def test_the_option_reaches_the_compiler(tmp_path: Path) -> None:
 def test_iteration_computes_the_same_with_the_emitters_on() -> None:
     """One training iteration with updates, compiled both ways from the same state: the same agent and
     metrics to float32 rounding (the emitters change how elementwise ops are fused, not what they compute)."""
-    import dataclasses
-
     import jax
     import numpy as np
 
@@ -156,11 +154,11 @@ def test_iteration_computes_the_same_with_the_emitters_on() -> None:
     from mjx_safe_sac.config import Config, SACConfig, TrainConfig
     from mjx_safe_sac.training.train import make_trainer
 
-    cfg = Config(
-        sac=SACConfig(hidden_sizes=(32, 32), batch_size=64),
-        train=TrainConfig(num_envs=8, steps_per_iteration=8, updates_per_step=0.25, warmup_steps=256, seed=1),
-    )
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, buffer_size=4096, early_env_steps=0))
+    train = TrainConfig(
+        num_envs=8, steps_per_iteration=8, updates_per_step=0.25, warmup_steps=256, buffer_size=4096,
+        early_env_steps=0, seed=1,
+    )  # fmt: skip
+    cfg = Config(sac=SACConfig(hidden_sizes=(32, 32), batch_size=64), train=train)
     trainer = make_trainer(cfg)
     off = jax.jit(trainer.iteration)
     on = jax.jit(trainer.iteration, compiler_options={"xla_cpu_use_fusion_emitters": True})

@@ -76,10 +76,14 @@ def gather(buffer: ReplayBuffer, idx: jax.Array) -> Transition:
 def sample_recent(buffer: ReplayBuffer, key: jax.Array, batch_size: int, window: int) -> Transition:
     """Uniform sample (with replacement) over the last ``window`` transitions written (all of them while
     fewer are filled). Needs size > 0."""
+    return gather(buffer, recent_indices(buffer, key, batch_size, window))
+
+
+def recent_indices(buffer: ReplayBuffer, key: jax.Array, batch_size: int, window: int) -> jax.Array:
+    """The slots ``sample_recent`` reads: (batch_size,) int32, uniform over the newest ``window``."""
     span = jnp.maximum(jnp.minimum(buffer.size, window), 1)
     back = jax.random.randint(key, (batch_size,), 0, span)  # 0: the newest transition
-    idx = (buffer.cursor - 1 - back) % buffer.capacity
-    return jax.tree.map(lambda store: store[idx], buffer.data)
+    return (buffer.cursor - 1 - back) % buffer.capacity
 
 
 def sample_cost_balanced(

@@ -231,41 +231,45 @@ def make_trainer(cfg: Config) -> Trainer:
     def run_updates(
         agent: AgentState, buffer: replay.ReplayBuffer, key: jax.Array, n_updates: int, update: Callable
     ) -> tuple[AgentState, dict]:
-        def one_update(agent: AgentState, key: jax.Array) -> tuple[AgentState, dict]:
-            k_sample, k_update = jax.random.split(key)
+        def update_keys(key: jax.Array) -> dict[str, jax.Array]:
+            keys = dict(zip(("sample", "update"), jax.random.split(key), strict=True))
             if relabel_rows:  # its own key, split off only then, so runs without it draw as they did
-                k_sample, k_relabel = jax.random.split(k_sample)
+                keys["sample"], keys["relabel"] = jax.random.split(keys["sample"])
+            if lambda_window:  # likewise
+                keys["update"], keys["lambda"] = jax.random.split(keys["update"])
+            return keys
+
+        # Every update's draws before the scan, each from the key the update would draw it from (vmapped,
+        # so the same numbers): XLA:CPU runs each draw as a loop with a cost per call (docs/performance.md).
+        # The cost-balanced and relabelled rows draw inside, on their own keys.
+        keys = jax.vmap(update_keys)(jax.random.split(key, n_updates))
+        drawn = {
+            "key": keys,
+            "noise": jax.vmap(lambda k: policy_noise(k, local_batch, action_size))(keys["update"]),
+        }
+        if not cost_rows:
+            drawn["slots"] = jax.vmap(lambda k: replay.sample_indices(buffer, k, local_batch))(keys["sample"])
+        if lambda_window:
+            lambda_rows = sac.lambda_batch_rows(local_batch)
+            recent = lambda k: replay.recent_indices(buffer, k, lambda_rows, lambda_window)  # noqa: E731
+            drawn["lambda_slots"] = jax.vmap(recent)(keys["lambda"])
+
+        def one_update(agent: AgentState, drawn: dict) -> tuple[AgentState, dict]:
+            keys = drawn["key"]
             if cost_rows:
                 batch = replay.sample_cost_balanced(
-                    buffer, k_sample, local_batch, cost_rows, sac.cost_batch_candidates
+                    buffer, keys["sample"], local_batch, cost_rows, sac.cost_batch_candidates
                 )
             else:
-                batch = replay.sample(buffer, k_sample, local_batch)
+                batch = replay.gather(buffer, drawn["slots"])
             if relabel_rows:
-                batch = relabel.relabel_rows(cfg, path, batch, k_relabel, relabelled.start, relabelled.stop)
-            if not lambda_window:
-                return update(agent, batch, k_update)
-            k_update, k_lambda = jax.random.split(k_update)  # split only then: runs without it draw as before
-            lambda_batch = replay.sample_recent(
-                buffer, k_lambda, sac.lambda_batch_rows(local_batch), lambda_window
-            )
-            return update(agent, batch, k_update, lambda_batch)
+                batch = relabel.relabel_rows(
+                    cfg, path, batch, keys["relabel"], relabelled.start, relabelled.stop
+                )
+            lambda_batch = replay.gather(buffer, drawn["lambda_slots"]) if lambda_window else None
+            return update(agent, batch, keys["update"], lambda_batch, noise=drawn["noise"])
 
-        keys = jax.random.split(key, n_updates)
-        if cost_rows or relabel_rows or lambda_window:
-            return jax.lax.scan(one_update, agent, keys)
-        # Uniform batches: every update's slots and policy noise drawn before the scan, each from the key
-        # the update would draw it from (vmapped, so the same numbers), because XLA:CPU runs each draw as a
-        # loop with a fixed cost per call (docs/performance.md).
-        k_sample, k_update = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
-        slots = jax.vmap(lambda k: replay.sample_indices(buffer, k, local_batch))(k_sample)
-        noise = jax.vmap(lambda k: policy_noise(k, local_batch, action_size))(k_update)
-
-        def drawn_update(agent: AgentState, drawn: tuple) -> tuple[AgentState, dict]:
-            idx, k, eps = drawn
-            return update(agent, replay.gather(buffer, idx), k, noise=eps)
-
-        return jax.lax.scan(drawn_update, agent, (slots, k_update, noise))
+        return jax.lax.scan(one_update, agent, drawn)
 
     def local_iteration(ts: TrainState, n_updates: int, update: Callable) -> tuple[TrainState, dict, dict]:
         """One iteration on one device's share (all of it on one device)."""
