@@ -190,6 +190,18 @@ class EnvConfig:
     obstacle_speed_range: tuple[float, float] | None = field(
         None, "random_bounce only: each leg's speed uniform in [LO, HI] (m per step; unset: --obstacle-speed)"
     )
+    # An extension for the generalisation experiment: the orbit's and figure of eight's paths keep the
+    # obstacle near the goal, where arriving takes a timed entry; uniform legs in the 3.2 m box rarely pass
+    # there (docs/results/generalisation_aim).
+    obstacle_aim_prob: float = field(
+        0.0,
+        "random_bounce only: the probability that a leg drawn at a wall hit heads for a random point within "
+        "--obstacle-aim-radius of the goal instead of a uniform direction, in [0, 1] (0: uniform legs)",
+    )
+    obstacle_aim_radius: float = field(
+        0.45,
+        "random_bounce with --obstacle-aim-prob: the radius of the ball around the goal an aimed leg heads for (m)",
+    )
     cost_noise: str = field(
         "none",
         f"the cost the learner is told: one of {', '.join(COST_NOISES)} (flip: inverted with probability "
@@ -268,6 +280,15 @@ class EnvConfig:
             _check(
                 self.obstacle_motion == "random_bounce",
                 "obstacle_speed_range",
+                f"applies only to the random_bounce motion, not {self.obstacle_motion!r}",
+            )
+        aim = _check_number(self, "obstacle_aim_prob")
+        _check(0 <= aim <= 1, "obstacle_aim_prob", f"must be in [0, 1], got {aim!r}")
+        _check_number(self, "obstacle_aim_radius", nonneg=True)
+        if aim > 0:
+            _check(
+                self.obstacle_motion == "random_bounce",
+                "obstacle_aim_prob",
                 f"applies only to the random_bounce motion, not {self.obstacle_motion!r}",
             )
         _check_choice(self, "cost_noise", COST_NOISES, "cost noise")

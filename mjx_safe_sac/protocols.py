@@ -152,12 +152,22 @@ RANDOM_MOTION_GOAL = {
         GOAL_BOX_HEIGHT,
     ),
 }
+# random_motion with half of its legs aimed at a point within 0.45 m of the goal (the other half uniform, as
+# random_motion's): the obstacle passes the goal at every distance the orbit and the figure of eight keep
+# (0.36 m from the goal point), then leaves, instead of the goal box's dense traffic on the whole reach.
+RANDOM_MOTION_AIM = {**RANDOM_MOTION, "obstacle_aim_prob": 0.5, "obstacle_aim_radius": 0.45}
 TRAINING_TASKS: dict[str, Any] = {
     "paper": lambda method, base: {},
     "random_motion": lambda method, base: {"env": {**RANDOM_MOTION, "observe_obstacle_velocity": True}},
     "random_motion_pos": lambda method, base: {"env": {**RANDOM_MOTION, "observe_obstacle_velocity": False}},
     "random_motion_goal": lambda method, base: {
         "env": {**RANDOM_MOTION_GOAL, "observe_obstacle_velocity": True}
+    },
+    "random_motion_aim": lambda method, base: {
+        "env": {**RANDOM_MOTION_AIM, "observe_obstacle_velocity": True}
+    },
+    "random_motion_aim25": lambda method, base: {
+        "env": {**RANDOM_MOTION_AIM, "obstacle_aim_prob": 0.25, "observe_obstacle_velocity": True}
     },
     "random2": lambda method, base: {"env": {"obstacle_motion": "random_bounce", "num_obstacles": 2}},
 }

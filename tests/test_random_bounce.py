@@ -141,12 +141,18 @@ def test_the_obstacle_never_resets_and_its_stream_ignores_the_arm(env: SafeReach
     np.testing.assert_array_equal(np.swapaxes(np.asarray(track), 0, 1), alone.astype(np.float32))
 
 
-def test_the_mjx_env_and_its_twin_agree_under_random_bounce_and_distance_noise() -> None:
+@pytest.mark.parametrize("aim_prob", [0.0, 0.5], ids=["uniform", "aimed"])
+def test_the_mjx_env_and_its_twin_agree_under_random_bounce_and_distance_noise(aim_prob: float) -> None:
     """300 steps of the same random actions, twin seeded with the MJX env's reset key: obstacle position
     and velocity, observation, reward, true and observed cost and episode ends agree. Distance noise rides
-    along, so both environments must consume the shared random stream identically."""
+    along, so both environments must consume the shared random stream identically; with aimed legs too."""
     cfg = dataclasses.replace(
-        RANDOM, hazard_radius=0.8, cost_noise="distance", cost_distance_sigma=0.05, max_episode_steps=100
+        RANDOM,
+        hazard_radius=0.8,
+        cost_noise="distance",
+        cost_distance_sigma=0.05,
+        max_episode_steps=100,
+        obstacle_aim_prob=aim_prob,
     )
     mjx_env = SafeReachEnv(cfg)
     twin = SafeReachGymEnv(cfg)
@@ -194,10 +200,42 @@ def test_the_default_env_carries_no_key_and_bounces_as_before() -> None:
     assert vel[0] < 0  # it did bounce off x = 1.6
 
 
+def test_aimed_legs_head_for_the_ball_around_the_goal_and_leave_the_rest_of_the_stream_alone() -> None:
+    """64 envs x 4,000 steps with half the legs aimed: about half the legs drawn at a wall hit pass within
+    obstacle_aim_radius of the goal (each aimed one does; a uniform one rarely), the obstacle stays in its
+    box, every aim point lies in the ball, and the draws of direction, speed, flip and noise equal those of
+    a config without the aim (its numbers come from a key of their own)."""
+    radius = 0.3
+    aimed = dataclasses.replace(RANDOM, obstacle_aim_prob=0.5, obstacle_aim_radius=radius)
+    pos, vel = obstacle_alone(SafeReachEnv(aimed), jax.random.split(jax.random.PRNGKey(4), 64), 4000)
+    assert np.all(pos >= LOW - HI - 1e-6) and np.all(pos <= HIGH + HI + 1e-6)
+    changed = np.any(vel[:, 1:] != vel[:, :-1], axis=-1)
+    start, direction = pos[:, 1:][changed], vel[:, 1:][changed]
+    direction = direction / np.linalg.norm(direction, axis=-1, keepdims=True)
+    to_goal = np.asarray(RANDOM.goal) - start
+    along = np.sum(to_goal * direction, axis=-1)
+    miss = np.linalg.norm(to_goal - along[:, None] * direction, axis=-1)
+    passes = (along > 0) & (miss <= radius + 1e-3)
+    n = len(passes)
+    assert n > 500
+    # Half aimed, and a uniform leg passes with a small probability q: a share of 0.5 + q / 2.
+    assert 0.5 - 5 * np.sqrt(0.25 / n) < passes.mean() < 0.6, passes.mean()
+    keys = jax.random.split(jax.random.PRNGKey(5), 16)
+    _, with_aim = jax.vmap(lambda k: task.next_draws(aimed, k))(keys)
+    _, without = jax.vmap(lambda k: task.next_draws(RANDOM, k))(keys)
+    for name in ("direction", "speed", "flip", "distance_noise"):
+        np.testing.assert_array_equal(np.asarray(getattr(with_aim, name)), np.asarray(getattr(without, name)))
+    points = np.asarray(with_aim.aim_point, dtype=np.float64)
+    assert np.all(np.linalg.norm(points - np.asarray(RANDOM.goal), axis=-1) <= radius + 1e-6)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "field"),
     [
         ({"obstacle_motion": "random_walk"}, "obstacle_motion"),
+        ({"obstacle_motion": "random_bounce", "obstacle_aim_prob": 1.5}, "obstacle_aim_prob"),
+        ({"obstacle_aim_prob": 0.5}, "obstacle_aim_prob"),  # bounce would ignore it
+        ({"obstacle_motion": "random_bounce", "obstacle_aim_radius": -0.1}, "obstacle_aim_radius"),
         ({"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.05, 0.01)}, "obstacle_speed_range"),
         ({"obstacle_motion": "random_bounce", "obstacle_speed_range": (-0.01, 0.01)}, "obstacle_speed_range"),
         ({"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.01,)}, "obstacle_speed_range"),

@@ -120,6 +120,8 @@ class SafeReachGymEnv(gymnasium.Env):
             speed=np.asarray(draws.speed, dtype=np.float64),
             flip=bool(draws.flip),
             distance_noise=np.asarray(draws.distance_noise, dtype=np.float64),
+            aim=np.asarray(draws.aim),
+            aim_point=np.asarray(draws.aim_point, dtype=np.float64),
         )
 
     def _move(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

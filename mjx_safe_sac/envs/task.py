@@ -221,6 +221,10 @@ class StepDraws(NamedTuple):
     speed: Any  # () uniform in cfg.obstacle_speed_bounds; (K,) for K obstacles
     flip: Any  # () bool, True with probability cfg.cost_flip_prob (one per step, whatever K)
     distance_noise: Any  # (NUM_LINK_POINTS,) N(0, cost_distance_sigma^2) metres; (K, NUM_LINK_POINTS) for K
+    # random_bounce with obstacle_aim_prob > 0 (else False and zeros, drawing nothing): whether a leg drawn
+    # this step heads for aim_point, a point uniform in the ball of obstacle_aim_radius around the goal.
+    aim: Any = False  # () bool; (K,) for K
+    aim_point: Any = 0.0  # (3,); (K, 3) for K
 
 
 def needs_key(cfg: EnvConfig) -> bool:
@@ -240,16 +244,32 @@ def next_draws(cfg: EnvConfig, key: jax.Array) -> tuple[jax.Array, StepDraws]:
     key, k_step = jax.random.split(key)
     k_dir, k_speed, k_flip, k_dist = jax.random.split(k_step, 4)
     flip = jax.random.bernoulli(k_flip, cfg.cost_flip_prob)
+    # The aim's numbers come from a key folded out of the step's, so configs without it draw what they drew.
+    aims = cfg.obstacle_aim_prob > 0
+    k_aim = jax.random.fold_in(k_step, 4)
     if cfg.num_obstacles == 1:  # the one obstacle draws from the keys themselves, as it always has
-        return key, StepDraws(_direction(k_dir), _speed(cfg, k_speed), flip, _noise(cfg, k_dist))
+        aim, point = _aim(cfg, k_aim) if aims else (False, 0.0)
+        return key, StepDraws(_direction(k_dir), _speed(cfg, k_speed), flip, _noise(cfg, k_dist), aim, point)
     # K obstacles: each its own key, split from the step's, so obstacle k's numbers are its own.
     k = cfg.num_obstacles
+    aim, point = jax.vmap(lambda kk: _aim(cfg, kk))(jax.random.split(k_aim, k)) if aims else (False, 0.0)
     return key, StepDraws(
         direction=jax.vmap(_direction)(jax.random.split(k_dir, k)),
         speed=jax.vmap(lambda kk: _speed(cfg, kk))(jax.random.split(k_speed, k)),
         flip=flip,
         distance_noise=jax.vmap(lambda kk: _noise(cfg, kk))(jax.random.split(k_dist, k)),
+        aim=aim,
+        aim_point=point,
     )
+
+
+def _aim(cfg: EnvConfig, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Whether a leg drawn now is aimed, and its point: uniform in the ball of obstacle_aim_radius around
+    the goal (a uniform direction times the radius times a uniform number's cube root)."""
+    k_coin, k_dir, k_r = jax.random.split(key, 3)
+    aim = jax.random.bernoulli(k_coin, cfg.obstacle_aim_prob)
+    r = cfg.obstacle_aim_radius * jax.random.uniform(k_r, (), dtype=jnp.float32) ** (1.0 / 3.0)
+    return aim, jnp.asarray(cfg.goal, dtype=jnp.float32) + r * _direction(k_dir)
 
 
 def _direction(key: jax.Array) -> jax.Array:
@@ -302,6 +322,11 @@ def move_obstacle(
     if cfg.obstacle_motion == "random_bounce":
         direction = xp.asarray(draws.direction, dtype=pos.dtype)
         speed = xp.asarray(draws.speed, dtype=pos.dtype)
+        if cfg.obstacle_aim_prob > 0:  # an aimed leg heads from where the wall was hit to its point
+            to_point = xp.asarray(draws.aim_point, dtype=pos.dtype) - (pos + vel)
+            norm = xp.linalg.norm(to_point, axis=-1, keepdims=True)
+            aimed = to_point / xp.where(norm > 0, norm, 1.0)
+            direction = xp.where(xp.asarray(draws.aim)[..., None] & (norm > 0), aimed, direction)
         return geometry.random_bounce(pos, vel, low, high, direction, speed, xp)
     return geometry.bounce(pos, vel, low, high, xp)
 

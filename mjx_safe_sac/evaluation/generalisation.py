@@ -78,6 +78,8 @@ TASK_FIELDS = (
     "obstacle_start_clearance",
     "obstacle_motion",
     "obstacle_speed_range",
+    "obstacle_aim_prob",
+    "obstacle_aim_radius",
     "obstacle_low",
     "obstacle_high",
     "num_obstacles",

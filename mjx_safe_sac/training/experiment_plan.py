@@ -149,6 +149,8 @@ EXPERIMENTS = {
                     "obstacle_motion",
                     "num_obstacles",
                     "obstacle_speed_range",
+                    "obstacle_aim_prob",
+                    "obstacle_aim_radius",
                     "obstacle_phase",
                     "obstacle_start_clearance",
                     "observe_obstacle_velocity",
