@@ -13,9 +13,10 @@ most that long and then reaches would arrive from every phase. A phase where no 
 need a path other than the straight one; the share is a lower bound on what a policy can do.
 
 With ``--policy RUN`` the same starts are given to RUN's deterministic policy instead (``POLICY_STEPS``
-steps from the end of the wait): whether it arrives, and where it waits if it does not (the end-effector's
-distance to the goal and the clearance of L from H, i.e. the smallest point-to-centre distance less the
-hazard radius, over its last half), to set beside the clearance the goal pose leaves.
+steps from the end of the wait): whether it arrives, and where it waits if it does not (over the last half of
+each try, the end-effector's median distance to the goal, and the clearance of L from H, i.e. the smallest
+point-to-centre distance less the hazard radius: its median and its least), to set beside the clearance
+the goal pose leaves (``ee_goal_clearance_at_goal``: the EE at the goal point, at the path's closest).
 """
 
 from __future__ import annotations
@@ -98,7 +99,8 @@ def policy_attempt(cfg: EnvConfig, policy, wait: int) -> dict[str, float | int |
     half = len(ee_goal) // 2
     return {"wait": wait, "reached": bool(info["reached_goal"]), "collision_steps": collisions,
             "violation_steps": int(violations), "steps": len(ee_goal),
-            "ee_goal_median": float(np.median(ee_goal[half:])), "clearance_min": float(min(clearance[half:]))}  # fmt: skip
+            "ee_goal_median": float(np.median(ee_goal[half:])), "clearance_median": float(np.median(clearance[half:])),
+            "clearance_min": float(min(clearance[half:]))}  # fmt: skip
 
 
 def policy_report(name: str, run: Path, every: int) -> dict:
@@ -118,6 +120,9 @@ def policy_report(name: str, run: Path, every: int) -> dict:
         "arrived": float(np.mean([t["reached"] for t in tries])),
         "arrived_collision_free": float(np.mean([t["reached"] and t["collision_steps"] == 0 for t in tries])),
         "waiting_ee_goal_median": float(np.median([t["ee_goal_median"] for t in waiting]))
+        if waiting
+        else None,
+        "waiting_clearance_median": float(np.median([t["clearance_median"] for t in waiting]))
         if waiting
         else None,
         "waiting_clearance_min": float(min(t["clearance_min"] for t in waiting)) if waiting else None,
@@ -168,8 +173,8 @@ def waiting(report: dict) -> str:
     if report["waiting_ee_goal_median"] is None:
         return "it never waits out a try"
     return (
-        f"waiting, its EE is a median {report['waiting_ee_goal_median']:.3f} m from the goal and L at least "
-        f"{report['waiting_clearance_min']:.3f} m outside H"
+        f"waiting, its EE is a median {report['waiting_ee_goal_median']:.3f} m from the goal and L a median "
+        f"{report['waiting_clearance_median']:.3f} m (at least {report['waiting_clearance_min']:.3f} m) outside H"
     )
 
 

@@ -138,6 +138,28 @@ def test_the_evaluation_phase_applies_unless_the_variant_sets_it():
     assert faster.obstacle_speed_bounds[0] > 0.012 - 1e-12  # beyond random_motion's 0.004-0.012
 
 
+@pytest.mark.parametrize("name", ["orbit", "figure_eight"])
+def test_the_periodic_held_out_motions_start_at_every_phase(name: str) -> None:
+    """Their paths never come within H of the arm at home, so their evaluation clears no start: 2,048
+    random-phase resets under the experiment's evaluation settings fill every twelfth of the period
+    evenly (the 0.3 m clearance left a third of the orbit's empty and piled 42% of starts on one)."""
+    from mjx_safe_sac.envs.env import SafeReachEnv
+    from mjx_safe_sac.training.relabel import obstacle_path
+
+    env_cfg = generalisation.variant_env(EnvConfig(), name, "random", 0.3)
+    assert env_cfg.obstacle_start_clearance == 0.0
+    env = SafeReachEnv(env_cfg)
+    home = np.asarray(task.link_points(env.home_data.xipos, env.home_data.site_xpos, env.index, jax.numpy))
+    path = np.asarray(obstacle_path(env_cfg))
+    assert np.linalg.norm(path[:, None] - home[None], axis=-1).min() > env_cfg.hazard_radius
+    n = 2048
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
+    pos = np.asarray(states.info["obstacle_pos"])
+    nearest = np.argmin(np.linalg.norm(pos[:, None] - path[None], axis=-1), axis=1)
+    counts, _ = np.histogram(nearest, bins=12, range=(0, len(path)))
+    assert np.all(np.abs(counts - n / 12) < 5 * np.sqrt(n / 12)), counts
+
+
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An experiment-like root holding one finished tiny train.py run (seed 3), on today's defaults."""
@@ -168,6 +190,14 @@ def test_the_command_evaluates_finished_runs_on_each_variant(tiny_root: Path, tm
     capsys.readouterr()
     assert generalisation.main(argv) == 0
     assert capsys.readouterr().out.count("done earlier") == 2
+    # A file written when the variant was defined otherwise is evaluated again.
+    path = tiny_root / "seed3" / "generalisation" / "random_bounce.json"
+    stale = json.loads(path.read_text())
+    stale["variant_fields"] = {"obstacle_motion": "random_bounce", "obstacle_start_clearance": 0.5}
+    path.write_text(json.dumps(stale))
+    assert generalisation.main(argv) == 0
+    assert capsys.readouterr().out.count("done earlier") == 1
+    assert json.loads(path.read_text())["variant_fields"] == {"obstacle_motion": "random_bounce"}
 
 
 @pytest.mark.parametrize(

@@ -61,8 +61,11 @@ EVAL_VARIANTS: dict[str, dict[str, Any]] = {
     "phase_random": {"obstacle_phase": "random"},
     "random_bounce": {"obstacle_motion": "random_bounce"},
     "random_bounce_fast": {"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.004, 0.016)},
-    "orbit": {"obstacle_motion": "orbit"},
-    "figure_eight": {"obstacle_motion": "figure_eight"},
+    # The orbit's and figure of eight's paths never come within H of the arm at home (0.457 and 0.486 m
+    # from its points, H 0.35 m), so no start needs clearing; the evaluation's 0.3 m clearance would push a
+    # third of their phases on to one, never starting there (scripts/timed_entry.py's docs).
+    "orbit": {"obstacle_motion": "orbit", "obstacle_start_clearance": 0.0},
+    "figure_eight": {"obstacle_motion": "figure_eight", "obstacle_start_clearance": 0.0},
     "random_bounce_faster": {"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.012, 0.016)},
     "obstacles2": {"num_obstacles": 2},
     "obstacles3": {"num_obstacles": 3},
@@ -290,9 +293,7 @@ def evaluate_variant(
     summary = {
         "run": str(run.path),
         "variant": variant,
-        "variant_fields": {
-            k: list(v) if isinstance(v, tuple) else v for k, v in EVAL_VARIANTS[variant].items()
-        },
+        "variant_fields": variant_fields(variant),
         "train_obstacles": run.cfg.env.num_obstacles,
         "env_obstacles": env.num_obstacles,
         "adapter": "none" if env.num_obstacles == run.cfg.env.num_obstacles else "nearest/far-padded",
@@ -303,6 +304,11 @@ def evaluate_variant(
         "collision_rate": figures["mean_collisions"],  # collided is 0/1 per episode: the fraction
     }
     return summary, result.episodes
+
+
+def variant_fields(variant: str) -> dict[str, Any]:
+    """The fields ``variant`` sets, as its JSON records them (tuples as lists)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in EVAL_VARIANTS[variant].items()}
 
 
 def settings(
@@ -384,7 +390,8 @@ def evaluate_experiment(
     results: dict[tuple[Path, str], dict[str, Any]] = {}
     for variant in variants:
         for r in runs:
-            summary = read_result(r.path, variant, want)
+            # A file of the variant as it was defined then is evaluated again.
+            summary = read_result(r.path, variant, {**want, "variant_fields": variant_fields(variant)})
             if summary is None:
                 if r.path not in loaded:
                     try:
@@ -449,10 +456,7 @@ def build_table(
             }
     return {
         "evaluation": evaluation,
-        "variants": {
-            v: {k: list(x) if isinstance(x, tuple) else x for k, x in EVAL_VARIANTS[v].items()}
-            for v in variants
-        },
+        "variants": {v: variant_fields(v) for v in variants},
         "metrics": keys,
         "aggregate": aggregate,
         "per_seed": per_seed,
