@@ -38,7 +38,7 @@ V04_REST=("${V04_TRAINING[@]}" "${V09[@]}")
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
 EXPERIMENTS=(default_run obstacle_velocity compare time_to_safe schedules multiplier_integral scalarized_penalty goal_critic paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
-    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation_goal generalisation peers omnisafe_peer)
+    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation_aim generalisation_goal generalisation peers omnisafe_peer)
 
 usage() {
     sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
@@ -382,6 +382,21 @@ trained_generalisation() {  # NAME TASK RECORD: TASK's 4 seeds to 10,000 episode
 
 exp_generalisation_motion() {  # random_motion at the defaults, 4 seeds, every variant; competence per seed
     trained_generalisation generalisation_motion random_motion defaults/
+}
+
+exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed at the goal, 4 seeds each; the
+    # timed entry: a scripted reach at every phase, and where the random_motion policies wait instead
+    local out="$FIGURES/generalisation_aim"
+    experiment "$ROOT/generalisation_aim" generalisation --seeds 4 --train-tasks random_motion_aim random_motion_aim25 \
+        --episodes 10000 --total-steps 1500000
+    run mkdir -p "$out/defaults"
+    run cp "$ROOT/generalisation_aim/experiment.json" "$ROOT/generalisation_aim/generalisation".* "$out/"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_aim" --out "$out/defaults"
+    run "$PY" scripts/timed_entry.py --json "$out/timed_entry.json"
+    for seed in 0 1 2 3; do
+        run "$PY" scripts/timed_entry.py --policy "$ROOT/generalisation_motion/scalarized-random_motion/seed$seed" \
+            --variants orbit figure_eight --json "$out/policy_random_motion_seed$seed.json"
+    done
 }
 
 exp_generalisation_goal() {  # random_motion's legs in a box around the goal (timed entry), 4 seeds, every variant
