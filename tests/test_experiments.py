@@ -20,7 +20,7 @@ from mjx_safe_sac.evaluation import evaluate
 from mjx_safe_sac.experiments import build_parser, main, plan_from_args
 from mjx_safe_sac.training import checkpoint, periodic_eval
 from mjx_safe_sac.training.experiment_plan import EXPERIMENTS, PlanError, episodes_step_bound, parse_seeds
-from mjx_safe_sac.training.experiment_runner import cpu_info
+from mjx_safe_sac.training.experiment_runner import code_version, cpu_info
 from mjx_safe_sac.training.metrics import EXPERIMENT_FILE, read_episodes, read_metrics
 from mjx_safe_sac.training.train import completed_episodes, make_trainer
 
@@ -49,6 +49,7 @@ def test_compare_writes_experiment_and_runs(tiny_compare):
     assert [c["name"] for c in record["configurations"]] == ["scalarized", "lagrangian"]
     assert record["machine"]["cpu_count"] >= 1 and record["wall_clock_s"] > 0
     assert {k: record["machine"][k] for k in ("cpu_model", "cpu_simd")} == cpu_info()  # this machine's CPU
+    assert record["machine"]["code_version"] == code_version()  # the checkout's commit (None outside git)
     for conf in record["configurations"]:
         assert conf["status"] == "done" and conf["reached_episodes"]
         assert conf["wall_clock_s"] >= conf["train_s"] + conf["compile_s"] > 0

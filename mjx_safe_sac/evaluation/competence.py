@@ -20,7 +20,6 @@ import argparse
 import datetime
 import json
 import os
-import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -153,18 +152,11 @@ def final_evaluation(run_dir: Path) -> dict[str, Any]:
 
 def measured_where() -> dict[str, Any]:
     """Machine, load and code version, for the record."""
-    from mjx_safe_sac.training.experiment_runner import cpu_info
+    from mjx_safe_sac.training.experiment_runner import code_version, cpu_info
 
-    try:
-        commit = subprocess.run(
-            ["git", "describe", "--always", "--dirty"], capture_output=True, text=True, check=True,
-            cwd=Path(__file__).resolve().parent,
-        ).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        commit = None
     return {
         "measured": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "code_version": commit,
+        "code_version": code_version(),
         "load_average": list(os.getloadavg()),
         "cpu_count": os.cpu_count(),
         **cpu_info(),

@@ -10,6 +10,7 @@ import math
 import os
 import platform
 import shutil
+import subprocess
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -54,10 +55,23 @@ def cpu_info(cpuinfo: str | None = None) -> dict[str, Any]:
     }
 
 
+def code_version() -> str | None:
+    """``git describe --always --dirty`` of the package's checkout (None outside one, e.g. a wheel)."""
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"], capture_output=True, text=True, check=True,
+            cwd=Path(__file__).resolve().parent,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out or None
+
+
 def machine_info() -> dict[str, Any]:
     import jax
 
     return {
+        "code_version": code_version(),
         "host": platform.node(),
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
