@@ -397,6 +397,17 @@ exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed a
         run "$PY" scripts/timed_entry.py --policy "$ROOT/generalisation_motion/scalarized-random_motion/seed$seed" \
             --variants orbit figure_eight --json "$out/policy_random_motion_seed$seed.json"
     done
+    # random_motion at a fifth of the entropy temperature: the margin the policies keep from H
+    experiment "$ROOT/generalisation_alpha" generalisation --seeds 4 --train-tasks random_motion --alpha 0.01 \
+        --episodes 10000 --total-steps 1500000
+    run mkdir -p "$out/alpha0.01"
+    run cp "$ROOT/generalisation_alpha/experiment.json" "$ROOT/generalisation_alpha/generalisation".json \
+        "$ROOT/generalisation_alpha/generalisation".md "$out/alpha0.01/"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_alpha" --out "$out/alpha0.01"
+    for seed in 0 1 2 3; do
+        run "$PY" scripts/timed_entry.py --policy "$ROOT/generalisation_alpha/scalarized-random_motion/seed$seed" \
+            --variants orbit --json "$out/alpha0.01/policy_seed$seed.json"
+    done
 }
 
 exp_generalisation_goal() {  # random_motion's legs in a box around the goal (timed entry), 4 seeds, every variant

@@ -63,7 +63,7 @@ EVAL_VARIANTS: dict[str, dict[str, Any]] = {
     "random_bounce_fast": {"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.004, 0.016)},
     # The orbit's and figure of eight's paths never come within H of the arm at home (0.457 and 0.486 m
     # from its points, H 0.35 m), so no start needs clearing; the evaluation's 0.3 m clearance would push a
-    # third of their phases on to one, never starting there (scripts/timed_entry.py's docs).
+    # third of their phases on to one, never starting there (tests/test_generalisation.py, docs/experiments.md).
     "orbit": {"obstacle_motion": "orbit", "obstacle_start_clearance": 0.0},
     "figure_eight": {"obstacle_motion": "figure_eight", "obstacle_start_clearance": 0.0},
     "random_bounce_faster": {"obstacle_motion": "random_bounce", "obstacle_speed_range": (0.012, 0.016)},
@@ -390,7 +390,7 @@ def evaluate_experiment(
     results: dict[tuple[Path, str], dict[str, Any]] = {}
     for variant in variants:
         for r in runs:
-            # A file of the variant as it was defined then is evaluated again.
+            # A file written for the variant as it was defined before is evaluated again.
             summary = read_result(r.path, variant, {**want, "variant_fields": variant_fields(variant)})
             if summary is None:
                 if r.path not in loaded:
