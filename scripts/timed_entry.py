@@ -25,6 +25,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -52,38 +53,17 @@ def reach_action(env: SafeReachGymEnv, target: np.ndarray) -> np.ndarray:
     return (a / max(1.0, np.abs(a).max())).astype(np.float32)
 
 
-def attempt(cfg: EnvConfig, wait: int) -> dict[str, int | bool]:
-    """Hold home ``wait`` steps, then reach: whether it arrived, its collision and violation steps (the
-    wait's included) and the reach's length."""
-    env = SafeReachGymEnv(cfg)
-    env.reset(seed=0)
-    goal = np.asarray(cfg.goal)
-    collisions = violations = 0
-    for t in range(wait + REACH_STEPS):
-        action = np.zeros(task.ACTION_SIZE, np.float32) if t < wait else reach_action(env, goal)
-        _, _, terminated, truncated, info = env.step(action)
-        collisions += bool(info["collided"])
-        violations += info["cost"] > 0
-        if info["reached_goal"] or terminated or truncated:
-            return {"wait": wait, "reached": bool(info["reached_goal"]), "collision_steps": collisions,
-                    "violation_steps": int(violations), "reach_steps": t + 1 - wait}  # fmt: skip
-    return {"wait": wait, "reached": False, "collision_steps": collisions, "violation_steps": int(violations),
-            "reach_steps": REACH_STEPS}  # fmt: skip
-
-
-def policy_attempt(cfg: EnvConfig, policy, wait: int) -> dict[str, float | int | bool]:
-    """Hold home ``wait`` steps, then let ``policy`` act: whether it arrived, its collision and violation
-    steps, and over the last half of a try that did not arrive, the EE's median distance to the goal and
-    the smallest clearance of L from H (m)."""
+def hold_then_act(cfg: EnvConfig, wait: int, act, steps: int) -> dict[str, Any]:
+    """Hold home ``wait`` steps, then ``act(env, obs)`` for at most ``steps``: whether it arrived, and from the
+    end of the wait (the wait itself is at home, which none of these paths comes near) its collision and
+    violation steps, its length, and per step the EE's distance to the goal and the clearance of L from H."""
     env = SafeReachGymEnv(cfg)
     obs, _ = env.reset(seed=0)
     goal = np.asarray(cfg.goal)
     collisions = violations = 0
     ee_goal, clearance = [], []
-    for t in range(wait + POLICY_STEPS):
-        action = (
-            np.zeros(task.ACTION_SIZE, np.float32) if t < wait else np.asarray(policy(obs.astype(np.float32)))
-        )
+    for t in range(wait + steps):
+        action = np.zeros(task.ACTION_SIZE, np.float32) if t < wait else act(env, obs)
         obs, _, terminated, truncated, info = env.step(action)
         if t >= wait:
             collisions += bool(info["collided"])
@@ -91,16 +71,33 @@ def policy_attempt(cfg: EnvConfig, policy, wait: int) -> dict[str, float | int |
             points = task.link_points(env.data.xipos, env.data.site_xpos, env.index, np)
             centres = env.obstacle_pos.reshape(-1, 3)
             ee_goal.append(float(np.linalg.norm(env.data.site_xpos[env.index.ee_site] - goal)))
-            clearance.append(
-                float(np.linalg.norm(points[None] - centres[:, None], axis=-1).min() - cfg.hazard_radius)
-            )
+            distance = np.linalg.norm(points[None] - centres[:, None], axis=-1).min()
+            clearance.append(float(distance - cfg.hazard_radius))
         if info["reached_goal"] or terminated or truncated:
             break
-    half = len(ee_goal) // 2
     return {"wait": wait, "reached": bool(info["reached_goal"]), "collision_steps": collisions,
-            "violation_steps": int(violations), "steps": len(ee_goal),
-            "ee_goal_median": float(np.median(ee_goal[half:])), "clearance_median": float(np.median(clearance[half:])),
-            "clearance_min": float(min(clearance[half:]))}  # fmt: skip
+            "violation_steps": int(violations), "steps": len(ee_goal), "ee_goal": ee_goal,
+            "clearance": clearance}  # fmt: skip
+
+
+def attempt(cfg: EnvConfig, wait: int) -> dict[str, int | bool]:
+    """Hold home ``wait`` steps, then reach straight: whether it arrived, its collision and violation steps
+    and the reach's length."""
+    goal = np.asarray(cfg.goal)
+    t = hold_then_act(cfg, wait, lambda env, obs: reach_action(env, goal), REACH_STEPS)
+    return {"wait": wait, "reached": t["reached"], "collision_steps": t["collision_steps"],
+            "violation_steps": t["violation_steps"], "reach_steps": t["steps"]}  # fmt: skip
+
+
+def policy_attempt(cfg: EnvConfig, policy, wait: int) -> dict[str, float | int | bool]:
+    """Hold home ``wait`` steps, then let ``policy`` act: whether it arrived, its collision and violation
+    steps, and over the last half of the try, the EE's median distance to the goal and the clearance of L
+    from H (median and least, m)."""
+    t = hold_then_act(cfg, wait, lambda env, obs: np.asarray(policy(obs.astype(np.float32))), POLICY_STEPS)
+    half = t["steps"] // 2
+    ee_goal, clearance = t.pop("ee_goal")[half:], t.pop("clearance")[half:]
+    return {**t, "ee_goal_median": float(np.median(ee_goal)), "clearance_median": float(np.median(clearance)),
+            "clearance_min": float(min(clearance))}  # fmt: skip
 
 
 def policy_report(name: str, run: Path, every: int) -> dict:

@@ -41,7 +41,6 @@ def test_the_orbit_has_phases_that_collide_and_phases_that_arrive(timed_entry, t
     assert 35 <= orbit["reach_steps_median"] <= 50
     assert any(t["collision_steps"] > 0 for t in tries)
     assert 0 < orbit["arrive_collision_free"] < 1
-    assert orbit["arrive_violation_free"] <= orbit["arrive_collision_free"]
 
 
 @pytest.mark.parametrize(

@@ -246,7 +246,7 @@ def next_draws(cfg: EnvConfig, key: jax.Array) -> tuple[jax.Array, StepDraws]:
     flip = jax.random.bernoulli(k_flip, cfg.cost_flip_prob)
     # The aim's numbers come from a key folded out of the step's, so configs without it draw what they drew.
     aims = cfg.obstacle_aim_prob > 0
-    k_aim = jax.random.fold_in(k_step, 4)
+    k_aim = jax.random.fold_in(k_step, 4) if aims else None
     if cfg.num_obstacles == 1:  # the one obstacle draws from the keys themselves, as it always has
         aim, point = _aim(cfg, k_aim) if aims else (False, 0.0)
         return key, StepDraws(_direction(k_dir), _speed(cfg, k_speed), flip, _noise(cfg, k_dist), aim, point)
