@@ -724,9 +724,11 @@ class TrainConfig:
         "ratio's inverse); --updates-per-step wins when given",
     )
     # An early phase of more updates: the learner is least trained when the arm first meets the obstacle,
-    # which is when most collisions happen (RESULTS.md).
+    # which is when most collisions happen (RESULTS.md). 230,400 (0.15; was 307,200): the default run's
+    # collisions all came before 80,000 env steps, and three quarters of the phase kept them
+    # (docs/results/default_run).
     early_env_steps: int = field(
-        307_200,
+        230_400,
         "env steps (over all envs) of an early phase with --early-env-steps-per-update in place of "
         "--env-steps-per-update, e.g. 300000 (0: none)",
     )

@@ -59,9 +59,9 @@ def test_the_phase_is_a_loop_of_its_own_on_the_same_iterations():
     # lambda's clock follows each phase's ratio, so lambda moves as far per env step in both.
     assert (early.lambda_clock_scale, Config(train=tc).lambda_clock_scale) == (4.0, 64.0)
     assert tc.in_early_phase(299_008) and not tc.in_early_phase(300_032)
-    # The default (0.5): one update per 4 env steps for the first 307,200, then one per 64.
+    # The default (0.15): one update per 4 env steps for the first 230,400, then one per 64.
     default = Config().early_phase()
-    assert default.train.updates_per_iteration == 256 and TrainConfig().early_env_steps == 307_200
+    assert default.train.updates_per_iteration == 256 and TrainConfig().early_env_steps == 230_400
     assert Config(train=TrainConfig(early_env_steps=0)).early_phase() is None
     # A phase with no more updates than the main loop is none: one update per env step throughout.
     per_step = TrainConfig(env_steps_per_update=1.0)
