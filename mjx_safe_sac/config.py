@@ -725,8 +725,8 @@ class TrainConfig:
     )
     # An early phase of more updates: the learner is least trained when the arm first meets the obstacle,
     # which is when most collisions happen (RESULTS.md). 230,400 (0.15; was 307,200): the default run's
-    # collisions all came before 80,000 env steps, and three quarters of the phase kept them
-    # (docs/results/default_run).
+    # seeds collide before 80,000 env steps, and the shorter phase kept their collisions for a quarter
+    # fewer updates (docs/results/default_run).
     early_env_steps: int = field(
         230_400,
         "env steps (over all envs) of an early phase with --early-env-steps-per-update in place of "

@@ -28,16 +28,17 @@ DRY_RUN=0
 # The defaults of older versions, restored under today's code.
 # train.py runs of 0.11 and before: to --total-steps, an evaluation every 100,000 env steps
 V011_RUN=(--stop-after-passing 0 --eval-every 100000)
-V010=(--lambda-window 0)  # 0.10 and before: LM's lambda on the whole replay, before 0.11's window
+V014=(--early-env-steps 307200)  # 0.14 and before: the early phase's 307,200 env steps, before 0.15's 230,400
+V010=(--lambda-window 0 "${V014[@]}")  # 0.10 and before: LM's lambda on the whole replay, before 0.11's window
 V09=(--observe-obstacle-velocity false "${V010[@]}")  # 0.9 and before: the paper's observation, before 0.10's velocity
 V06=(--entropy-units action "${V09[@]}")  # 0.6: before 0.7's entropy relative to the uniform policy
 V05=(--entropy-units action --cost-critic-bound false "${V09[@]}")  # 0.5: before 0.6's bounded cost critic
 V04_START=(--lambda-init -10 --lambda-min none)         # 0.3-0.4: the paper's start, before 0.5's safe start
 V04_TRAINING=(--entropy-units action --cost-critic-bound false --early-env-steps 0)  # 0.4's learner
-V04_REST=("${V04_TRAINING[@]}" "${V09[@]}")
+V04_REST=("${V09[@]}" "${V04_TRAINING[@]}")  # V04_TRAINING last: its --early-env-steps 0 wins
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
-EXPERIMENTS=(default_run obstacle_velocity compare time_to_safe schedules multiplier_integral scalarized_penalty goal_critic paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
+EXPERIMENTS=(default_run defaults obstacle_velocity compare time_to_safe schedules multiplier_integral scalarized_penalty goal_critic paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
     evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation_aim generalisation_goal generalisation peers omnisafe_peer)
 
 usage() {
@@ -78,7 +79,7 @@ experiment() {  # DIR ARGS...: python -m mjx_safe_sac.experiments ARGS --out DIR
 
 plots() { run "$PY" -m mjx_safe_sac.plots "$@"; }
 
-# -- Today's defaults (0.11) against the paper ---------------------------------------------------------
+# -- Today's defaults (0.15) against the paper ---------------------------------------------------------
 
 exp_default_run() {  # the default run: python train.py (seeds 0-4, 64 envs, until their evaluations pass),
     # eval.py, the competence report (the A/B beside 0.7's code: docs/results/default_run/README.md)
@@ -96,19 +97,26 @@ exp_default_run() {  # the default run: python train.py (seeds 0-4, 64 envs, unt
     run "$PY" -m mjx_safe_sac.evaluation.competence "${dirs[@]}" --out "$FIGURES/default_run"
 }
 
-exp_obstacle_velocity() {  # both methods, 5 seeds, the obstacle's velocity observed, one experiment per method
+exp_defaults() {  # both methods on today's defaults, 5 seeds each to 10,000 episodes, one experiment per method
+    experiment "$ROOT/defaults/scalarized" compare --methods scalarized --seeds 5
+    experiment "$ROOT/defaults/lagrangian" compare --methods lagrangian --seeds 5
+    competence_reports defaults scalarized lagrangian
+}
+
+exp_obstacle_velocity() {  # 0.11-0.14: both methods, 5 seeds, the velocity observed, one experiment per method
     # as they ran (LM on 0.10's whole replay: V010); against them: schedules/defaults and
     # scalarized_penalty/defaults_lagrangian. Then LM on today's defaults (the newest 65,536 transitions), a
     # shorter window, scalarized with LM's window, and more seeds of each.
-    experiment "$ROOT/obstacle_velocity/scalarized" compare --methods scalarized --seeds 5
+    experiment "$ROOT/obstacle_velocity/scalarized" compare --methods scalarized --seeds 5 "${V014[@]}"
     experiment "$ROOT/obstacle_velocity/lagrangian" compare --methods lagrangian --seeds 5 "${V010[@]}"
-    experiment "$ROOT/obstacle_velocity/lagrangian_window64k" compare --methods lagrangian --seeds 5
+    experiment "$ROOT/obstacle_velocity/lagrangian_window64k" compare --methods lagrangian --seeds 5 "${V014[@]}"
     experiment "$ROOT/obstacle_velocity/lagrangian_window16k" compare --methods lagrangian --seeds 5 \
-        --lambda-window 16384
+        --lambda-window 16384 "${V014[@]}"
     experiment "$ROOT/obstacle_velocity/scalarized_window64k" compare --methods scalarized --seeds 5 \
-        --lambda-window 65536
-    experiment "$ROOT/obstacle_velocity/scalarized_seeds5-9" compare --methods scalarized --seeds 5 6 7 8 9
-    experiment "$ROOT/obstacle_velocity/lagrangian_seeds8-9" compare --methods lagrangian --seeds 8 9
+        --lambda-window 65536 "${V014[@]}"
+    experiment "$ROOT/obstacle_velocity/scalarized_seeds5-9" compare --methods scalarized --seeds 5 6 7 8 9 \
+        "${V014[@]}"
+    experiment "$ROOT/obstacle_velocity/lagrangian_seeds8-9" compare --methods lagrangian --seeds 8 9 "${V014[@]}"
     competence_reports obstacle_velocity lagrangian_window64k lagrangian_window16k scalarized_window64k \
         scalarized_seeds5-9 lagrangian_seeds8-9
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/obstacle_velocity/scalarized" \
@@ -160,8 +168,8 @@ exp_time_to_safe() {  # wall-clock to a safe, competent policy (the defaults aga
 exp_schedules() {  # the scalarized defaults' 5 seeds beside a shorter early phase and faster critics, the
     # defaults to the default run's length, then the faster critics' default run (train.py seed 0)
     experiment "$ROOT/schedules/defaults" compare --methods scalarized --seeds 5 "${V09[@]}"
-    experiment "$ROOT/schedules/early153600" compare --methods scalarized --seeds 5 --early-env-steps 153600 \
-        "${V09[@]}"
+    experiment "$ROOT/schedules/early153600" compare --methods scalarized --seeds 5 "${V09[@]}" \
+        --early-env-steps 153600
     experiment "$ROOT/schedules/critic3e-4_actor1e-4" compare --methods scalarized --seeds 5 \
         --learning-rate 3e-4 --actor-learning-rate 1e-4 "${V09[@]}"
     experiment "$ROOT/schedules/defaults_3m" compare --methods scalarized --seeds 5 --total-steps 3000320 \
@@ -279,8 +287,8 @@ exp_ablation() {  # from our defaults to the paper's code, one factor at a time,
 }
 
 exp_update_ratio() {  # one update per 64, 8 and 1 env steps, both methods
-    local b=(--entropy-units action --lambda-init -10 --lambda-min none --early-env-steps 0 --cost-critic-bound false
-        --checkpoint-every 300 "${V09[@]}")
+    local b=("${V09[@]}" --entropy-units action --lambda-init -10 --lambda-min none --early-env-steps 0
+        --cost-critic-bound false --checkpoint-every 300)
     local a=(ablation --episodes 3000) d=$ROOT/utd
     experiment "$d/sc" "${a[@]}" --methods scalarized --factors defaults utd_1_8 --seeds 4 --total-steps 6000000 "${b[@]}"
     experiment "$d/lm" "${a[@]}" --methods lagrangian --factors defaults --seeds 4 --total-steps 6000000 "${b[@]}"
@@ -374,7 +382,8 @@ exp_per_link() {  # one lambda for the arm against one per point of L
 trained_generalisation() {  # NAME TASK RECORD: TASK's 4 seeds to 10,000 episodes, every variant; the
     # experiment's record and tables copied to FIGURES/NAME/RECORD, competence per seed in FIGURES/NAME/defaults
     local name=$1 task=$2 record=$3
-    experiment "$ROOT/$name" generalisation --seeds 4 --train-tasks "$task" --episodes 10000 --total-steps 1500000
+    experiment "$ROOT/$name" generalisation --seeds 4 --train-tasks "$task" --episodes 10000 --total-steps 1500000 \
+        "${V014[@]}"
     run mkdir -p "$FIGURES/$name/defaults"
     run cp "$ROOT/$name/experiment.json" "$ROOT/$name/generalisation".* "$FIGURES/$name/$record"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/$name" --out "$FIGURES/$name/defaults"
@@ -388,7 +397,7 @@ exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed a
     # timed entry: a scripted reach at every phase, and where the random_motion policies wait instead
     local out="$FIGURES/generalisation_aim"
     experiment "$ROOT/generalisation_aim" generalisation --seeds 4 --train-tasks random_motion_aim random_motion_aim25 \
-        --episodes 10000 --total-steps 1500000
+        --episodes 10000 --total-steps 1500000 "${V014[@]}"
     run mkdir -p "$out/defaults"
     run cp "$ROOT/generalisation_aim/experiment.json" "$ROOT/generalisation_aim/generalisation".* "$out/"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_aim" --out "$out/defaults"
@@ -399,7 +408,7 @@ exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed a
     done
     # random_motion at a fifth of the entropy temperature: the margin the policies keep from H
     experiment "$ROOT/generalisation_alpha" generalisation --seeds 4 --train-tasks random_motion --alpha 0.01 \
-        --episodes 10000 --total-steps 1500000
+        --episodes 10000 --total-steps 1500000 "${V014[@]}"
     run mkdir -p "$out/alpha0.01"
     run cp "$ROOT/generalisation_alpha/experiment.json" "$ROOT/generalisation_alpha/generalisation".json \
         "$ROOT/generalisation_alpha/generalisation".md "$out/alpha0.01/"
