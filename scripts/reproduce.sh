@@ -379,18 +379,21 @@ exp_per_link() {  # one lambda for the arm against one per point of L
     plots "$ROOT/per_link" --episodes 10000 --out "$FIGURES/per_link"
 }
 
-trained_generalisation() {  # NAME TASK RECORD: TASK's 4 seeds to 10,000 episodes, every variant; the
-    # experiment's record and tables copied to FIGURES/NAME/RECORD, competence per seed in FIGURES/NAME/defaults
+trained_generalisation() {  # NAME TASK RECORD [FLAGS...]: TASK's 4 seeds to 10,000 episodes, every variant;
+    # the experiment's record and tables copied to FIGURES/NAME/RECORD, competence per seed in FIGURES/NAME/defaults
     local name=$1 task=$2 record=$3
+    shift 3
     experiment "$ROOT/$name" generalisation --seeds 4 --train-tasks "$task" --episodes 10000 --total-steps 1500000 \
-        "${V014[@]}"
+        "$@"
     run mkdir -p "$FIGURES/$name/defaults"
     run cp "$ROOT/$name/experiment.json" "$ROOT/$name/generalisation".* "$FIGURES/$name/$record"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/$name" --out "$FIGURES/$name/defaults"
 }
 
-exp_generalisation_motion() {  # random_motion at the defaults, 4 seeds, every variant; competence per seed
+exp_generalisation_motion() {  # random_motion at today's defaults, then 0.14's (V014: the runs
+    # generalisation_aim's timed entry reads), 4 seeds each, every variant; competence per seed
     trained_generalisation generalisation_motion random_motion defaults/
+    trained_generalisation generalisation_motion_v014 random_motion defaults/ "${V014[@]}"
 }
 
 exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed at the goal, 4 seeds each; the
@@ -403,7 +406,7 @@ exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed a
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_aim" --out "$out/defaults"
     run "$PY" scripts/timed_entry.py --json "$out/timed_entry.json"
     for seed in 0 1 2 3; do
-        run "$PY" scripts/timed_entry.py --policy "$ROOT/generalisation_motion/scalarized-random_motion/seed$seed" \
+        run "$PY" scripts/timed_entry.py --policy "$ROOT/generalisation_motion_v014/scalarized-random_motion/seed$seed" \
             --variants orbit figure_eight --json "$out/policy_random_motion_seed$seed.json"
     done
     # random_motion at a fifth of the entropy temperature: the margin the policies keep from H
@@ -420,7 +423,7 @@ exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed a
 }
 
 exp_generalisation_goal() {  # random_motion's legs in a box around the goal (timed entry), 4 seeds, every variant
-    trained_generalisation generalisation_goal random_motion_goal ""
+    trained_generalisation generalisation_goal random_motion_goal "" "${V014[@]}"
 }
 
 # -- Measured on the 0.3 defaults (= 0.4's at 64 envs; entropy in action units) -------------------------
