@@ -391,9 +391,17 @@ trained_generalisation() {  # NAME TASK RECORD [FLAGS...]: TASK's 4 seeds to 10,
 }
 
 exp_generalisation_motion() {  # random_motion at today's defaults, then 0.14's (V014: the runs
-    # generalisation_aim's timed entry reads), 4 seeds each, every variant; competence per seed
+    # generalisation_aim's timed entry reads), then the paper-task policies; 4 seeds each, every variant
     trained_generalisation generalisation_motion random_motion defaults/
     trained_generalisation generalisation_motion_v014 random_motion defaults/ "${V014[@]}"
+    # the paper-task policies of today's defaults, evaluated the same way
+    experiment "$ROOT/generalisation_paper" generalisation --seeds 4 --train-tasks paper --episodes 10000 \
+        --total-steps 1500000
+    run mkdir -p "$FIGURES/generalisation_paper/v015"
+    run cp "$ROOT/generalisation_paper/experiment.json" "$ROOT/generalisation_paper/generalisation".* \
+        "$FIGURES/generalisation_paper/v015/"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_paper" \
+        --out "$FIGURES/generalisation_paper/v015"
 }
 
 exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed at the goal, 4 seeds each; the
