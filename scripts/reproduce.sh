@@ -105,7 +105,7 @@ exp_defaults() {  # both methods on today's defaults, 5 seeds each to 10,000 epi
 
 exp_obstacle_velocity() {  # 0.11-0.14: both methods, 5 seeds, the velocity observed, one experiment per method
     # as they ran (LM on 0.10's whole replay: V010); against them: schedules/defaults and
-    # scalarized_penalty/defaults_lagrangian. Then LM on today's defaults (the newest 65,536 transitions), a
+    # scalarized_penalty/defaults_lagrangian. Then LM on 0.11's defaults (the newest 65,536 transitions), a
     # shorter window, scalarized with LM's window, and more seeds of each.
     experiment "$ROOT/obstacle_velocity/scalarized" compare --methods scalarized --seeds 5 "${V014[@]}"
     experiment "$ROOT/obstacle_velocity/lagrangian" compare --methods lagrangian --seeds 5 "${V010[@]}"
