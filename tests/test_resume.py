@@ -280,6 +280,8 @@ def _largest_state_file(run: Path) -> Path:
     return max(files, key=lambda f: f.stat().st_size)
 
 
+ACTOR_KERNEL = "agent.actor_params.params.MLP_0.Dense_0.kernel"
+
 # (id, how to break a copy of the reference run, extra flags, what the one line must say)
 RESUME_BAD = [
     ("incompatible --num-envs", None, ["--num-envs", "8"], "--num-envs: cannot change on resume (4 in the"),
@@ -348,10 +350,25 @@ RESUME_BAD = [
         "checkpoints/64: unreadable checkpoint (its array index state/_METADATA is missing)",
     ),
     (
+        # Where the flipped bytes land decides how it shows: zstd fails to decode them, or they decode to
+        # other numbers, which the checksums catch. Which one depends on the data file's layout, which
+        # orbax's concurrent writes do not fix.
         "checkpoint data flipped",
         lambda r: _flip_bytes(_largest_state_file(r)),
         [],
-        "does not match its checksum: the checkpoint is corrupt",
+        (
+            "does not match its checksum: the checkpoint is corrupt",
+            "unreadable checkpoint, truncated or corrupt",
+        ),
+    ),
+    (
+        "checkpoint array changed",  # the checksum path itself: data that reads, but not as written
+        lambda r: _edit_json(
+            checkpoint.checkpoint_dir(r) / str(LAST) / "meta" / "metadata",
+            lambda v: v["checksums"].update({ACTOR_KERNEL: v["checksums"][ACTOR_KERNEL] ^ 1}),
+        ),
+        [],
+        f"{ACTOR_KERNEL} does not match its checksum: the checkpoint is corrupt",
     ),
 ]
 
@@ -367,7 +384,9 @@ def test_bad_resume(reference, tmp_path, capsys, name, breaks, flags, expected):
         main(["--resume", str(run), "--quiet", *flags])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert expected in one_line_error(err), err
+    assert any(
+        e in one_line_error(err) for e in (expected if isinstance(expected, tuple) else (expected,))
+    ), err
     assert snapshot(run) == before
     assert not (tmp_path / "elsewhere").exists()
 

@@ -199,7 +199,7 @@ class _ReportingPolicy(asyncio.AbstractEventLoopPolicy):
 @contextlib.contextmanager
 def _orbax_call() -> Iterator[None]:
     """Run one orbax call so that a failure is reported once, by the exception it raises: every asyncio
-    loop orbax creates meanwhile (its writes run in such loops, some in background threads) keeps its
+    loop orbax creates meanwhile (its reads and writes run in such loops, some in background threads) keeps its
     tasks' leftover errors to itself (see _LoopReports). The handler stays with those loops after the
     call, since their tasks may be collected later, at exit in a failed run."""
     reports = _LoopReports()
@@ -358,7 +358,10 @@ def read_meta(run_dir: Path, step: int) -> dict[str, Any]:
 
     where = checkpoint_dir(run_dir) / str(step)
     try:
-        meta = open_manager(run_dir).restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+        with _orbax_call():
+            meta = (
+                open_manager(run_dir).restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+            )
     except Exception as exc:
         raise CheckpointError(f"{where}: unreadable checkpoint metadata ({_one_line(exc)})") from None
     if not isinstance(meta, dict) or any(k not in meta for k in META_KEYS):
@@ -395,7 +398,8 @@ def restore_checkpoint(run_dir: Path, step: int, template: Any, meta: dict[str, 
     manager = open_manager(run_dir)
     wanted = _flatten_tree(state_tree(template))
     try:
-        index = manager.item_metadata(step)["state"]
+        with _orbax_call():
+            index = manager.item_metadata(step)["state"]
     except Exception as exc:
         raise CheckpointError(f"{where}: unreadable checkpoint ({_one_line(exc)})") from None
     if index is None:  # orbax reads a missing or unparsable state/_METADATA as "no metadata"
@@ -407,9 +411,10 @@ def restore_checkpoint(run_dir: Path, step: int, template: Any, meta: dict[str, 
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), state_tree(template)
     )
     try:
-        restored = manager.restore(
-            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))
-        ).state
+        with _orbax_call():  # a truncated file fails many concurrent reads; orbax raises only the first
+            restored = manager.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))
+            ).state
     except Exception as exc:
         raise CheckpointError(
             f"{where}: unreadable checkpoint, truncated or corrupt ({_one_line(exc)})"
