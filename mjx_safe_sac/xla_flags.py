@@ -17,7 +17,8 @@ A training iteration that never steps MJX (kinematic control, the default: ``env
 the arm's chain itself) compiles with the fusion emitters back on (``iteration_compiler_options``): the
 default iteration, env steps and updates together, runs 1.18x faster that way (docs/performance.md).
 Position control's iteration steps ``mjx.step`` and keeps them off, and so does every program when the
-flag was yours.
+flag was yours. Every training iteration on CPU also runs its dots in XLA rather than YNNPACK, so that
+they use every core (``DOTS_IN_XLA``).
 """
 
 from __future__ import annotations
@@ -42,15 +43,29 @@ def usable_cores() -> int:
 _emitters_off_by_package = False
 
 
+# XLA:CPU hands each dot to YNNPACK by default, which runs it on one thread; with this option XLA runs the
+# dots itself (Eigen's matmul), spread over the cores. A training iteration is mostly small dots
+# (bench/update_profile.py): on 2 cores the default early-phase iteration ran 1.37x faster, on one core the
+# same (docs/performance.md). What it computes differs by float32 rounding (tests/test_xla_flag.py).
+DOTS_IN_XLA = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
 def iteration_compiler_options(control: str) -> dict[str, Any]:
-    """``jax.jit(..., compiler_options=...)`` for a training iteration under ``control``: the fusion
-    emitters on where the program does not step MJX (``"kinematic"``) and the package, not the user, turned
-    them off; else none. A CPU option only: other backends get none."""
-    if control != "kinematic" or not _emitters_off_by_package:
-        return {}
+    """``jax.jit(..., compiler_options=...)`` for a training iteration under ``control``, on CPU (other
+    backends get none): the dots run by XLA (``DOTS_IN_XLA``) unless the user set that flag or opted out of
+    the package's flags; and the fusion emitters on where the program does not step MJX
+    (``"kinematic"``) and the package, not the user, turned them off."""
     import jax
 
-    return {"xla_cpu_use_fusion_emitters": True} if jax.default_backend() == "cpu" else {}
+    if jax.default_backend() != "cpu":
+        return {}
+    options: dict[str, Any] = {}
+    opted_out = os.environ.get(OPT_OUT_VARIABLE, "").strip().lower() in ("1", "true", "yes")
+    if not opted_out and "xla_cpu_experimental_ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
+        options.update(DOTS_IN_XLA)
+    if control == "kinematic" and _emitters_off_by_package:
+        options["xla_cpu_use_fusion_emitters"] = True
+    return options
 
 
 def host_devices_flag() -> str:

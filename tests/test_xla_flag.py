@@ -11,7 +11,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mjx_safe_sac.xla_flags import FUSION_EMITTERS_OFF, OPT_OUT_VARIABLE, host_devices_flag, usable_cores
+from mjx_safe_sac.xla_flags import (
+    DOTS_IN_XLA,
+    FUSION_EMITTERS_OFF,
+    OPT_OUT_VARIABLE,
+    host_devices_flag,
+    iteration_compiler_options,
+    usable_cores,
+)
 
 
 def run_python(code: str, **env: str) -> str:
@@ -114,15 +121,33 @@ print(json.dumps({c: iteration_compiler_options(c) for c in ("kinematic", "posit
 
 
 def test_kinematic_iterations_turn_the_emitters_back_on() -> None:
-    """Only where the package turned the emitters off, and only for a program that never steps MJX."""
-    on = {"xla_cpu_use_fusion_emitters": True}
-    assert json.loads(run_python(REPORT_OPTIONS)) == {"kinematic": on, "position": {}}
+    """Only where the package turned the emitters off, and only for a program that never steps MJX. Every
+    iteration runs its dots in XLA, unless the user set that flag or opted out."""
+    on, dots = {"xla_cpu_use_fusion_emitters": True}, DOTS_IN_XLA
+    assert json.loads(run_python(REPORT_OPTIONS)) == {"kinematic": {**dots, **on}, "position": dots}
     mine = json.loads(run_python(REPORT_OPTIONS, XLA_FLAGS=FUSION_EMITTERS_OFF))
-    assert mine == {"kinematic": {}, "position": {}}
+    assert mine == {"kinematic": dots, "position": dots}
+    ynn = "--xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_DOT"
+    assert json.loads(run_python(REPORT_OPTIONS, XLA_FLAGS=ynn)) == {"kinematic": on, "position": {}}
     assert json.loads(run_python(REPORT_OPTIONS, **{OPT_OUT_VARIABLE: "1"})) == {
         "kinematic": {},
         "position": {},
     }
+
+
+COMPILE_DOT = """
+import json, mjx_safe_sac, jax, jax.numpy as jnp
+from mjx_safe_sac.xla_flags import iteration_compiler_options
+x = jnp.ones((256, 128))
+f = lambda a: jnp.tanh(a @ a.T)
+print(json.dumps([("ynn_fusion" in jax.jit(f, compiler_options=o).lower(x).compile().as_text())
+                  for o in ({}, iteration_compiler_options("kinematic"))]))
+"""
+
+
+def test_iteration_dots_leave_ynnpack() -> None:
+    """XLA:CPU gives a plain jit's dot to YNNPACK; an iteration's options keep it in XLA."""
+    assert json.loads(run_python(COMPILE_DOT)) == [True, False]
 
 
 COMPILE_WITH_OPTIONS = """
@@ -144,9 +169,11 @@ def test_the_option_reaches_the_compiler(tmp_path: Path) -> None:
     assert "xla_cpu_use_fusion_emitters: false" not in lines and "xla_dump_to" in options.read_text(), lines
 
 
-def test_iteration_computes_the_same_with_the_emitters_on() -> None:
-    """One training iteration with updates, compiled both ways from the same state: the same agent and
-    metrics to float32 rounding (the emitters change how elementwise ops are fused, not what they compute)."""
+def test_iteration_computes_the_same_with_the_package_options() -> None:
+    """One training iteration with updates, compiled three ways from the same state (the package's flag
+    alone, the emitters on, and as train.py compiles it: the emitters on and the dots in XLA): the same
+    agent and metrics to float32 rounding (the emitters change how elementwise ops are fused, XLA's dot
+    the order of a matmul's sums, not what either computes)."""
     import jax
     import numpy as np
 
@@ -162,10 +189,14 @@ def test_iteration_computes_the_same_with_the_emitters_on() -> None:
     trainer = make_trainer(cfg)
     off = jax.jit(trainer.iteration)
     on = jax.jit(trainer.iteration, compiler_options={"xla_cpu_use_fusion_emitters": True})
+    # As train.py compiles it: the emitters on and the dots in XLA instead of YNNPACK.
+    package = jax.jit(trainer.iteration, compiler_options=iteration_compiler_options("kinematic"))
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     for _ in range(6):  # past the warm-up, with a few updates done
         state, _, _ = off(state)
-    (a, metrics_a, _), (b, metrics_b, _) = off(state), on(state)
+    (a, metrics_a, _) = off(state)
     assert float(metrics_a["learning"]) == 1.0
-    for x, y in zip(jax.tree.leaves((a, metrics_a)), jax.tree.leaves((b, metrics_b)), strict=True):
-        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-5)
+    for other in (on, package):
+        b, metrics_b, _ = other(state)
+        for x, y in zip(jax.tree.leaves((a, metrics_a)), jax.tree.leaves((b, metrics_b)), strict=True):
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-5)
