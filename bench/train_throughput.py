@@ -6,11 +6,13 @@
 Prints, for the config at the given env count (the defaults, or a protocol's values for a method):
 env-steps/s and gradient updates/s of the whole iteration (collect + insert + updates), the same with
 updates off (collect only) and with collection amortized away (updates only), each compiled as train.py
-compiles it, and the full and updates-only ones again with the package's XLA flag alone (the fusion
-emitters off, as before 0.13) for the ratio in one run; the FLOPs of one update
+compiles it, and the full and updates-only ones again with the dots in YNNPACK (XLA:CPU's default, as
+before 0.16) and with the package's XLA flag alone (the fusion emitters off too, as before 0.13) for the
+ratios in one run; the FLOPs of one update
 (XLA's own cost analysis of the compiled update, beside an analytic count of the dense layers) and the
 GFLOP/s that implies, next to two measured float32 matmul rates of this machine: a 1024x1024 matmul, and a
-chain of the update's own shape (batch x width @ width x width, the first hidden width); and the time of
+chain of the update's own shape (batch x width @ width x width, the first hidden width; also in YNNPACK);
+and the time of
 one buffer insert at 10% and 100% full. Pin it to one core (``taskset -c 0``, and
 ``XLA_FLAGS=--xla_force_host_platform_device_count=1``) for one core's figures.
 """
@@ -34,7 +36,7 @@ from mjx_safe_sac.config import METHODS, Config, ConfigError
 from mjx_safe_sac.evaluation.competence import measured_where
 from mjx_safe_sac.training import replay
 from mjx_safe_sac.training.train import make_trainer
-from mjx_safe_sac.xla_flags import iteration_compiler_options
+from mjx_safe_sac.xla_flags import DOTS_IN_XLA, iteration_compiler_options
 
 OBS, ACT = 48, 6
 FULL, UPDATES = "full iteration", "updates-dominated (1 update per env step)"
@@ -52,12 +54,10 @@ def timed(fn, *args, repeats: int = 5) -> float:
     return statistics.median(times)
 
 
-def iteration_rate(cfg: Config, iterations: int, emitters_off: bool = False) -> tuple[float, float]:
-    """(env-steps/s, updates/s) of the jitted iteration, with the buffer already past learning_starts;
-    compiled as train.py compiles it (xla_flags.iteration_compiler_options), or with the package's XLA flag
-    alone (``emitters_off``)."""
+def iteration_rate(cfg: Config, iterations: int, options: dict) -> tuple[float, float]:
+    """(env-steps/s, updates/s) of the iteration jitted with ``options``, with the buffer already past
+    learning_starts."""
     trainer = make_trainer(cfg)
-    options = {} if emitters_off else iteration_compiler_options(cfg.env.control)
     iteration = jax.jit(trainer.iteration, donate_argnums=0, compiler_options=options)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     train_cfg = cfg.train
@@ -109,18 +109,21 @@ def update_flops(cfg: Config) -> float:
     return float(analysis.get("flops", float("nan")))
 
 
-def matmul_gflops(n: int = 1024) -> float:
+def matmul_gflops(n: int = 1024, options: dict | None = None) -> float:
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
+    f = jax.jit(lambda x: x @ x, compiler_options=options)
     return 2 * n**3 / timed(f, a, repeats=10) / 1e9
 
 
-def chain_gflops(batch: int, width: int, length: int = 2000) -> float:
+def chain_gflops(batch: int, width: int, length: int = 2000, options: dict | None = None) -> float:
     """A scan of ``length`` (batch, width) @ (width, width) matmuls, each through a tanh: the shape of one
     hidden layer of the update, so its rate is what the update's matmuls could reach here."""
     w = jax.random.normal(jax.random.PRNGKey(0), (width, width), jnp.float32) * 0.05
     x = jax.random.normal(jax.random.PRNGKey(1), (batch, width), jnp.float32)
-    f = jax.jit(lambda h: jax.lax.scan(lambda h, _: (jnp.tanh(h @ w), None), h, None, length=length)[0])
+    f = jax.jit(
+        lambda h: jax.lax.scan(lambda h, _: (jnp.tanh(h @ w), None), h, None, length=length)[0],
+        compiler_options=options,
+    )
     return length * 2 * batch * width * width / timed(f, x) / 1e9
 
 
@@ -206,30 +209,39 @@ def main() -> None:
         f"{args.num_envs} envs, protocol {args.protocol} ({args.method}), batch {base.sac.batch_size}, "
         f"hidden {base.sac.hidden_sizes}, buffer {train_cfg.buffer_size:,}"
     )
-    print(f"{'configuration':36s} {'env-steps/s':>12s} {'updates/s':>10s}")
-    runs = [(name, cfg, False) for name, cfg in variants.items()]
-    if iteration_compiler_options(base.env.control):  # the same programs with the package's flag alone
-        runs += [(f"{name}, emitters off", variants[name], True) for name in (FULL, UPDATES)]
-    for name, cfg, emitters_off in runs:
-        steps, updates = iteration_rate(cfg, args.iterations, emitters_off)
+    print(f"{'configuration':44s} {'env-steps/s':>12s} {'updates/s':>10s}")
+    # As train.py compiles its iterations; then the same programs with the dots in YNNPACK (XLA:CPU's
+    # default, as before 0.16), and with the package's flag alone (the emitters off too, as before 0.13).
+    options = iteration_compiler_options(base.env.control)
+    ynn = {k: v for k, v in options.items() if k not in DOTS_IN_XLA}
+    runs = [(name, cfg, options) for name, cfg in variants.items()]
+    others = {"dots in YNNPACK": ynn, "emitters off": {}}
+    for label, other in others.items():
+        if other != options:
+            runs += [(f"{name}, {label}", variants[name], other) for name in (FULL, UPDATES)]
+    for name, cfg, opts in runs:
+        steps, updates = iteration_rate(cfg, args.iterations, opts)
         results[name] = {"env_steps_per_s": steps, "updates_per_s": updates}
-        print(f"{name:36s} {steps:12,.0f} {updates:10,.1f}")
-    for name in (FULL, UPDATES):
-        if f"{name}, emitters off" in results:
-            ratio = results[name]["env_steps_per_s"] / results[f"{name}, emitters off"]["env_steps_per_s"]
-            results[f"{name}: emitters on / off"] = ratio
-            print(f"{name}: {ratio:.2f}x with the fusion emitters on")
+        print(f"{name:44s} {steps:12,.0f} {updates:10,.1f}")
+    for label in others:
+        for name in (FULL, UPDATES):
+            if f"{name}, {label}" in results:
+                ratio = results[name]["env_steps_per_s"] / results[f"{name}, {label}"]["env_steps_per_s"]
+                results[f"{name}: as train.py / {label}"] = ratio
+                print(f"{name}: {ratio:.2f}x as train.py compiles it, against {label}")
 
     xla = update_flops(base)
     analytic = dense_flops(base)
-    peak = matmul_gflops()
-    chain = chain_gflops(base.sac.batch_size, base.sac.hidden_sizes[0])
+    peak = matmul_gflops(options=options)
+    chain = chain_gflops(base.sac.batch_size, base.sac.hidden_sizes[0], options=options)
+    chain_ynn = chain_gflops(base.sac.batch_size, base.sac.hidden_sizes[0], options=ynn)
     updates_per_s = results[UPDATES]["updates_per_s"]
     results.update(
         update_flops_xla=xla,
         update_flops_analytic=analytic,
         matmul_gflops=peak,
         chain_gflops=chain,
+        chain_gflops_ynnpack=chain_ynn,
         update_gflops=xla * updates_per_s / 1e9,
     )
     print(
@@ -240,8 +252,8 @@ def main() -> None:
     )
     width = base.sac.hidden_sizes[0]
     print(
-        f"a {base.sac.batch_size}x{width} @ {width}x{width} chain here: {chain:.1f} GFLOP/s; the update reaches "
-        f"{xla * updates_per_s / 1e9 / chain:.0%} of it"
+        f"a {base.sac.batch_size}x{width} @ {width}x{width} chain here: {chain:.1f} GFLOP/s (in YNNPACK: "
+        f"{chain_ynn:.1f}); the update reaches {xla * updates_per_s / 1e9 / chain:.0%} of it"
     )
     print(
         f"ceiling at the 1024x1024 rate: {peak * 1e9 / xla:.0f} updates/s; at the chain's: {chain * 1e9 / xla:.0f}"

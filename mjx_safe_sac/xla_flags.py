@@ -43,10 +43,11 @@ def usable_cores() -> int:
 _emitters_off_by_package = False
 
 
-# XLA:CPU hands each dot to YNNPACK by default, which runs it on one thread; with this option XLA runs the
-# dots itself (Eigen's matmul), spread over the cores. A training iteration is mostly small dots
-# (bench/update_profile.py): on 2 cores the default early-phase iteration ran 1.37x faster, on one core the
-# same (docs/performance.md). What it computes differs by float32 rounding (tests/test_xla_flag.py).
+# XLA:CPU hands each dot and reduction to YNNPACK by default (LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT and _REDUCE),
+# which runs each on one thread; with none handed over, XLA runs the dots itself (Eigen's matmul), spread
+# over the cores. A training iteration is mostly small dots (bench/update_profile.py): on 2 cores the
+# default early-phase iteration ran 1.37x faster, on one core the same (docs/performance.md). What it
+# computes differs by float32 rounding (tests/test_xla_flag.py), and not with the thread count.
 DOTS_IN_XLA = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
