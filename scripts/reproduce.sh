@@ -16,12 +16,18 @@
 #
 # Sections measured on older defaults pin them (V09, V06, V05, V04 below, as RESULTS.md's "How to read these
 # tables" lists them), so that today's code trains the configuration that was measured.
+# Records measured before 0.16 ran the iterations' dots in YNNPACK, XLA:CPU's default (0.16 runs them in XLA:
+# xla_flags.DOTS_IN_XLA); YNN_DOTS=1 sets XLA_FLAGS so that they do again, with which today's code computes
+# 0.15's numbers bit for bit.
 # A rerun is another sample of it, bit for bit the same only on the same machine and code. The cost is that
 # of the original runs, hours to days on a 2-core CPU (RESULTS.md and docs/results/archive.md give each
 # part's wall-clock); `all` is every one of them.
 set -euo pipefail
 
 PY=${PYTHON:-python}
+if [[ ${YNN_DOTS:-0} == 1 ]]; then
+    export XLA_FLAGS="${XLA_FLAGS:-} --xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE"
+fi
 FIGURES=${FIGURES:-docs/results}
 DRY_RUN=0
 
@@ -42,7 +48,7 @@ EXPERIMENTS=(default_run defaults obstacle_velocity compare time_to_safe schedul
     evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation_aim generalisation_goal generalisation peers omnisafe_peer)
 
 usage() {
-    sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'
     exit "${1:-0}"
 }
 
