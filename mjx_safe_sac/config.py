@@ -726,7 +726,7 @@ class TrainConfig:
     # An early phase of more updates: the learner is least trained when the arm first meets the obstacle,
     # which is when most collisions happen (RESULTS.md). 230,400 (0.15; was 307,200): a quarter fewer of
     # its updates, for 7% more collisions over 10 runs to 10,000 episodes and none more in the default
-    # run's five seeds (docs/results/defaults, docs/results/default_run).
+    # run's five seeds (docs/results/defaults_v015, docs/results/default_run_v015).
     early_env_steps: int = field(
         230_400,
         "env steps (over all envs) of an early phase with --early-env-steps-per-update in place of "
