@@ -46,8 +46,8 @@ _emitters_off_by_package = False
 # XLA:CPU hands each dot and reduction to YNNPACK by default (LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT and _REDUCE),
 # which runs each on one thread; with none handed over, XLA runs the dots itself (Eigen's matmul), spread
 # over the cores. A training iteration is mostly small dots (bench/update_profile.py): on 2 cores the
-# default early-phase iteration ran 1.37x faster, on one core the same (docs/performance.md). What it
-# computes differs by float32 rounding (tests/test_xla_flag.py), and not with the thread count.
+# default iteration ran 1.46x faster (bench/train_throughput.py), on one core the same (docs/performance.md).
+# What it computes differs by float32 rounding (tests/test_xla_flag.py), and not with the thread count.
 DOTS_IN_XLA = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
@@ -61,12 +61,16 @@ def iteration_compiler_options(control: str) -> dict[str, Any]:
     if jax.default_backend() != "cpu":
         return {}
     options: dict[str, Any] = {}
-    opted_out = os.environ.get(OPT_OUT_VARIABLE, "").strip().lower() in ("1", "true", "yes")
-    if not opted_out and "xla_cpu_experimental_ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
+    if not _opted_out() and not any(name in os.environ.get("XLA_FLAGS", "") for name in DOTS_IN_XLA):
         options.update(DOTS_IN_XLA)
     if control == "kinematic" and _emitters_off_by_package:
         options["xla_cpu_use_fusion_emitters"] = True
     return options
+
+
+def _opted_out() -> bool:
+    """Whether the user asked the package to leave XLA's flags and options alone (OPT_OUT_VARIABLE)."""
+    return os.environ.get(OPT_OUT_VARIABLE, "").strip().lower() in ("1", "true", "yes")
 
 
 def host_devices_flag() -> str:
@@ -78,7 +82,7 @@ def apply_xla_flags() -> bool:
 
     Returns True when the flag is in ``XLA_FLAGS`` after the call.
     """
-    if os.environ.get(OPT_OUT_VARIABLE, "").strip().lower() in ("1", "true", "yes"):
+    if _opted_out():
         return FUSION_EMITTERS_OFF in os.environ.get("XLA_FLAGS", "")
     current = os.environ.get("XLA_FLAGS", "")
     # A user who set a flag either way has decided; respect it.

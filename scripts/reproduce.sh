@@ -400,7 +400,7 @@ exp_generalisation_motion() {  # random_motion at today's defaults, then 0.14's 
     # generalisation_aim's timed entry reads), then the paper-task policies; 4 seeds each, every variant
     trained_generalisation generalisation_motion random_motion defaults/
     trained_generalisation generalisation_motion_v014 random_motion defaults/ "${V014[@]}"
-    # the paper-task policies of today's defaults, evaluated the same way
+    # the paper-task policies, evaluated the same way: the v015 record is 0.15's (YNN_DOTS=1 computes it)
     experiment "$ROOT/generalisation_paper" generalisation --seeds 4 --train-tasks paper --episodes 10000 \
         --total-steps 1500000
     run mkdir -p "$FIGURES/generalisation_paper/v015"
