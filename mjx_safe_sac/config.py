@@ -403,6 +403,13 @@ class SACConfig:
     target_entropy: float | None = field(
         None, "--alpha-auto's entropy target, nats of the [-1, 1] action (auto: minus the action size, -6)"
     )
+    # Less exploration noise narrows the margin the final policy keeps to H, but collides more while the
+    # learner is new (docs/results/generalisation_aim): so the early phase keeps alpha and the rest lowers it.
+    late_alpha: float | None = field(
+        None,
+        "the entropy temperature once the early phase ends (--early-env-steps; the early phase keeps "
+        "--alpha); unset: --alpha throughout",
+    )
     cost_limit: float = field(0.001, "cost limit d")
     # lambda starts where it settles in every run measured (100-300), not at the paper's -10, and never
     # goes below 0, where minimising lambda * Q_c rewards cost (0.5; README, "A safe start").
@@ -632,6 +639,9 @@ class SACConfig:
             )
         if self.target_entropy is not None:
             _check_number(self, "target_entropy")
+        if self.late_alpha is not None:
+            _check_number(self, "late_alpha", nonneg=True)
+            _check(not self.alpha_auto, "late_alpha", "is a fixed temperature: not with alpha_auto")
 
     def _validate_lambda(self) -> None:
         """The cost limit and lambda: its start, floor, optimizer and place in the actor loss."""
@@ -937,6 +947,12 @@ class Config:
             "per_link_lambda",
             f"is not supported with cost_noise {self.env.cost_noise!r} (only with cost_noise 'none')",
         )
+        _check(
+            self.sac.late_alpha is None or self.train.early_phase() is not None,
+            "late_alpha",
+            "takes effect when the early phase ends, and this run has none (set --early-env-steps > 0 "
+            "with --early-env-steps-per-update below --env-steps-per-update)",
+        )
         if self.sac.obstacle_relabel_fraction > 0:
             # Relabelling needs one obstacle block in the observation and stored costs that are the true
             # ones (no noise); a path's phases carry no velocity (random motion's encounters do).
@@ -961,9 +977,19 @@ class Config:
 
     def early_phase(self) -> Config | None:
         """This config with the early phase's training loop (``TrainConfig.early_phase``); None without one.
-        Its ``lambda_clock_scale`` follows the early ratio, so lambda moves as far per env step in both."""
+        Its ``lambda_clock_scale`` follows the early ratio, so lambda moves as far per env step in both, and
+        its learner keeps ``alpha`` (``late_alpha`` is the main phase's: ``main_sac``)."""
         train = self.train.early_phase()
-        return None if train is None else dataclasses.replace(self, train=train)
+        if train is None:
+            return None
+        return dataclasses.replace(self, train=train, sac=dataclasses.replace(self.sac, late_alpha=None))
+
+    @property
+    def main_sac(self) -> SACConfig:
+        """The learner after the early phase: ``sac`` with ``late_alpha`` as its alpha where one is set."""
+        if self.sac.late_alpha is None:
+            return self.sac
+        return dataclasses.replace(self.sac, alpha=self.sac.late_alpha, late_alpha=None)
 
     @property
     def lambda_clock_scale(self) -> float:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mjx_safe_sac  # noqa: F401
-from mjx_safe_sac.config import Config, ConfigError, TrainConfig
+from mjx_safe_sac.config import Config, ConfigError, SACConfig, TrainConfig
 from mjx_safe_sac.experiments import main as experiments_main
 from mjx_safe_sac.train_cli import WALL_CLOCK_COLUMNS
 from mjx_safe_sac.train_cli import main as train_main
@@ -147,3 +147,23 @@ def test_an_experiments_progress_says_when_the_early_phase_ends(monkeypatch):
     assert progress.line(metrics(1_000, 0), (1.0, 1.0)).endswith("ETA ?")
     # 10% more in 100 s of the main phase, 80% left.
     assert progress.line(metrics(2_000, 100), (1.0, 1.0)).endswith("ETA 13m20s")
+
+
+def test_late_alpha_takes_over_when_the_early_phase_ends(early_run, tmp_path):
+    """``--late-alpha``: the early phase is the run without it, bit for bit; every later update uses the
+    late temperature; a config without an early phase, or under alpha_auto, is an error."""
+    late = tmp_path / "late"
+    assert train_main([*BASE, *EARLY, "--late-alpha", "0.01", *RUN, "--out", str(late)]) == 0
+    rows, plain = _rows(late), _rows(early_run)
+    assert rows[:EARLY_ITERATIONS] == plain[:EARLY_ITERATIONS]
+    assert [r["alpha"] for r in plain[1:]] == pytest.approx([0.05] * 15)
+    assert [r["alpha"] for r in rows[EARLY_ITERATIONS:]] == pytest.approx([0.01] * 8)
+    assert rows[-1]["actor_loss"] != plain[-1]["actor_loss"]
+    # config.json keeps it, so a resume goes on with it.
+    assert json.loads((late / "config.json").read_text())["sac"]["late_alpha"] == 0.01
+    with pytest.raises(ConfigError, match="late_alpha.*has none"):
+        Config(sac=SACConfig(late_alpha=0.01), train=TrainConfig(early_env_steps=0))
+    with pytest.raises(ConfigError, match="late_alpha.*alpha_auto"):
+        SACConfig(late_alpha=0.01, alpha_auto=True)
+    with pytest.raises(ConfigError, match="late_alpha"):
+        SACConfig(late_alpha=-0.1)
