@@ -45,7 +45,7 @@ V04_REST=("${V09[@]}" "${V04_TRAINING[@]}")  # V04_TRAINING last: its --early-en
 V04=("${V04_REST[@]}" "${V04_START[@]}")
 
 EXPERIMENTS=(default_run defaults obstacle_velocity compare time_to_safe schedules multiplier_integral scalarized_penalty goal_critic paper_compare evidence_paper paper_cost_limit paper_alpha ablation update_ratio
-    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation_aim generalisation_goal generalisation peers omnisafe_peer)
+    evidence_compare levers safe_scaling multipliers per_link generalisation_motion generalisation_late_alpha generalisation_aim generalisation_goal generalisation peers omnisafe_peer)
 
 usage() {
     sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'
@@ -400,14 +400,32 @@ exp_generalisation_motion() {  # random_motion at today's defaults, then 0.14's 
     # generalisation_aim's timed entry reads), then the paper-task policies; 4 seeds each, every variant
     trained_generalisation generalisation_motion random_motion defaults/
     trained_generalisation generalisation_motion_v014 random_motion defaults/ "${V014[@]}"
-    # the paper-task policies, evaluated the same way: the v015 record is 0.15's (YNN_DOTS=1 computes it)
+    # the paper-task policies, evaluated the same way (v016; v015 is 0.15's record, YNN_DOTS=1 computes it)
     experiment "$ROOT/generalisation_paper" generalisation --seeds 4 --train-tasks paper --episodes 10000 \
         --total-steps 1500000
-    run mkdir -p "$FIGURES/generalisation_paper/v015"
+    run mkdir -p "$FIGURES/generalisation_paper/v016"
     run cp "$ROOT/generalisation_paper/experiment.json" "$ROOT/generalisation_paper/generalisation".* \
-        "$FIGURES/generalisation_paper/v015/"
+        "$FIGURES/generalisation_paper/v016/"
     run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_paper" \
-        --out "$FIGURES/generalisation_paper/v015"
+        --out "$FIGURES/generalisation_paper/v016"
+}
+
+exp_generalisation_late_alpha() {  # random_motion with a lower alpha once the early phase ends: 0.01, 0.002
+    # (seeds 0-3 and 4-7) and 0.0005, 4 seeds each, every variant; where seed 1 of 0.002 waits on the orbit
+    local out="$FIGURES/generalisation_late_alpha" late seeds name
+    for late in 0.01:0-3 0.002:0-3 0.002:4-7 0.0005:0-3; do
+        seeds=${late#*:}
+        late=${late%:*}
+        name=late_alpha$late
+        [[ $seeds == 0-3 ]] || name+=_seeds$seeds
+        experiment "$ROOT/generalisation_$name" generalisation --seeds $(seq -s ' ' ${seeds%-*} ${seeds#*-}) \
+            --train-tasks random_motion --late-alpha "$late" --episodes 10000 --total-steps 1500000
+        run mkdir -p "$out/$name"
+        run cp "$ROOT/generalisation_$name/experiment.json" "$ROOT/generalisation_$name/generalisation".* "$out/$name/"
+        run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_$name" --out "$out/$name"
+    done
+    run "$PY" scripts/timed_entry.py --policy "$ROOT/generalisation_late_alpha0.002/scalarized-random_motion/seed1" \
+        --variants orbit figure_eight --json "$out/late_alpha0.002/policy_seed1.json"
 }
 
 exp_generalisation_aim() {  # a quarter and half of random_motion's legs aimed at the goal, 4 seeds each; the
