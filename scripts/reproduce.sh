@@ -399,6 +399,10 @@ trained_generalisation() {  # NAME TASK RECORD [FLAGS...]: TASK's 4 seeds to 10,
 exp_generalisation_motion() {  # random_motion at today's defaults, then 0.14's (V014: the runs
     # generalisation_aim's timed entry reads), then the paper-task policies; 4 seeds each, every variant
     trained_generalisation generalisation_motion random_motion defaults/
+    for seed in 1 2; do  # where two of them wait on the orbit
+        run "$PY" scripts/timed_entry.py --policy "$ROOT/generalisation_motion/scalarized-random_motion/seed$seed" \
+            --variants orbit --json "$FIGURES/generalisation_motion/defaults/policy_seed$seed.json"
+    done
     trained_generalisation generalisation_motion_v014 random_motion defaults/ "${V014[@]}"
     # the paper-task policies, evaluated the same way (v016; v015 is 0.15's record, YNN_DOTS=1 computes it)
     experiment "$ROOT/generalisation_paper" generalisation --seeds 4 --train-tasks paper --episodes 10000 \
