@@ -5,7 +5,7 @@ from mjx_safe_sac.xla_flags import apply_xla_flags as _apply_xla_flags
 
 _apply_xla_flags()
 
-__version__ = "0.16.0"
+__version__ = "0.17.0"
 
 
 # The Python API (mjx_safe_sac/api.py); importing it starts no JAX backend.

@@ -403,8 +403,9 @@ class SACConfig:
     target_entropy: float | None = field(
         None, "--alpha-auto's entropy target, nats of the [-1, 1] action (auto: minus the action size, -6)"
     )
-    # Less exploration noise narrows the margin the final policy keeps to H, but collides more while the
-    # learner is new (docs/results/generalisation_aim): so the early phase keeps alpha and the rest lowers it.
+    # Less exploration noise narrowed the margin the final policy keeps to H, but collided more while the
+    # learner was new (docs/results/generalisation_aim), hence a lower alpha after the early phase only. It did
+    # not teach the orbit's entry and collided more (docs/results/generalisation_late_alpha): off by default.
     late_alpha: float | None = field(
         None,
         "the entropy temperature once the early phase ends (--early-env-steps; the early phase keeps "

@@ -428,6 +428,14 @@ exp_generalisation_late_alpha() {  # random_motion with a lower alpha once the e
         run cp "$ROOT/generalisation_$name/experiment.json" "$ROOT/generalisation_$name/generalisation".* "$out/$name/"
         run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_$name" --out "$out/$name"
     done
+    # the paper-task policies with the same late alpha
+    experiment "$ROOT/generalisation_paper_late_alpha0.002" generalisation --seeds 4 --train-tasks paper \
+        --late-alpha 0.002 --episodes 10000 --total-steps 1500000
+    run mkdir -p "$out/paper_late_alpha0.002"
+    run cp "$ROOT/generalisation_paper_late_alpha0.002/experiment.json" \
+        "$ROOT/generalisation_paper_late_alpha0.002/generalisation".* "$out/paper_late_alpha0.002/"
+    run "$PY" -m mjx_safe_sac.evaluation.competence "$ROOT/generalisation_paper_late_alpha0.002" \
+        --out "$out/paper_late_alpha0.002"
     run "$PY" scripts/timed_entry.py --policy "$ROOT/generalisation_late_alpha0.002/scalarized-random_motion/seed1" \
         --variants orbit figure_eight --json "$out/late_alpha0.002/policy_seed1.json"
 }
