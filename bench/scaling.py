@@ -39,6 +39,7 @@ import jax, jax.numpy as jnp
 from mjx_safe_sac.config import Config, SACConfig, TrainConfig
 from mjx_safe_sac.training.experiment_runner import seed_sharding
 from mjx_safe_sac.training.train import make_trainer
+from mjx_safe_sac.xla_flags import iteration_compiler_options
 
 mode, seeds, iters = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 if mode == "processes":  # argv[4:]: coordinator, process count, this process's id
@@ -50,10 +51,12 @@ train = TrainConfig(warmup_steps=1024, devices=n if split else 1)  # learning fr
 sac = SACConfig(batch_size=256 // n if mode == "half_batch" else 256)
 cfg = Config(train=train, sac=sac)
 trainer = make_trainer(cfg)
+# The iteration compiled as train.py and experiments.py compile it (the dots in XLA, the emitters).
+options = iteration_compiler_options(cfg.env.control)
 init = jax.jit(trainer.init, out_shardings=trainer.state_sharding)
 if mode != "experiment":
     state = init(jax.random.PRNGKey(0))
-    step = jax.jit(trainer.iteration, donate_argnums=0)
+    step = jax.jit(trainer.iteration, donate_argnums=0, compiler_options=options)
 else:
     slots, sharding = seed_sharding(seeds)
     state = jax.tree.map(lambda *x: jnp.stack(x), *[init(jax.random.PRNGKey(s % seeds)) for s in range(slots)])
@@ -61,7 +64,7 @@ else:
     if sharding is not None:
         state = jax.device_put(state, sharding)
         kw = {"in_shardings": sharding, "out_shardings": sharding}
-    step = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, **kw)
+    step = jax.jit(jax.vmap(trainer.iteration), donate_argnums=0, compiler_options=options, **kw)
 for _ in range(3):  # compile, then leave the warm-up behind
     state, metrics, _ = step(state)
 jax.block_until_ready(state)
