@@ -408,8 +408,8 @@ class SACConfig:
     # not teach the orbit's entry and collided more (docs/results/generalisation_late_alpha): off by default.
     late_alpha: float | None = field(
         None,
-        "the entropy temperature once the early phase ends (--early-env-steps; the early phase keeps "
-        "--alpha); unset: --alpha throughout",
+        "the entropy temperature once the early phase ends (--early-env-steps); the early phase keeps "
+        "alpha; unset: alpha throughout",
     )
     cost_limit: float = field(0.001, "cost limit d")
     # lambda starts where it settles in every run measured (100-300), not at the paper's -10, and never
