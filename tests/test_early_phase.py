@@ -159,8 +159,13 @@ def test_late_alpha_takes_over_when_the_early_phase_ends(early_run, tmp_path):
     assert [r["alpha"] for r in plain[1:]] == pytest.approx([0.05] * 15)
     assert [r["alpha"] for r in rows[EARLY_ITERATIONS:]] == pytest.approx([0.01] * 8)
     assert rows[-1]["actor_loss"] != plain[-1]["actor_loss"]
-    # config.json keeps it, so a resume goes on with it.
+    # config.json keeps it, so a run stopped in the early phase resumes across the switch to the same run.
     assert json.loads((late / "config.json").read_text())["sac"]["late_alpha"] == 0.01
+    part = tmp_path / "part"
+    argv = [*BASE[:-2], "--total-steps", "384", *EARLY, "--late-alpha", "0.01", *RUN, "--out", str(part)]
+    assert train_main(argv) == 0
+    assert train_main(["--resume", str(part), "--total-steps", "1024", *RUN]) == 0
+    _same_run(part, late)
     with pytest.raises(ConfigError, match="late_alpha.*has none"):
         Config(sac=SACConfig(late_alpha=0.01), train=TrainConfig(early_env_steps=0))
     with pytest.raises(ConfigError, match="late_alpha.*alpha_auto"):

@@ -34,7 +34,7 @@ from mjx_safe_sac.agents.losses import (
     softplus_beta,
 )
 from mjx_safe_sac.agents.networks import make_networks, sample_action
-from mjx_safe_sac.config import Config, SACConfig
+from mjx_safe_sac.config import Config
 from mjx_safe_sac.envs import env as env_lib
 from mjx_safe_sac.envs import task
 from mjx_safe_sac.training import relabel, replay
@@ -393,13 +393,19 @@ def make_trainer(cfg: Config) -> Trainer:
             check_vma=False,
         )
 
-    def build_iteration(phase: Config, learner: SACConfig) -> Iteration:
-        """One iteration with ``phase``'s number of updates and lambda clock and ``learner``'s losses (the
-        rest is ``cfg``'s)."""
+    def build_iteration(phase: Config) -> Iteration:
+        """One iteration with ``phase``'s number of updates, lambda clock and learner (``main_sac``: the
+        late alpha, where set, after the early phase; the early phase's config has none); the rest is
+        ``cfg``'s."""
         n_updates = phase.train.updates_per_iteration
         # lambda's clock: the env steps one lambda step stands for (Config.lambda_clock_scale).
         update = make_update(
-            learner, action_size, phase.log_prob_offset, axis, phase.lambda_clock_scale, phase.target_entropy
+            phase.main_sac,
+            action_size,
+            phase.log_prob_offset,
+            axis,
+            phase.lambda_clock_scale,
+            phase.target_entropy,
         )
         local = functools.partial(local_iteration, n_updates=n_updates, update=update)
         if axis is None:
@@ -416,10 +422,10 @@ def make_trainer(cfg: Config) -> Trainer:
     early = cfg.early_phase()
     return Trainer(
         init=init,
-        iteration=build_iteration(cfg, cfg.main_sac),  # late_alpha, where set, from the early phase's end
+        iteration=build_iteration(cfg),
         env=env,
         state_sharding=sharding,
-        early_iteration=build_iteration(early, early.sac) if early else None,
+        early_iteration=build_iteration(early) if early else None,
     )
 
 
